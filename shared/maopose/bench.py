@@ -1,5 +1,7 @@
-"""Benchmarks (`maopose bench ...`): fusion against OpenCV, and the training environment."""
+"""Benchmarks (`maopose bench ...`): fusion against OpenCV, the training environment, the policy and
+Consensus in process, and the whole distributed pipeline on loopback zenoh."""
 
+import os
 import time
 import warnings
 
@@ -81,7 +83,7 @@ def bench_env(args):
     rng = np.random.default_rng(0)
     env.reset()
     steps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < args.seconds:
+    while time.perf_counter() - t0 < (args.seconds or 5.0):
         vps = np.argsort(rng.random((n_envs, dome.size)), axis=1)[:, :agents]
         _, _, done, _ = env.step(vps)
         steps += 1
@@ -135,8 +137,24 @@ def bench_consensus(args):
                     "mode, snapping and the Consensus updates of C1"}
 
 
+def bench_pipeline(args):
+    """The whole stack (`maopose up`) for --seconds at --rate: the run's summary plus consensus_ms."""
+    from .cli import _stack_options
+    from .stack import run
+
+    options = _stack_options(args)
+    options.seconds = args.seconds or 30.0
+    summary, _ = run(options)
+    for bulky in ("paths", "mpjpe_mm_per_tick", "metrics", "logs"):
+        summary.pop(bulky)
+    summary.update(cameras=options.cameras, people=options.people, requested_rate_hz=options.rate,
+                   seconds=options.seconds, cpus=os.cpu_count())
+    return summary
+
+
 def run(what, args):
-    return {"fusion": bench_fusion, "env": bench_env, "consensus": bench_consensus}[what](args)
+    return {"fusion": bench_fusion, "env": bench_env, "consensus": bench_consensus,
+            "pipeline": bench_pipeline}[what](args)
 
 
 def describe(what, result):
@@ -148,5 +166,10 @@ def describe(what, result):
         return (f"policy forward p50 {result['policy_forward_ms']['p50']:.3f} ms, p99 "
                 f"{result['policy_forward_ms']['p99']:.3f} ms; Consensus round of {result['agents']} agents p50 "
                 f"{result['round_ms']['p50']:.3f} ms, p99 {result['round_ms']['p99']:.3f} ms")
+    if what == "pipeline":
+        lat = result["latency_ms"]["capture_to_commit"]
+        return (f"{result['ticks']} ticks at {result['rate_hz']:.2f} Hz; capture->commit p50 {lat['p50']:.2f} ms "
+                f"p99 {lat['p99']:.2f} ms; Consensus p50 {result['consensus_ms']['p50']:.2f} ms; deadline misses "
+                f"{result['deadline_misses']}; fallbacks {result['fallbacks']}")
     return (f"{result['steps_per_second']:.0f} steps/s ({result['agents']} agents, {result['people']} people, "
             f"batch {result['batch']})")

@@ -94,6 +94,81 @@ def _cmd_report(args):
     return 0
 
 
+def _stack_options(args):
+    from .stack import StackOptions
+
+    return StackOptions(scene=args.scene, people=args.people, cameras=args.cameras, dome=args.dome,
+                        calibration=args.calibration, seed=args.seed, fps=args.fps, policy=args.policy,
+                        rate=args.rate, frames=args.frames, seconds=args.seconds, log_dir=args.log_dir,
+                        ready_deadline_ms=args.ready_deadline_ms, plan_deadline_ms=args.plan_deadline_ms,
+                        fusion_deadline_ms=args.fusion_deadline_ms)
+
+
+def _cmd_up(args):
+    import signal
+    import threading
+
+    from . import stack
+
+    options = _stack_options(args)
+    if args.parity:
+        if not args.frames:
+            raise InputError("--parity needs --frames N (the in-process run plays the same frames)")
+        # every agent must plan every tick for the paths to match: deadlines far past any delay
+        options.ready_deadline_ms = options.plan_deadline_ms = options.fusion_deadline_ms = 5000.0
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    tty = sys.stderr.isatty()
+
+    def status(line):
+        if not args.quiet:
+            sys.stderr.write(("\r" + line + "  ") if tty else line + "\n")
+            sys.stderr.flush()
+
+    def started(running, monitor):
+        if not args.quiet:
+            sys.stderr.write(f"policy {running.policy}; bus {running.endpoint}; logs {running.log_dir}\n")
+            sys.stderr.write("metrics: " + "  ".join(f"{n} :{p}" for n, p in running.metrics.items()) + "\n")
+
+    summary, _ = stack.run(options, status, stop, started)
+    if tty and not args.quiet:
+        sys.stderr.write("\n")
+    if args.parity:
+        summary["parity"] = stack.check_parity(options, summary)
+    lat = summary["latency_ms"]["capture_to_commit"]
+    print(f"{summary['ticks']} ticks at {summary['rate_hz']:.2f} Hz; capture->commit p50 {lat['p50']:.2f} ms "
+          f"p99 {lat['p99']:.2f} ms; deadline misses {summary['deadline_misses']}; fallbacks {summary['fallbacks']}; "
+          f"MPJPE {summary['mpjpe_mm'] if summary['mpjpe_mm'] is None else round(summary['mpjpe_mm'], 2)} mm; "
+          f"CamDist {summary['camdist_cm']:.1f} cm; bad messages {summary['bad_messages']:.0f}")
+    if args.summary_json:
+        stack.write_json(args.summary_json, summary)
+    if args.parity:
+        p = summary["parity"]
+        ok = p["paths_equal"] and p["max_abs_mpjpe_diff_mm"] <= 1e-6
+        print(f"parity with maopose eval over {p['frames']} frames: camera paths "
+              f"{'identical' if p['paths_equal'] else 'DIFFER'}, max |MPJPE difference| "
+              f"{p['max_abs_mpjpe_diff_mm']:.3g} mm -> {'OK' if ok else 'FAILED'}")
+        return 0 if ok else 1
+    return 0
+
+
+def _add_stack_args(p):
+    _add_scene_args(p)
+    p.add_argument("--cameras", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0, help="the scene `maopose eval --seeds 1 --seed-base N` runs")
+    p.add_argument("--policy", default=None,
+                   help="maopose=PATH (agents) | random | anglespread | greedy | fixed | actor=PATH; "
+                        "default: the shipped models/maopose-<N>cam.pt")
+    p.add_argument("--rate", type=float, default=10.0, help="ticks per second; 0 free-running")
+    p.add_argument("--seconds", type=float, default=None, help="stop this long after the first tick")
+    p.add_argument("--frames", type=int, default=None, help="stop after this many ticks")
+    p.add_argument("--ready-deadline-ms", type=float, default=60.0)
+    p.add_argument("--plan-deadline-ms", type=float, default=10.0)
+    p.add_argument("--fusion-deadline-ms", type=float, default=80.0)
+    p.add_argument("--log-dir", default=None, help="where the services' logs go (default: a new temp dir)")
+
+
 def _cmd_bench(args):
     from . import bench
 
@@ -154,13 +229,21 @@ def build_parser():
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_report)
 
-    p = sub.add_parser("bench", help="benchmarks: fusion | env | consensus")
-    p.add_argument("what", choices=("fusion", "env", "consensus"))
+    p = sub.add_parser("up", help="the whole stack as local processes on loopback zenoh, with a live status line")
+    _add_stack_args(p)
+    p.add_argument("--summary-json", help="write the run's summary here")
+    p.add_argument("--parity", action="store_true",
+                   help="after the run, play the same frames in process and compare paths and MPJPE")
+    p.add_argument("--quiet", action="store_true", help="no status line")
+    p.set_defaults(func=_cmd_up)
+
+    p = sub.add_parser("bench", help="benchmarks: fusion | env | consensus | pipeline")
+    p.add_argument("what", choices=("fusion", "env", "consensus", "pipeline"))
     p.add_argument("--json", action="store_true", help="print the JSON result")
     p.add_argument("--out", help="also write the JSON here")
     p.add_argument("--repeats", type=int, default=300)
-    p.add_argument("--seconds", type=float, default=5.0, help="env: how long to step")
-    p.set_defaults(func=_cmd_bench)
+    _add_stack_args(p)
+    p.set_defaults(func=_cmd_bench, seconds=None)
     return parser
 
 

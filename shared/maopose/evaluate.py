@@ -82,10 +82,10 @@ def policy_name(spec):
     return Path(spec.split("=", 1)[1]).stem if "=" in spec else spec
 
 
-def make_world(settings, seed, dome=None):
+def make_world(settings, seed, dome=None, cache=True):
     dome = dome or dome_mod.from_spec(settings.dome, settings.calibration)
     people = make_people(settings.scene, settings.frames, settings.fps, settings.people, seed)
-    return World(people, dome, seed, settings.detector)
+    return World(people, dome, seed, settings.detector, cache)
 
 
 def _run_task(args):

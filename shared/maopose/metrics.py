@@ -25,16 +25,23 @@ def camdist_cm(dome, previous, current):
     return float(np.mean(dome.geodesic_cm(np.asarray(previous), np.asarray(current))))
 
 
+def visibility_per_person(detections, min_confidence=VISIBLE_CONFIDENCE):
+    """(..., P) fraction of each person's joints detected confidently in >= 2 of the views
+    (detections (..., V, P, J, 3)), and (..., P) whether any view detects the person."""
+    seen_twice = (np.nan_to_num(detections[..., 2]) >= min_confidence).sum(-3) >= 2     # (..., P, J)
+    detected = np.isfinite(detections[..., 0]).any(-1).any(-2)                          # (..., P)
+    return seen_twice.mean(-1), detected
+
+
 def visibility_reward(detections, min_confidence=VISIBLE_CONFIDENCE):
     """Q: min over people of the fraction of joints detected confidently in >= 2 views.
 
     Self-supervised: it reads the detections (..., V, P, J, 3) only, so it counts the people some view
     detects. Returns (...,); 0 where no view detects anyone.
     """
-    seen_twice = (np.nan_to_num(detections[..., 2]) >= min_confidence).sum(-3) >= 2     # (..., P, J)
-    detected = np.isfinite(detections[..., 0]).any(-1).any(-2)                          # (..., P)
-    fraction = np.where(detected, seen_twice.mean(-1), np.inf).min(-1)
-    return np.where(detected.any(-1), fraction, 0.0)
+    fraction, detected = visibility_per_person(detections, min_confidence)
+    worst = np.where(detected, fraction, np.inf).min(-1)
+    return np.where(detected.any(-1), worst, 0.0)
 
 
 def collisions(viewpoints):

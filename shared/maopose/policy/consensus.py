@@ -8,6 +8,18 @@ One pure function for training, evaluation and the coordinator service. `communi
 import numpy as np
 
 
+def heard_c1(c1, current, earlier, local_bin, communicate=True):
+    """An agent's C1 (B, h, w) after hearing the earlier agents' planned viewpoints `earlier` (B, k),
+    each counted in the bin where it lies in this agent's local frame (its position `current` (B,))."""
+    c1 = np.array(c1, dtype=np.float32, copy=True)
+    B, h, w = c1.shape
+    if communicate and earlier.shape[1]:
+        rows = np.repeat(np.arange(B), earlier.shape[1])
+        bins = local_bin(np.repeat(current, earlier.shape[1]), earlier.ravel())
+        np.add.at(c1.reshape(B, h * w), (rows, bins), 1.0)
+    return c1
+
+
 def consensus_round(plan, c1, current, local_bin, communicate=True):
     """Run one round.
 
@@ -16,18 +28,12 @@ def consensus_round(plan, c1, current, local_bin, communicate=True):
     local_bin(observer (B,), viewpoint (B,)) -> (B,) flat bin of `viewpoint` in the frame of `observer`.
     Returns the planned viewpoints (B, N) and the list of what plan() returned.
     """
-    c1 = np.array(c1, dtype=np.float32, copy=True)
-    B, N, h, w = c1.shape
-    flat = c1.reshape(B, N, h * w)
+    B, N = np.shape(c1)[:2]
+    current = np.asarray(current)
     targets = np.zeros((B, N), dtype=int)
     outputs = []
-    rows = np.arange(B)
     for i in range(N):
-        out = plan(i, c1[:, i])
-        target = out[0] if isinstance(out, tuple) else out
-        targets[:, i] = target
+        out = plan(i, heard_c1(c1[:, i], current[:, i], targets[:, :i], local_bin, communicate))
+        targets[:, i] = out[0] if isinstance(out, tuple) else out
         outputs.append(out)
-        if communicate:
-            for j in range(i + 1, N):
-                flat[rows, j, local_bin(current[:, j], target)] += 1.0
     return targets, outputs

@@ -4,6 +4,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..world import features
+
 
 @dataclass
 class Observation:
@@ -20,6 +22,6 @@ def observe(dome, viewpoints, detections, feature, first):
     local_bins, local_c2 = dome.local_bins()
     c1 = np.zeros((B * N, dome.grid_h * dome.grid_w), np.float32)
     c1[np.arange(B * N), local_bins[viewpoints, viewpoints].ravel()] = 1.0
-    n1 = np.isfinite(detections[..., 0]).any(-1).sum(-1).astype(np.float32)
+    n1 = features.people_detected(detections)
     return Observation(np.asarray(feature, np.float32), c1.reshape(B, N, dome.grid_h, dome.grid_w),
                        local_c2[viewpoints], n1, np.full((B, N), float(first), np.float32))

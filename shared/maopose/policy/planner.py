@@ -1,12 +1,18 @@
 """A trained checkpoint as a planner for `maopose eval`: agents acting through Consensus on what
-their cameras saw at the previous frame (evaluation takes the mode of each action)."""
+their cameras saw at the previous frame (evaluation takes the mode of each action).
 
+Each agent runs as the agent service runs it (CameraAgent, one camera's float16 feature at a time),
+so that an in-process evaluation and a distributed run choose the same viewpoints.
+"""
+
+import numpy as np
 import torch
 
 from ..baselines import Planner, match_identities
 from ..world import features
 from . import checkpoint
-from .observation import observe
+from .camera_agent import CameraAgent
+from .consensus import consensus_round
 
 
 class LearnedPlanner(Planner):
@@ -29,6 +35,8 @@ class LearnedPlanner(Planner):
         self.resolution = self.check(world.dome, n_cameras)
         self.last = None
         self.initial = rng.choice(self.dome.size, n_cameras, replace=False)
+        self.camera_agents = [CameraAgent(self.agents, i, self.dome, self.kappa, self.communicate)
+                              for i in range(n_cameras)]
 
     def observe(self, tick, viewpoints, observation):
         self.last = (tick, viewpoints, observation)
@@ -38,10 +46,13 @@ class LearnedPlanner(Planner):
         if previous is None or self.last is None:
             return self.initial
         seen_tick, vps, obs = self.last
-        feat = features.render(obs.detections, obs.depth_cm, self.resolution)
-        o = observe(self.dome, vps[None], obs.detections[None], feat[None], first=seen_tick == 0)
-        targets, _, _ = self.agents.act(o, vps[None], self.dome, lambda a, b: self.dome.local_bins()[0][a, b],
-                                        self.kappa, sample=False, communicate=self.communicate)
+        feat = features.render(obs.detections, obs.depth_cm, self.resolution).astype(features.WIRE_DTYPE)
+        n_people = features.people_detected(obs.detections)
+        for i, agent in enumerate(self.camera_agents):
+            agent.ingest(seen_tick, feat[i], n_people[i], vps[i], first=seen_tick == 0)
+        c1 = np.stack([a.c1_own for a in self.camera_agents], 1)           # (1, N, h, w)
+        targets, _ = consensus_round(lambda i, c1_i: np.array([self.camera_agents[i].plan(c1_i).viewpoint]),
+                                     c1, vps[None], self.camera_agents[0].local_bin, self.communicate)
         return targets[0]
 
 

@@ -30,7 +30,7 @@ class _SceneCache:
         self.w = np.empty((T, d.size, P * J))
         resolution = tuple(d.resolution[0])
         # A viewpoint's feature map depends on nothing but (frame, viewpoint): render each once.
-        self.feature = np.empty((T, d.size) + features.feature_shape(resolution).as_tuple(), np.float16)
+        self.feature = np.empty((T, d.size) + features.feature_shape(resolution).as_tuple(), features.WIRE_DTYPE)
         for t in range(T):
             obs = world.observe(t)
             pts = obs.detections.reshape(d.size, P * J, 3)

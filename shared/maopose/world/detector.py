@@ -37,6 +37,11 @@ class DetectorConfig:
         return asdict(self)
 
 
+def view_rng(seed, tick, viewpoint, stream=0):
+    """The generator of what `viewpoint` detects at `tick` in the world of `seed` (any process)."""
+    return np.random.default_rng([int(seed), int(tick), int(viewpoint), int(stream)])
+
+
 def project(points_cm, K, dist, R, t):
     """Pixel positions (..., V, N, 2) and depths (..., V, N) of points (N, 3) in V cameras.
 

@@ -18,6 +18,7 @@ SIGMA_CELLS = 1.0
 LOW_CONFIDENCE = 0.5      # detections below this feed the occlusion cue
 BONE_SAMPLES = 3
 NEAR_CM, FAR_CM = 150.0, 450.0
+WIRE_DTYPE = np.float16   # features travel on the bus, and sit in the training cache, as float16
 
 
 @dataclass(frozen=True)
@@ -90,3 +91,8 @@ def render(detections, depth_cm, resolution=(1920, 1080)):
     out = np.bincount(np.concatenate([j_idx, h_idx[low], b_idx]), np.concatenate([j_w, j_w[low], b_w]),
                       minlength=V * C * H * W)
     return np.minimum(out, 1.0).astype(np.float32).reshape(V, C, H, W)
+
+
+def people_detected(detections):
+    """(..., P, J, 3) -> (...,) people with at least one detected joint (N1 of the agent's state)."""
+    return np.isfinite(detections[..., 0]).any(-1).sum(-1).astype(np.float32)

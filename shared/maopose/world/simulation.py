@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .detector import DetectorConfig, detect, in_image, project
+from .detector import DetectorConfig, detect, in_image, project, view_rng
 from .sight import occluded
 
 
@@ -34,7 +34,7 @@ class World:
         return self.people.joints_cm[tick], self.people.valid[tick]
 
     def rng(self, tick, viewpoint, stream=0):
-        return np.random.default_rng([self.seed, tick, int(viewpoint), stream])
+        return view_rng(self.seed, tick, viewpoint, stream)
 
     def observe(self, tick, viewpoints=None):
         """What the given viewpoints (default: all) see at `tick`."""
@@ -53,7 +53,9 @@ class World:
         if self._cache is not None:
             self._cache.clear()
 
-    def _observe(self, tick, vps):
+    def capture(self, tick, vps):
+        """What the cameras at `vps` image at `tick`, before any detector: true projections, depths,
+        in-image and unoccluded masks (V, P, J ...). The world service publishes this per camera."""
         d = self.dome
         joints, valid = self.truth(tick)
         P, J = valid.shape
@@ -61,6 +63,10 @@ class World:
         inside = in_image(uv, z, rn, d.K[vps], d.resolution[vps]).reshape(len(vps), P, J)
         uv, z = uv.reshape(len(vps), P, J, 2), z.reshape(len(vps), P, J)
         seen = inside & ~occluded(joints, valid, d.positions[vps])
-        dets = detect(uv, seen, inside, valid, d.resolution[vps],
+        return uv, z, inside, seen
+
+    def _observe(self, tick, vps):
+        uv, z, inside, seen = self.capture(tick, vps)
+        dets = detect(uv, seen, inside, self.truth(tick)[1], self.dome.resolution[vps],
                       lambda i, stream=0: self.rng(tick, vps[i], stream), self.detector)
         return Observation(uv, z, inside, seen, dets)

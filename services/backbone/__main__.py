@@ -1,0 +1,43 @@
+"""A 2D backbone worker for one or several cameras: each frame becomes 2D people (to fusion) and a
+feature map (to the camera's agent)."""
+
+import time
+
+from maopose.backbones import make_backend
+from maopose.bus import Bus, env, service_parser, stop_event
+from maopose.schema import joints_to_wire
+
+
+def main(argv=None):
+    p = service_parser(__doc__)
+    p.add_argument("--camera", type=int, action="append",
+                   help="camera id to serve (repeatable; env MAOPOSE_CAMERAS='0,1,...')")
+    p.add_argument("--backend", default=env("BACKEND", "sim"), help="2D backbone backend (sim)")
+    args = p.parse_args(argv)
+    cameras = args.camera or [int(c) for c in env("CAMERAS", "0").split(",") if c != ""]
+    backend = make_backend(args.backend)
+    bus = Bus("backbone", ",".join(map(str, cameras)), args)
+    stop = stop_event()
+
+    def on_frame(key, frame):
+        start = time.perf_counter()
+        out = backend.infer(frame)
+        stage_s = time.perf_counter() - start
+        bus.telemetry.observe_stage("backbone", stage_s)
+        cam = frame["camera"]
+        header = dict(tick=frame["tick"], capture_ns=frame["capture_ns"], camera=cam, viewpoint=frame["viewpoint"],
+                      stage_s=stage_s)
+        bus.put(bus.keys.feature(cam), "feature", **header, feature=out.feature, n_people=out.n_people)
+        bus.put(bus.keys.pose2d(cam), "pose2d", **header, people=joints_to_wire(out.people), ids=out.ids,
+                id_space=out.id_space)
+
+    for cam in cameras:
+        bus.subscribe(bus.keys.frame(cam), "frame", on_frame)
+        bus.announce(ident=cam)
+    bus.log.info("backend %s serving cameras %s", backend.name, cameras)
+    stop.wait()
+    bus.close()
+
+
+if __name__ == "__main__":
+    main()

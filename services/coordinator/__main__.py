@@ -1,0 +1,187 @@
+"""The coordinator: the tick clock, Consensus in ID order over zenoh queries, one commit per tick.
+
+Learned agents plan in their own services: the coordinator asks each in turn, with the plans so far
+and a deadline; an agent that is late, dead (no liveliness token) or answers garbage holds its
+position, which is counted. Policies that plan jointly (the baselines, ACTOR) run here, through the
+same Planner the in-process `maopose eval` uses.
+"""
+
+import threading
+import time
+
+import numpy as np
+
+from maopose import schema
+from maopose.bus import Bus, env, now_ns, stop_event
+from maopose.cli import make_planner
+from maopose.fusion.reconstruct import FusionConfig, Reconstructor
+from maopose.fusion.triangulation import Cameras
+from maopose.node import parser, scene_frame, world_of
+from maopose.policy.planner import ActorPlanner, LearnedPlanner
+
+
+class Readiness:
+    """Who has reported for which tick (agents' `ready`, or backbones' 2D poses for joint planners)."""
+
+    def __init__(self):
+        self.cond = threading.Condition()
+        self.ready, self.capture_ns = {}, {}
+
+    def mark(self, tick, who, capture_ns):
+        with self.cond:
+            self.ready.setdefault(tick, set()).add(who)
+            self.capture_ns.setdefault(tick, capture_ns)
+            self.cond.notify_all()
+
+    def wait(self, tick, expected, deadline_s, stop):
+        """Block until all of `expected()` reported for `tick`, the deadline passes or a stop."""
+        with self.cond:
+            while not stop.is_set():
+                have = self.ready.get(tick, set())
+                left = deadline_s - time.monotonic()
+                if expected() <= have or left <= 0:
+                    break
+                self.cond.wait(min(left, 0.05))
+            for old in [t for t in self.ready if t < tick - 2]:
+                self.ready.pop(old), self.capture_ns.pop(old, None)
+            return set(self.ready.get(tick, set())), self.capture_ns.get(tick)
+
+
+def main(argv=None):
+    p = parser(__doc__)
+    p.add_argument("--policy", default=env("POLICY", "random"),
+                   help="random | anglespread | greedy | fixed | actor=PATH (planned here) | maopose=PATH (agents)")
+    p.add_argument("--rate", type=float, default=float(env("RATE", "10")), help="ticks per second; 0 free-running")
+    p.add_argument("--ticks", type=int, default=int(env("TICKS", "0")), help="stop after this many ticks (0: never)")
+    p.add_argument("--ready-deadline-ms", type=float, default=float(env("READY_DEADLINE_MS", "60")),
+                   help="how long after capture to wait for the agents' features")
+    p.add_argument("--plan-deadline-ms", type=float, default=float(env("PLAN_DEADLINE_MS", "10")),
+                   help="how long one agent may take to answer its plan query")
+    p.add_argument("--startup-timeout-s", type=float, default=float(env("STARTUP_TIMEOUT_S", "60")),
+                   help="how long to wait for every service before the first tick")
+    args = p.parse_args(argv)
+
+    planner = make_planner(args.policy)
+    learned = isinstance(planner, LearnedPlanner) and not isinstance(planner, ActorPlanner)
+    # planners that look through every viewpoint of a tick (Greedy, ACTOR) keep them for the tick
+    world = world_of(args, cache=planner.uses_truth or isinstance(planner, ActorPlanner))
+    if hasattr(planner, "check"):
+        planner.check(world.dome, args.cameras)
+    planner.reset(world, args.cameras, np.random.default_rng([args.seed, 1]))
+    recon = Reconstructor(FusionConfig(), args.fps)  # Greedy reads what fusion would hold; it reads the truth anyway
+
+    bus = Bus("coordinator", 0, args)
+    stop = stop_event()
+    N = args.cameras
+    readiness = Readiness()
+    alive = {"agent": set(), "backbone": set(), "world": set(), "fusion": set()}
+    lock = threading.Lock()
+
+    def watcher(service):
+        def on_change(ident, present):
+            with lock:
+                (alive[service].add if present else alive[service].discard)(ident)
+            bus.log.info("%s %s %s", service, ident, "joined" if present else "left")
+        return on_change
+
+    for service in alive:
+        bus.watch_alive(service, watcher(service))
+    if learned:
+        bus.subscribe(bus.keys.ready(), "ready", lambda k, m: readiness.mark(m["tick"], m["agent"], m["capture_ns"]))
+        queriers = [bus.session.declare_querier(bus.keys.plan(i), timeout=args.plan_deadline_ms / 1e3)
+                    for i in range(N)]
+    else:
+        bus.subscribe(bus.keys.pose2d(), "pose2d", lambda k, m: readiness.mark(m["tick"], m["camera"], m["capture_ns"]))
+
+    def live(service):
+        with lock:
+            return {int(i) for i in alive[service] if str(i).isdigit()}
+
+    needed = ("agent" if learned else "backbone", N)
+    start_wait = time.monotonic()
+    while not stop.is_set() and time.monotonic() - start_wait < args.startup_timeout_s:
+        if alive["world"] and alive["fusion"] and len(live(needed[0]) & set(range(N))) == N:
+            break
+        time.sleep(0.05)
+    bus.log.info("starting: %s; %d live %ss", args.policy, len(live(needed[0])), needed[0])
+
+    period_s = 1.0 / args.rate if args.rate > 0 else 0.0
+    budget_s = period_s or 0.1
+    current = np.asarray(planner.select(0, None, recon))
+    slot0 = now_ns() + 20_000_000
+    last_commit = dict(tick=-1, capture_ns=slot0, targets=[int(v) for v in current], fallbacks=[],
+                       next_capture_ns=slot0, commit_ns=now_ns(), consensus_s=0.0, plan_s=np.zeros(N),
+                       deadline_missed=False, last=False)
+    bus.put(bus.keys.commit, "commit", **last_commit)
+    tick = 0
+    while not stop.is_set():
+        slot_ns = slot0 + int(tick * period_s * 1e9) if period_s else last_commit["commit_ns"]
+        deadline = time.monotonic() + max(0.0, (slot_ns - now_ns()) / 1e9) + args.ready_deadline_ms / 1e3
+        ready, capture_ns = readiness.wait(tick, lambda: live(needed[0]) & set(range(N)), deadline, stop)
+        if stop.is_set():
+            break
+        if capture_ns is None:  # nothing came for this tick (the world missed the commit?): say it again
+            bus.telemetry.deadline_miss.inc()
+            bus.log.warning("nothing arrived for tick %d; repeating the commit", tick)
+            bus.put(bus.keys.commit, "commit", **{**last_commit, "next_capture_ns": 0})
+            continue
+        start = time.perf_counter()
+        plan_s = np.zeros(N)
+        fallbacks = []
+        if learned:
+            targets = consensus(bus, queriers, tick, current, ready & live("agent"), world.dome.size, plan_s,
+                                args.plan_deadline_ms, fallbacks)
+        else:
+            if planner.uses_truth:  # the oracle's own reconstruction, as `maopose eval` keeps it
+                obs = world.observe(scene_frame(tick, args.frames), current)
+                recon.update(Cameras.from_dome(world.dome, current), obs.detections)
+            targets = np.asarray(planner.select(scene_frame(tick + 1, args.frames), current, recon))
+            world.forget()
+        consensus_s = time.perf_counter() - start
+        commit_ns = now_ns()
+        missed = (commit_ns - capture_ns) / 1e9 > budget_s
+        if missed:
+            bus.telemetry.deadline_miss.inc()
+        for i in fallbacks:
+            bus.telemetry.fallback.labels(agent=str(i)).inc()
+        bus.telemetry.observe_stage("consensus", consensus_s)
+        bus.telemetry.end_to_end.labels(path="capture_to_commit").observe((commit_ns - capture_ns) / 1e9)
+        last = args.ticks > 0 and tick >= args.ticks - 1
+        next_ns = slot0 + int((tick + 1) * period_s * 1e9) if period_s else 0
+        last_commit = dict(tick=tick, capture_ns=capture_ns, targets=[int(v) for v in targets], fallbacks=fallbacks,
+                           next_capture_ns=next_ns, commit_ns=commit_ns, consensus_s=consensus_s, plan_s=plan_s,
+                           deadline_missed=bool(missed), last=last)
+        bus.put(bus.keys.commit, "commit", **last_commit)
+        current = np.asarray(targets)
+        tick += 1
+        if last:
+            bus.log.info("committed %d ticks; done", tick)
+            stop.wait()
+    bus.close()
+
+
+def consensus(bus, queriers, tick, current, ready, dome_size, plan_s, deadline_ms, fallbacks):
+    """Algorithm 1 over the bus: agent i hears the plans of agents 0..i-1. Returns the targets."""
+    targets = []
+    for i, querier in enumerate(queriers):
+        viewpoint = None
+        if i in ready:
+            request = schema.encode("plan_request", tick=tick, earlier=targets,
+                                    deadline_ns=now_ns() + int(deadline_ms * 1e6))
+            for reply in querier.get(payload=request):
+                if reply.ok is None:
+                    continue
+                answer = bus.decode(str(reply.ok.key_expr), "plan_reply", reply.ok.payload.to_bytes())
+                if answer is not None and answer["tick"] == tick and 0 <= answer["viewpoint"] < dome_size:
+                    viewpoint, plan_s[i] = answer["viewpoint"], answer["compute_s"]
+                elif answer is not None:
+                    bus.telemetry.bad_message(str(reply.ok.key_expr), f"plan {answer} does not fit tick {tick}")
+        if viewpoint is None:  # late, dead, not ready or garbage: hold the position
+            viewpoint = int(current[i])
+            fallbacks.append(i)
+        targets.append(int(viewpoint))
+    return np.array(targets)
+
+
+if __name__ == "__main__":
+    main()

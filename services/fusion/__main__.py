@@ -1,0 +1,111 @@
+"""Fusion: the 2D people of every camera at a tick (those that arrived by the deadline, from the
+backbones alive) -> filtered 3D people, the visibility quality Q and, in simulation, MPJPE."""
+
+import threading
+import time
+
+import numpy as np
+
+from maopose.bus import Bus, env, now_ns, stop_event
+from maopose.fusion.reconstruct import FusionConfig, Reconstructor
+from maopose.fusion.triangulation import Cameras
+from maopose.metrics import mpjpe_mm, visibility_per_person, visibility_reward
+from maopose.node import dome_of, parser
+from maopose.schema import joints_from_wire, joints_to_wire
+from maopose.skeleton import J
+
+
+class TickViews:
+    """2D poses by tick and camera, and the truth by tick, as they arrive."""
+
+    def __init__(self):
+        self.cond = threading.Condition()
+        self.views, self.truth, self.capture_ns = {}, {}, {}
+
+    def add_view(self, m):
+        with self.cond:
+            self.views.setdefault(m["tick"], {})[m["camera"]] = m
+            self.capture_ns.setdefault(m["tick"], m["capture_ns"])
+            self.cond.notify_all()
+
+    def add_truth(self, m):
+        with self.cond:
+            self.truth[m["tick"]] = (m["joints_cm"], m["valid"])
+
+
+def main(argv=None):
+    p = parser(__doc__)
+    p.add_argument("--deadline-ms", type=float, default=float(env("FUSION_DEADLINE_MS", "80")),
+                   help="fuse a tick this long after its capture even if some views are missing")
+    p.add_argument("--triangulation", choices=("dlt", "pairwise-median"), default=env("TRIANGULATION", "dlt"))
+    args = p.parse_args(argv)
+    dome = dome_of(args)
+    recon = Reconstructor(FusionConfig(method=args.triangulation), args.fps)
+    bus = Bus("fusion", 0, args)
+    stop = stop_event()
+    pending = TickViews()
+    backbones, lock = set(), threading.Lock()
+
+    def on_backbone(ident, present):
+        cams = {int(c) for c in ident.split(",") if c.isdigit()}
+        with lock:
+            (backbones.update if present else backbones.difference_update)(cams)
+
+    bus.watch_alive("backbone", on_backbone)
+    bus.subscribe(bus.keys.pose2d(), "pose2d", lambda k, m: pending.add_view(m))
+    bus.subscribe(bus.keys.truth, "truth", lambda k, m: pending.add_truth(m))
+    bus.announce()
+    last_fused = -1
+    while not stop.is_set():
+        with pending.cond:
+            pending.cond.wait(0.005)
+            ticks = sorted(t for t in pending.views if t > last_fused)
+            due = []
+            for t in ticks:
+                with lock:  # until backbones announce themselves, wait for every camera
+                    expected = {c for c in backbones if c < args.cameras} or set(range(args.cameras))
+                complete = expected <= set(pending.views[t]) and pending.views[t]
+                late = now_ns() > pending.capture_ns[t] + args.deadline_ms * 1e6
+                if complete or late or t < ticks[-1]:
+                    due.append((t, pending.views.pop(t), pending.truth.pop(t, None)))
+                else:
+                    break
+            for old in [t for t in pending.views if t <= last_fused]:  # a view that came after its tick was fused
+                bus.telemetry.bad_message(bus.keys.pose2d(), f"view of tick {old} arrived after it was fused")
+                pending.views.pop(old)
+            for old in [t for t in pending.truth if t < last_fused - 10]:
+                pending.truth.pop(old)
+        for t, views, truth in due:
+            fuse(bus, recon, dome, t, views, truth)
+            last_fused = t
+    bus.close()
+
+
+def fuse(bus, recon, dome, tick, views, truth):
+    start = time.perf_counter()
+    cams = sorted(views)
+    P = max(views[c]["id_space"] for c in cams)
+    detections = np.full((len(cams), P, J, 3), np.nan)
+    detections[..., 2] = 0.0
+    for v, c in enumerate(cams):
+        detections[v, views[c]["ids"]] = joints_from_wire(views[c]["people"])
+    viewpoints = np.array([views[c]["viewpoint"] for c in cams])
+    estimate = recon.update(Cameras.from_dome(dome, viewpoints), detections)
+    stage_s = time.perf_counter() - start
+    capture_ns = views[cams[0]]["capture_ns"]
+    bus.telemetry.observe_stage("fusion", stage_s)
+    people = np.concatenate([estimate, np.isfinite(estimate).all(-1, keepdims=True).astype(float)], -1)
+    published_ns = now_ns()
+    bus.put(bus.keys.pose3d, "pose3d", tick=tick, capture_ns=capture_ns, people=joints_to_wire(people),
+            ids=np.arange(P, dtype=np.int32), views=cams, stage_s=stage_s, published_ns=published_ns)
+    bus.telemetry.end_to_end.labels(path="capture_to_pose3d").observe((published_ns - capture_ns) / 1e9)
+    fraction, _ = visibility_per_person(detections)
+    bus.put(bus.keys.quality, "quality", tick=tick, visibility=fraction.astype(float),
+            reward_q=float(visibility_reward(detections)))
+    if truth is not None and truth[0].shape[0] == P:
+        bus.put(bus.keys.eval, "eval", tick=tick, mpjpe_mm=mpjpe_mm(estimate, *truth),
+                viewpoints=[int(v) for v in viewpoints])
+
+
+if __name__ == "__main__":
+    main()

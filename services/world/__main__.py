@@ -1,0 +1,58 @@
+"""The world: captures each tick at the committed camera positions and publishes one frame per
+camera (and, in simulation, the truth), then waits for the next commit and the clock's slot."""
+
+import queue
+import time
+
+import numpy as np
+
+from maopose.bus import Bus, now_ns, stop_event
+from maopose.node import parser, scene_frame, world_of
+
+
+def main(argv=None):
+    args = parser(__doc__).parse_args(argv)
+    world = world_of(args)
+    bus = Bus("world", 0, args)
+    stop = stop_event()
+    commits = queue.Queue()
+    bus.subscribe(bus.keys.commit, "commit", lambda key, commit: commits.put(commit))
+    bus.announce()
+    bus.log.info("scene %s seed %d: %d people, %d frames; waiting for commits", args.scene, args.seed,
+                 world.people.joints_cm.shape[1], world.frames)
+    captured = -1
+    while not stop.is_set():
+        try:
+            commit = commits.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        tick = commit["tick"] + 1
+        if commit["last"] or tick <= captured:  # the end, or a commit repeated for a tick already taken
+            continue
+        wait_s = (commit["next_capture_ns"] - now_ns()) / 1e9
+        if wait_s > 0 and stop.wait(wait_s):
+            break
+        capture(bus, world, tick, np.asarray(commit["targets"]), args.frames)
+        captured = tick
+    bus.close()
+
+
+def capture(bus, world, tick, viewpoints, frames):
+    capture_ns = now_ns()
+    start = time.perf_counter()
+    frame = scene_frame(tick, frames)
+    uv, depth, in_view, seen = world.capture(frame, viewpoints)
+    joints, valid = world.truth(frame)
+    stage_s = time.perf_counter() - start
+    bus.telemetry.observe_stage("capture", stage_s)
+    header = dict(tick=tick, capture_ns=capture_ns, stage_s=stage_s)
+    bus.put(bus.keys.truth, "truth", **header, joints_cm=np.where(valid[..., None], joints, 0.0), valid=valid)
+    for camera, vp in enumerate(viewpoints):
+        bus.put(bus.keys.frame(camera), "frame", **header, camera=camera, viewpoint=int(vp), seed=world.seed,
+                resolution_px=[int(x) for x in world.dome.resolution[vp]],
+                uv_px=np.where(in_view[camera, ..., None], uv[camera], 0.0), depth_cm=depth[camera],
+                in_view=in_view[camera], seen=seen[camera], valid=valid)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,156 @@
+"""The zenoh side of every service: session from flags and environment, typed publish, subscribe
+and query with validation, liveliness tokens, and a clean stop on SIGINT/SIGTERM.
+
+zenoh-python runs the callbacks of one session one after another on its own threads, so a callback
+does only short work; a service that must wait (a clock, a deadline) does it in its main loop.
+"""
+
+import argparse
+import json
+import logging
+import os
+import signal
+import threading
+import time
+
+import zenoh
+
+from . import schema
+from .keys import DEFAULT_PREFIX, Keys
+from .telemetry import Telemetry
+
+
+def env(name, default=None):
+    return os.environ.get(f"MAOPOSE_{name}", default)
+
+
+def add_bus_args(parser):
+    """Flags every service takes; each defaults to an environment variable (MAOPOSE_*)."""
+    g = parser.add_argument_group("bus")
+    g.add_argument("--mode", default=env("ZENOH_MODE", "peer"), choices=("peer", "client", "router"),
+                   help="zenoh mode (env MAOPOSE_ZENOH_MODE)")
+    g.add_argument("--connect", default=env("ZENOH_CONNECT", ""),
+                   help="comma-separated endpoints to connect to, e.g. tcp/10.0.0.1:7447 (env MAOPOSE_ZENOH_CONNECT)")
+    g.add_argument("--listen", default=env("ZENOH_LISTEN", ""),
+                   help="comma-separated endpoints to listen on (env MAOPOSE_ZENOH_LISTEN)")
+    g.add_argument("--zenoh-config", default=env("ZENOH_CONFIG"), help="a zenoh JSON5 config file (env MAOPOSE_ZENOH_CONFIG)")
+    g.add_argument("--prefix", default=env("PREFIX", DEFAULT_PREFIX), help="key prefix (env MAOPOSE_PREFIX)")
+    g.add_argument("--metrics-port", type=int, default=int(env("METRICS_PORT", "-1")),
+                   help="serve Prometheus metrics on this port; 0 picks one, -1 none (env MAOPOSE_METRICS_PORT)")
+    g.add_argument("--log-level", default=env("LOG_LEVEL", "INFO"))
+    return parser
+
+
+def zenoh_config(mode="peer", connect="", listen="", path=None):
+    config = zenoh.Config.from_file(path) if path else zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    connect = [e for e in connect.split(",") if e]
+    listen = [e for e in listen.split(",") if e]
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect or listen:  # explicit endpoints: multicast scouting would only find strangers
+        config.insert_json5("scouting/multicast/enabled", "false")
+    # small payloads: shared memory gave worse tails here
+    config.insert_json5("transport/shared_memory/enabled", "false")
+    return config
+
+
+class Bus:
+    """One zenoh session with the project's keys, codec and metrics."""
+
+    def __init__(self, service, ident, args):
+        logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                            format=f"%(asctime)s {service}[{ident}] %(levelname)s %(message)s")
+        self.log = logging.getLogger(f"{service}.{ident}")
+        self.service, self.ident = service, ident
+        self.keys = Keys(args.prefix)
+        port = None if args.metrics_port < 0 else args.metrics_port
+        self.telemetry = Telemetry(service, port, self.log)
+        self.session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.zenoh_config))
+        self._keep = []     # subscribers, queryables and tokens live as long as the bus
+        self._publishers = {}
+
+    def put(self, key, kind, **fields):
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self._publishers[key] = self.session.declare_publisher(key, express=True)  # no batching delay
+        publisher.put(schema.encode(kind, **fields))
+
+    def decode(self, key, kind, payload):
+        """The fields of a message, or None after counting and logging it as bad."""
+        try:
+            return schema.decode(kind, payload)
+        except schema.BadMessage as exc:
+            self.telemetry.bad_message(str(key), str(exc))
+            return None
+
+    def subscribe(self, key, kind, handler):
+        """handler(key, fields) for every good message on `key`; bad ones are counted and dropped."""
+        def on_sample(sample):
+            k = str(sample.key_expr)
+            kind_here = kind or self.keys.kind_of(k)
+            message = self.decode(k, kind_here, sample.payload.to_bytes())
+            if message is not None:
+                try:
+                    handler(k, message)
+                except Exception:  # a bug in one message's handling must not stop the service
+                    self.telemetry.bad_message(k, "handler failed")
+                    self.log.exception("handling a message on %s failed", k)
+        self._keep.append(self.session.declare_subscriber(key, on_sample))
+
+    def queryable(self, key, handler):
+        """handler(request fields) -> reply fields (a plan_reply) or an error string."""
+        def on_query(query):
+            k = str(query.key_expr)
+            request = self.decode(k, "plan_request", query.payload.to_bytes() if query.payload else b"")
+            if request is None:
+                query.reply_err("bad plan request")
+                return
+            result = handler(request)
+            if isinstance(result, str):
+                query.reply_err(result)
+            else:
+                query.reply(key, schema.encode("plan_reply", **result))
+        self._keep.append(self.session.declare_queryable(key, on_query))
+
+    def announce(self, service=None, ident=None):
+        """A liveliness token: present while this process lives."""
+        token = self.session.liveliness().declare_token(
+            self.keys.alive(service or self.service, self.ident if ident is None else ident))
+        self._keep.append(token)
+        return token
+
+    def watch_alive(self, service, on_change):
+        """on_change(ident, alive) for every `service` token, those present now included."""
+        def on_sample(sample):
+            ident = str(sample.key_expr).rsplit("/", 1)[-1]
+            on_change(ident, sample.kind == zenoh.SampleKind.PUT)
+        self._keep.append(self.session.liveliness().declare_subscriber(self.keys.alive(service), on_sample,
+                                                                        history=True))
+
+    def close(self):
+        for thing in reversed(self._keep):
+            try:
+                thing.undeclare()
+            except Exception:
+                pass
+        self._keep.clear()
+        self.session.close()
+
+
+def stop_event():
+    """An Event set by SIGINT or SIGTERM: a service's main loop runs until it is set."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def service_parser(description):
+    return add_bus_args(argparse.ArgumentParser(description=description))
+
+
+def now_ns():
+    return time.time_ns()

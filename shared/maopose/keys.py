@@ -1,0 +1,71 @@
+"""Every key expression of the bus, in one place: nothing else spells a key."""
+
+from dataclasses import dataclass
+
+DEFAULT_PREFIX = "maopose"
+
+
+@dataclass(frozen=True)
+class Keys:
+    prefix: str = DEFAULT_PREFIX
+
+    def frame(self, camera="*"):
+        return f"{self.prefix}/frame/{camera}"
+
+    @property
+    def truth(self):
+        return f"{self.prefix}/truth"
+
+    def pose2d(self, camera="*"):
+        return f"{self.prefix}/pose2d/{camera}"
+
+    def feature(self, camera="*"):
+        return f"{self.prefix}/feature/{camera}"
+
+    def ready(self, agent="*"):
+        return f"{self.prefix}/agent/{agent}/ready"
+
+    def plan(self, agent="*"):
+        return f"{self.prefix}/agent/{agent}/plan"
+
+    @property
+    def commit(self):
+        return f"{self.prefix}/commit"
+
+    @property
+    def pose3d(self):
+        return f"{self.prefix}/pose3d"
+
+    @property
+    def quality(self):
+        return f"{self.prefix}/quality"
+
+    @property
+    def eval(self):
+        return f"{self.prefix}/eval"
+
+    def alive(self, service="*", ident="*"):
+        return f"{self.prefix}/alive/{service}/{ident}"
+
+    @property
+    def everything(self):
+        return f"{self.prefix}/**"
+
+    def kind_of(self, key):
+        """The message kind carried on a concrete key ('frame', 'plan_reply', ...), or None."""
+        parts = str(key).split("/")[len(self.prefix.split("/")):]
+        if len(parts) == 2 and parts[0] in ("frame", "pose2d", "feature"):
+            return parts[0]
+        if len(parts) == 3 and parts[0] == "agent":
+            return {"ready": "ready", "plan": "plan_reply"}.get(parts[2])
+        if len(parts) == 1 and parts[0] in ("truth", "commit", "pose3d", "quality", "eval"):
+            return parts[0]
+        return None
+
+    @staticmethod
+    def last_id(key):
+        """The numeric id in `.../frame/3` or `.../agent/3/plan` (the first integer segment from the end)."""
+        for part in reversed(str(key).split("/")):
+            if part.isdigit():
+                return int(part)
+        raise ValueError(f"no numeric id in key {key!r}")

@@ -1,0 +1,52 @@
+"""What the services share besides the bus: the scene flags (as `maopose eval` takes them) and the
+world they describe, and the mapping from an endless tick count to the scene's frames."""
+
+import numpy as np
+
+from . import dome as dome_mod
+from .bus import env, service_parser
+from .evaluate import EvalSettings, make_world
+
+DEFAULT_SCENE_FRAMES = 200
+
+
+def add_scene_args(parser):
+    g = parser.add_argument_group("scene")
+    g.add_argument("--scene", default=env("SCENE", "mafia"), help="mafia | ultimatum | haggling | walk | panoptic:DIR")
+    g.add_argument("--people", type=int, default=int(env("PEOPLE", "0")) or None, help="override the scene's people")
+    g.add_argument("--frames", type=int, default=int(env("FRAMES", str(DEFAULT_SCENE_FRAMES))),
+                   help="frames of the scene (ticks past the end play it backwards and forwards again)")
+    g.add_argument("--seed", type=int, default=int(env("SEED", "0")), help="the scene `maopose eval --seed-base N` runs")
+    g.add_argument("--fps", type=float, default=float(env("FPS", "10")), help="rate the scene is sampled at")
+    g.add_argument("--dome", default=env("DOME", "hd"), help="hd | vga | WxH synthetic")
+    g.add_argument("--calibration", default=env("CALIBRATION"), help="Panoptic calibration JSON")
+    g.add_argument("--cameras", type=int, default=int(env("CAMERAS", "5")), help="number of moving cameras")
+    return parser
+
+
+def parser(description):
+    return add_scene_args(service_parser(description))
+
+
+def settings_of(args):
+    return EvalSettings(scene=args.scene, cameras=(args.cameras,), frames=args.frames, seeds=1, seed_base=args.seed,
+                        fps=args.fps, people=args.people, dome=args.dome, calibration=args.calibration)
+
+
+def world_of(args, cache=False):
+    """The same World `maopose eval` builds for this scene and seed (no cache by default: a service
+    looks at a few viewpoints per tick)."""
+    return make_world(settings_of(args), args.seed, cache=cache)
+
+
+def dome_of(args):
+    return dome_mod.from_spec(args.dome, args.calibration)
+
+
+def scene_frame(tick, frames):
+    """Scene frame shown at `tick`: the scene, then back and forth over it (no jump at the end)."""
+    if frames <= 1:
+        return 0
+    period = 2 * (frames - 1)
+    k = int(tick) % period
+    return int(np.where(k < frames, k, period - k))

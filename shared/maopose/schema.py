@@ -1,0 +1,155 @@
+"""Bus messages: msgpack maps with a schema version, validated on receipt.
+
+Arrays travel as {"dtype", "shape", "data"} maps. Every message of a kind is checked against its
+spec below: version, fields, dtypes, shapes (named dims must agree across a message's arrays) and
+finiteness. A message that fails raises BadMessage, which services count and drop.
+"""
+
+import math
+
+import msgpack
+import numpy as np
+
+from .skeleton import J
+
+SCHEMA_VERSION = 1
+ARRAY_TAG = "__nd__"
+
+
+class BadMessage(ValueError):
+    """A message that cannot be used: undecodable, wrong version, wrong field, shape or value."""
+
+
+def _array(dtypes, shape, finite=True):
+    return ("array", tuple(np.dtype(d) for d in dtypes), shape, finite)
+
+
+INT, FLOAT, BOOL, STR, INTS = "int", "float", "bool", "str", "ints"
+F64 = ("float64",)
+HEADER = {"tick": INT, "capture_ns": INT}
+
+# What each kind holds (besides "v" and "kind"). Named dims: P people, n detected people, C H W feature.
+SPECS = {
+    "frame": {**HEADER, "camera": INT, "viewpoint": INT, "seed": INT, "resolution_px": INTS, "stage_s": FLOAT,
+              "uv_px": _array(F64, ("P", J, 2)), "depth_cm": _array(F64, ("P", J)),
+              "in_view": _array(("bool",), ("P", J)), "seen": _array(("bool",), ("P", J)),
+              "valid": _array(("bool",), ("P", J))},
+    "truth": {**HEADER, "joints_cm": _array(F64, ("P", J, 3)), "valid": _array(("bool",), ("P", J)),
+              "stage_s": FLOAT},
+    # missing joints travel as confidence 0 at (0, 0): every number on the bus is finite
+    "pose2d": {**HEADER, "camera": INT, "viewpoint": INT, "people": _array(F64, ("n", J, 3)),
+               "ids": _array(("int32", "int64"), ("n",)), "id_space": INT, "stage_s": FLOAT},
+    "feature": {**HEADER, "camera": INT, "viewpoint": INT, "feature": _array(("float16",), ("C", "H", "W")),
+                "n_people": INT, "stage_s": FLOAT},
+    "ready": {**HEADER, "agent": INT, "viewpoint": INT, "stage_s": FLOAT},
+    "plan_request": {"tick": INT, "earlier": INTS, "deadline_ns": INT},
+    "plan_reply": {"tick": INT, "agent": INT, "viewpoint": INT, "azimuth": FLOAT, "elevation": FLOAT,
+                   "logp": FLOAT, "compute_s": FLOAT},
+    "commit": {**HEADER, "targets": INTS, "fallbacks": INTS, "next_capture_ns": INT, "commit_ns": INT,
+               "consensus_s": FLOAT, "plan_s": _array(F64, ("N",)), "deadline_missed": BOOL, "last": BOOL},
+    "pose3d": {**HEADER, "people": _array(F64, ("m", J, 4)), "ids": _array(("int32", "int64"), ("m",)),
+               "views": INTS, "stage_s": FLOAT, "published_ns": INT},
+    "quality": {"tick": INT, "visibility": _array(F64, ("P",)), "reward_q": FLOAT},
+    "eval": {"tick": INT, "mpjpe_mm": FLOAT, "viewpoints": INTS},
+}
+
+
+def _pack_value(value):
+    if isinstance(value, np.ndarray):
+        return {ARRAY_TAG: True, "dtype": value.dtype.str, "shape": list(value.shape),
+                "data": np.ascontiguousarray(value).tobytes()}
+    if isinstance(value, (np.integer, np.bool_)):
+        return value.item()
+    if isinstance(value, np.floating):
+        return float(value)
+    return value
+
+
+def encode(kind, **fields):
+    """bytes of a `kind` message; the fields are checked as a receiver would check them."""
+    message = {"v": SCHEMA_VERSION, "kind": kind, **{k: _pack_value(v) for k, v in fields.items()}}
+    payload = msgpack.packb(message, use_bin_type=True)
+    validate(kind, _unpack(payload))  # a sender never puts a message its receivers would drop
+    return payload
+
+
+def decode(kind, payload):
+    """The fields of a `kind` message (arrays as numpy), or BadMessage saying what is wrong."""
+    return validate(kind, _unpack(payload))
+
+
+def _unpack(payload):
+    try:
+        message = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise BadMessage(f"undecodable msgpack ({type(exc).__name__})") from None
+    if not isinstance(message, dict):
+        raise BadMessage(f"expected a msgpack map, got {type(message).__name__}")
+    return message
+
+
+def validate(kind, message):
+    if message.get("v") != SCHEMA_VERSION:
+        raise BadMessage(f"schema version {message.get('v')!r}, expected {SCHEMA_VERSION}")
+    if message.get("kind") != kind:
+        raise BadMessage(f"message kind {message.get('kind')!r}, expected {kind!r}")
+    dims, out = {}, {}
+    for name, spec in SPECS[kind].items():
+        if name not in message:
+            raise BadMessage(f"{kind}: missing field {name!r}")
+        out[name] = _check(kind, name, spec, message[name], dims)
+    return out
+
+
+def _check(kind, name, spec, value, dims):
+    where = f"{kind}.{name}"
+    if spec == INT:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise BadMessage(f"{where}: expected an integer, got {type(value).__name__}")
+        return value
+    if spec == BOOL:
+        if not isinstance(value, bool):
+            raise BadMessage(f"{where}: expected a boolean, got {type(value).__name__}")
+        return value
+    if spec == FLOAT:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise BadMessage(f"{where}: expected a finite number, got {value!r:.40}")
+        return float(value)
+    if spec == INTS:
+        if not isinstance(value, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in value):
+            raise BadMessage(f"{where}: expected a list of integers")
+        return value
+    _, dtypes, shape, finite = spec
+    if not isinstance(value, dict) or not value.get(ARRAY_TAG):
+        raise BadMessage(f"{where}: expected an array")
+    try:
+        dtype = np.dtype(value["dtype"])
+        got = tuple(int(s) for s in value["shape"])
+        array = np.frombuffer(value["data"], dtype=dtype).reshape(got)
+    except Exception as exc:
+        raise BadMessage(f"{where}: unreadable array ({exc})") from None
+    if dtype not in dtypes:
+        raise BadMessage(f"{where}: dtype {dtype}, expected {' or '.join(map(str, dtypes))}")
+    if len(got) != len(shape):
+        raise BadMessage(f"{where}: shape {list(got)}, expected {len(shape)} dimensions {list(shape)}")
+    for size, want in zip(got, shape):
+        if isinstance(want, str):
+            if dims.setdefault(want, size) != size:
+                raise BadMessage(f"{where}: dimension {want}={size} disagrees with {want}={dims[want]}")
+        elif size != want:
+            raise BadMessage(f"{where}: shape {list(got)}, expected {list(shape)}")
+    if finite and dtype.kind == "f" and not np.isfinite(array).all():
+        raise BadMessage(f"{where}: non-finite values")
+    return array
+
+
+def joints_to_wire(points):
+    """(..., J, k) with NaN for missing joints -> finite, missing as zeros (confidence 0)."""
+    return np.where(np.isfinite(points).all(-1, keepdims=True), points, 0.0)
+
+
+def joints_from_wire(points):
+    """Inverse of joints_to_wire: a joint of confidence 0 is missing (NaN position)."""
+    points = np.array(points, dtype=float)
+    points[points[..., -1] <= 0, :-1] = np.nan
+    return points

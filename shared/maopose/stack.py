@@ -1,0 +1,351 @@
+"""`maopose up`: the whole stack as local processes on loopback zenoh.
+
+This process opens a zenoh router on a free loopback port (no zenohd needed) and watches the bus;
+world, backbones (one per camera), agents (one per camera, for a learned policy), coordinator and
+fusion run as `python -m services.<name>` children, connected to it as peers. Each serves its
+Prometheus metrics on its own port.
+"""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from .errors import InputError
+
+SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
+STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "consensus", "fusion")
+
+
+@dataclass
+class StackOptions:
+    scene: str = "mafia"
+    people: int = None
+    cameras: int = 5
+    dome: str = "hd"
+    calibration: str = None
+    seed: int = 0
+    fps: float = 10.0
+    policy: str = None          # default: the shipped checkpoint for this camera count, else random
+    rate: float = 10.0
+    frames: int = None          # stop after this many ticks (and the scene has this many frames)
+    seconds: float = None       # stop this long after the first tick
+    ready_deadline_ms: float = 60.0
+    plan_deadline_ms: float = 10.0
+    fusion_deadline_ms: float = 80.0
+    log_dir: str = None
+    prefix: str = "maopose"
+
+
+def default_policy(cameras):
+    shipped = SHIPPED_MODELS / f"maopose-{cameras}cam.pt"
+    return f"maopose={shipped}" if shipped.is_file() else "random"
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def percentiles_ms(values_s):
+    v = np.asarray(values_s, float) * 1e3
+    if v.size == 0:
+        return {"p50": None, "p99": None}
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
+
+
+class Monitor:
+    """What `maopose up` reads off the bus: commits, 3D poses, MPJPE and each stage's timing."""
+
+    def __init__(self, bus):
+        self.lock = threading.Lock()
+        self.commits, self.evals, self.pose3d = {}, {}, {}
+        self.stage_s = {s: [] for s in STAGES}
+        self.first_tick_at = None
+        k = bus.keys
+        bus.subscribe(k.commit, "commit", self._on_commit)
+        bus.subscribe(k.eval, "eval", lambda key, m: self._put(self.evals, m["tick"], m["mpjpe_mm"]))
+        bus.subscribe(k.pose3d, "pose3d", self._on_pose3d)
+        bus.subscribe(k.truth, "truth", self._on_truth)
+        bus.subscribe(k.pose2d(), "pose2d", lambda key, m: self._stage("backbone", m["stage_s"]))
+        bus.subscribe(k.ready(), "ready", lambda key, m: self._stage("agent_encode", m["stage_s"]))
+
+    def _put(self, table, tick, value):
+        with self.lock:
+            table[tick] = value
+
+    def _stage(self, stage, seconds):
+        with self.lock:
+            self.stage_s[stage].append(seconds)
+
+    def _on_truth(self, key, m):
+        with self.lock:
+            if self.first_tick_at is None:
+                self.first_tick_at = time.monotonic()
+            self.stage_s["capture"].append(m["stage_s"])
+
+    def _on_commit(self, key, m):
+        with self.lock:
+            self.commits[m["tick"]] = m
+            if m["tick"] >= 0:
+                self.stage_s["consensus"].append(m["consensus_s"])
+                planned = [s for i, s in enumerate(m["plan_s"]) if i not in m["fallbacks"] and s > 0]
+                self.stage_s["agent_plan"].extend(planned)
+
+    def _on_pose3d(self, key, m):
+        with self.lock:
+            self.pose3d[m["tick"]] = (m["published_ns"] - m["capture_ns"]) / 1e9
+            self.stage_s["fusion"].append(m["stage_s"])
+
+    def ticks(self):
+        with self.lock:
+            return sum(1 for t in self.commits if t >= 0)
+
+    def paths(self):
+        """(T, N) viewpoints of frames 0..T-1 (frame t at the targets of commit t-1)."""
+        with self.lock:
+            ticks = sorted(t for t in self.commits if t >= 0)
+            return np.array([self.commits[t - 1]["targets"] for t in ticks if t - 1 in self.commits], int)
+
+    def summary(self, dome):
+        with self.lock:
+            commits = [self.commits[t] for t in sorted(self.commits) if t >= 0]
+            evals = [self.evals[t] for t in sorted(self.evals)]
+            e2e_commit = [(c["commit_ns"] - c["capture_ns"]) / 1e9 for c in commits]
+            e2e_pose = list(self.pose3d.values())
+            stages = {s: percentiles_ms(v) for s, v in self.stage_s.items() if v}
+        paths = self.paths()
+        span_s = (commits[-1]["commit_ns"] - commits[0]["commit_ns"]) / 1e9 if len(commits) > 1 else 0.0
+        moves = [float(np.mean(dome.geodesic_cm(a, b))) for a, b in zip(paths[:-1], paths[1:])]
+        return {
+            "ticks": len(commits),
+            "rate_hz": (len(commits) - 1) / span_s if span_s > 0 else 0.0,
+            "deadline_misses": sum(bool(c["deadline_missed"]) for c in commits),
+            "fallbacks": sum(len(c["fallbacks"]) for c in commits),
+            "mpjpe_mm": float(np.mean(evals)) if evals else None,
+            "camdist_cm": float(np.mean(moves)) if moves else 0.0,
+            "latency_ms": {"capture_to_commit": percentiles_ms(e2e_commit),
+                           "capture_to_pose3d": percentiles_ms(e2e_pose), **stages},
+            "consensus_ms": stages.get("consensus", percentiles_ms([])),
+            "paths": paths.tolist(),
+            "mpjpe_mm_per_tick": evals,
+        }
+
+    def status_line(self):
+        with self.lock:
+            commits = [self.commits[t] for t in sorted(self.commits)[-50:] if t >= 0]
+            mpjpe = [self.evals[t] for t in sorted(self.evals)[-50:]]
+            fallbacks = sum(len(c["fallbacks"]) for c in self.commits.values())
+            misses = sum(bool(c["deadline_missed"]) for c in self.commits.values())
+        if not commits:
+            return "waiting for the first tick ..."
+        e2e = percentiles_ms([(c["commit_ns"] - c["capture_ns"]) / 1e9 for c in commits])
+        span = (commits[-1]["commit_ns"] - commits[0]["commit_ns"]) / 1e9
+        rate = (len(commits) - 1) / span if span > 0 else 0.0
+        m = f"{np.mean(mpjpe):6.1f} mm" if mpjpe else "   -  mm"
+        return (f"tick {commits[-1]['tick']:6d}  {rate:5.1f} Hz  capture->commit p50 {e2e['p50']:5.1f} "
+                f"p99 {e2e['p99']:5.1f} ms  MPJPE {m}  fallbacks {fallbacks}  misses {misses}")
+
+
+class Stack:
+    """The child processes of one run."""
+
+    def __init__(self, options, policy):
+        self.o, self.policy = options, policy
+        self.log_dir = Path(options.log_dir or tempfile.mkdtemp(prefix="maopose-up-"))
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.procs = {}      # name -> Popen
+        self.metrics = {}    # name -> port
+        self.commands = {}   # name -> argv (to restart one)
+
+    def scene_args(self):
+        o = self.o
+        a = ["--scene", o.scene, "--seed", str(o.seed), "--fps", str(o.fps), "--dome", o.dome,
+             "--cameras", str(o.cameras), "--frames", str(o.frames or 200)]
+        if o.people:
+            a += ["--people", str(o.people)]
+        if o.calibration:
+            a += ["--calibration", o.calibration]
+        return a
+
+    def bus_args(self, name):
+        port = self.metrics[name] = free_port()
+        return ["--mode", "peer", "--connect", self.endpoint, "--prefix", self.o.prefix,
+                "--metrics-port", str(port)]
+
+    def spawn(self, name, module, args):
+        argv = [sys.executable, "-m", f"services.{module}"] + self.bus_args(name) + args
+        self.commands[name] = argv
+        self.start(name)
+
+    def start(self, name):
+        log = open(self.log_dir / f"{name}.log", "ab")
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.procs[name] = subprocess.Popen(self.commands[name], stdout=log, stderr=subprocess.STDOUT, env=env,
+                                            cwd=Path(__file__).resolve().parents[2], start_new_session=True)
+        log.close()
+
+    def launch(self, learned):
+        o = self.o
+        scene = self.scene_args()
+        self.spawn("fusion", "fusion", scene + ["--deadline-ms", str(o.fusion_deadline_ms)])
+        for cam in range(o.cameras):
+            self.spawn(f"backbone-{cam}", "backbone", ["--camera", str(cam)])
+        if learned:
+            path = self.policy.split("=", 1)[1]
+            for i in range(o.cameras):
+                self.spawn(f"agent-{i}", "agent", scene + ["--agent", str(i), "--policy", path])
+        self.spawn("world", "world", scene)
+        ticks = ["--ticks", str(o.frames)] if o.frames else []
+        self.spawn("coordinator", "coordinator", scene + ticks + [
+            "--policy", self.policy, "--rate", str(o.rate), "--ready-deadline-ms", str(o.ready_deadline_ms),
+            "--plan-deadline-ms", str(o.plan_deadline_ms)])
+
+    def failed(self):
+        """(name, exit code, last log line) of a child that ended on its own, or None."""
+        for name, proc in self.procs.items():
+            if proc.poll() is not None and proc.returncode not in (0, -signal.SIGTERM, -signal.SIGKILL):
+                lines = (self.log_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()
+                return name, proc.returncode, lines[-1] if lines else ""
+        return None
+
+    def kill(self, name, sig=signal.SIGKILL):
+        self.procs[name].send_signal(sig)
+        self.procs[name].wait(10)
+
+    def scrape(self, name):
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{self.metrics[name]}/metrics", timeout=2) as r:
+                return r.read().decode()
+        except OSError:
+            return ""
+
+    def stop(self):
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 10
+        for proc in self.procs.values():
+            try:
+                proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def bad_messages(text):
+    from prometheus_client.parser import text_string_to_metric_families
+    total = 0.0
+    for family in text_string_to_metric_families(text):
+        if family.name == "maopose_bad_messages":
+            total += sum(s.value for s in family.samples if s.name.endswith("_total"))
+    return total
+
+
+def validate(options, policy):
+    """Fail before starting anything on a bad scene, dome, camera count or checkpoint."""
+    from .cli import make_planner
+    from .dome import from_spec
+    from .world.scenes import make_people
+
+    dome = from_spec(options.dome, options.calibration)
+    dome.check_cameras(options.cameras)
+    make_people(options.scene, 2, options.fps, options.people, options.seed)
+    if options.rate < 0:
+        raise InputError(f"--rate {options.rate}: expected ticks per second >= 0 (0: free-running)")
+    if options.frames is not None and options.frames < 1:
+        raise InputError(f"--frames {options.frames}: expected at least 1")
+    planner = make_planner(policy)
+    if hasattr(planner, "check"):
+        planner.check(dome, options.cameras)
+    from .policy.planner import ActorPlanner, LearnedPlanner
+    return dome, isinstance(planner, LearnedPlanner) and not isinstance(planner, ActorPlanner)
+
+
+def run(options, status=None, stop=None, on_start=None):
+    """Run the stack until --frames ticks, --seconds after the first tick, or `stop` is set.
+    Returns (summary, stack); `on_start(stack, monitor)` is called once the processes are up."""
+    from .bus import Bus
+
+    policy = options.policy or default_policy(options.cameras)
+    dome, learned = validate(options, policy)
+    stack = Stack(options, policy)
+    args = SimpleNamespace(log_level="WARNING", prefix=options.prefix, metrics_port=-1, mode="router",
+                           connect="", listen=stack.endpoint, zenoh_config=None)
+    bus = Bus("up", 0, args)
+    monitor = Monitor(bus)
+    stop = stop or threading.Event()
+    try:
+        stack.launch(learned)
+        if on_start:
+            on_start(stack, monitor)
+        last_status, committed_at = 0.0, None
+        started = time.monotonic()
+        while not stop.is_set():
+            time.sleep(0.05)
+            broken = stack.failed()
+            if broken:
+                name, code, line = broken
+                raise InputError(f"service {name} exited with code {code}: {line} (logs in {stack.log_dir})")
+            if monitor.first_tick_at is None and time.monotonic() - started > 120:
+                raise InputError(f"no tick within 120 s of starting (logs in {stack.log_dir})")
+            if options.frames and monitor.ticks() >= options.frames:
+                committed_at = committed_at or time.monotonic()
+                # every 3D pose is in, or some never came (a fusion fault): do not wait for ever
+                if len(monitor.evals) >= options.frames or time.monotonic() - committed_at > 3:
+                    break
+            if options.seconds and monitor.first_tick_at and \
+                    time.monotonic() - monitor.first_tick_at >= options.seconds:
+                break
+            if status and time.monotonic() - last_status >= 1.0:
+                status(monitor.status_line())
+                last_status = time.monotonic()
+        summary = monitor.summary(dome)
+        summary["policy"] = policy
+        summary["bad_messages"] = sum(bad_messages(stack.scrape(n)) for n in stack.procs)
+        summary["metrics"] = {n: f"http://127.0.0.1:{p}/metrics" for n, p in stack.metrics.items()}
+        summary["logs"] = str(stack.log_dir)
+        return summary, stack
+    finally:
+        stack.stop()
+        bus.close()
+
+
+def check_parity(options, summary):
+    """Run the same scene, seed, policy and frames in process (`maopose eval`'s run_episode) and
+    compare camera paths and MPJPE with the distributed run."""
+    from .cli import make_planner
+    from .evaluate import EvalSettings, make_world, run_episode
+
+    settings = EvalSettings(scene=options.scene, cameras=(options.cameras,), frames=options.frames, seeds=1,
+                            seed_base=options.seed, fps=options.fps, people=options.people, dome=options.dome,
+                            calibration=options.calibration)
+    world = make_world(settings, options.seed)
+    episode = run_episode(world, make_planner(summary["policy"]), options.cameras, options.seed)
+    paths = np.array(summary["paths"])
+    distributed = np.array(summary["mpjpe_mm_per_tick"])
+    same_paths = paths.shape == episode.viewpoints.shape and bool((paths == episode.viewpoints).all())
+    diff = float(np.max(np.abs(distributed - episode.mpjpe_mm))) if distributed.shape == episode.mpjpe_mm.shape \
+        else float("inf")
+    return {"frames": options.frames, "paths_equal": same_paths, "max_abs_mpjpe_diff_mm": diff,
+            "mpjpe_mm_in_process": float(episode.mpjpe_mm.mean()),
+            "mpjpe_mm_distributed": summary["mpjpe_mm"]}
+
+
+def write_json(path, summary):
+    with open(path, "w") as f:
+        json.dump(summary, f, indent=2)
+        f.write("\n")
