@@ -1,14 +1,17 @@
 """One camera's MAO-Pose agent: encodes its camera's feature map as soon as it arrives, says it is
 ready, and answers the coordinator's plan query (Consensus) with only the work that depends on the
-earlier agents' plans."""
+earlier agents' plans. A query that comes before this tick's feature waits for it (up to the
+request's deadline), so the coordinator need not wait for every agent's `ready` first."""
 
 import os
+import threading
 import time
 
 import numpy as np
 import torch
+import zenoh
 
-from maopose.bus import Bus, env, stop_event
+from maopose.bus import Bus, env, now_ns, stop_event
 from maopose.node import dome_of, parser
 from maopose.policy.camera_agent import CameraAgent
 from maopose.policy.planner import load_planner
@@ -31,6 +34,8 @@ def main(argv=None):
 
     bus = Bus("agent", args.agent, args)
     stop = stop_event()
+    state = threading.Condition()   # guards the agent between the feature thread and the query callback
+    encoded = {"tick": None, "capture_ns": 0, "encode_s": 0.0}
 
     def on_feature(key, m):
         if m["feature"].shape != feature_shape or not 0 <= m["viewpoint"] < dome.size:
@@ -38,31 +43,54 @@ def main(argv=None):
                                            f"the policy wants {list(feature_shape)} on a {dome.size}-viewpoint dome")
             return
         start = time.perf_counter()
-        agent.ingest(m["tick"], m["feature"], m["n_people"], m["viewpoint"], first=m["tick"] == 0)
-        stage_s = time.perf_counter() - start
+        with state:
+            agent.ingest(m["tick"], m["feature"], m["n_people"], m["viewpoint"], first=m["tick"] == 0)
+            stage_s = time.perf_counter() - start
+            encoded.update(tick=m["tick"], capture_ns=m["capture_ns"], encode_s=stage_s)
+            state.notify_all()
         bus.telemetry.observe_stage("agent_encode", stage_s)
         bus.put(bus.keys.ready(args.agent), "ready", tick=m["tick"], capture_ns=m["capture_ns"], agent=args.agent,
                 viewpoint=m["viewpoint"], stage_s=stage_s)
 
     def on_plan(request):
-        if agent.tick != request["tick"]:
-            return f"agent {args.agent} has no feature for tick {request['tick']} (last {agent.tick})"
-        earlier = request["earlier"]
+        tick, earlier = request["tick"], request["earlier"]
         if len(earlier) != args.agent or not all(0 <= v < dome.size for v in earlier):
             return f"agent {args.agent} expected {args.agent} earlier plans on the dome, got {earlier}"
-        start = time.perf_counter()
-        plan = agent.plan(agent.heard(earlier))
-        compute_s = time.perf_counter() - start
+        arrived = time.perf_counter()
+        with state:
+            state.wait_for(lambda: encoded["tick"] is not None and encoded["tick"] >= tick, (request["deadline_ns"] - now_ns()) / 1e9)
+            if encoded["tick"] != tick:
+                return f"agent {args.agent} has no feature for tick {tick} (last {encoded['tick']})"
+            start = time.perf_counter()
+            waited_s = start - arrived
+            plan = agent.plan(agent.heard(earlier))
+            compute_s = time.perf_counter() - start
         bus.telemetry.observe_stage("agent_plan", compute_s)
-        return dict(tick=request["tick"], agent=args.agent, viewpoint=plan.viewpoint, azimuth=plan.azimuth,
-                    elevation=plan.elevation, logp=plan.logp, compute_s=compute_s)
+        return dict(tick=tick, capture_ns=encoded["capture_ns"], agent=args.agent, viewpoint=plan.viewpoint,
+                    azimuth=plan.azimuth, elevation=plan.elevation, logp=plan.logp, compute_s=compute_s,
+                    encode_s=encoded["encode_s"], waited_s=waited_s)
 
-    bus.subscribe(bus.keys.feature(args.agent), "feature", on_feature)
+    # Features come through a channel read by a thread of our own: the query callback may wait for
+    # a feature, and zenoh runs one session's callbacks one after another.
+    features = bus.session.declare_subscriber(bus.keys.feature(args.agent), zenoh.handlers.FifoChannel(16))
+    threading.Thread(target=read_features, args=(bus, features, on_feature), daemon=True).start()
     bus.queryable(bus.keys.plan(args.agent), on_plan)
     bus.announce()
     bus.log.info("policy %s (%s) ready on camera %d", args.policy, planner.name, args.agent)
     stop.wait()
-    bus.close()
+    bus.close()  # ends the feature thread's recv() too
+
+
+def read_features(bus, subscriber, handler):
+    while True:
+        try:
+            sample = subscriber.recv()
+        except Exception:  # the subscriber was undeclared: the service is stopping
+            return
+        key = str(sample.key_expr)
+        message = bus.decode(key, "feature", sample.payload.to_bytes())
+        if message is not None:
+            handler(key, message)
 
 
 def warm_up(agent, feature_shape):

@@ -21,7 +21,7 @@ from maopose.policy.planner import ActorPlanner, LearnedPlanner
 
 
 class Readiness:
-    """Who has reported for which tick (agents' `ready`, or backbones' 2D poses for joint planners)."""
+    """Which cameras' 2D poses came for which tick, and when the tick was captured."""
 
     def __init__(self):
         self.cond = threading.Condition()
@@ -42,9 +42,14 @@ class Readiness:
                 if expected() <= have or left <= 0:
                     break
                 self.cond.wait(min(left, 0.05))
+            return set(self.ready.get(tick, set())), self.capture_time(tick)
+
+    def capture_time(self, tick):
+        """When `tick` was captured (None if no camera reported it); forgets older ticks."""
+        with self.cond:
             for old in [t for t in self.ready if t < tick - 2]:
                 self.ready.pop(old), self.capture_ns.pop(old, None)
-            return set(self.ready.get(tick, set())), self.capture_ns.get(tick)
+            return self.capture_ns.get(tick)
 
 
 def main(argv=None):
@@ -86,12 +91,9 @@ def main(argv=None):
 
     for service in alive:
         bus.watch_alive(service, watcher(service))
-    if learned:
-        bus.subscribe(bus.keys.ready(), "ready", lambda k, m: readiness.mark(m["tick"], m["agent"], m["capture_ns"]))
-        queriers = [bus.session.declare_querier(bus.keys.plan(i), timeout=args.plan_deadline_ms / 1e3)
-                    for i in range(N)]
-    else:
-        bus.subscribe(bus.keys.pose2d(), "pose2d", lambda k, m: readiness.mark(m["tick"], m["camera"], m["capture_ns"]))
+    # backbones' 2D poses mark a tick as captured: joint planners wait for them, learned agents
+    # are asked at once (each waits for its own feature), and they date a tick nobody answered for
+    bus.subscribe(bus.keys.pose2d(), "pose2d", lambda k, m: readiness.mark(m["tick"], m["camera"], m["capture_ns"]))
 
     def live(service):
         with lock:
@@ -111,13 +113,32 @@ def main(argv=None):
     slot0 = now_ns() + 20_000_000
     last_commit = dict(tick=-1, capture_ns=slot0, targets=[int(v) for v in current], fallbacks=[],
                        next_capture_ns=slot0, commit_ns=now_ns(), consensus_s=0.0, plan_s=np.zeros(N),
-                       deadline_missed=False, last=False)
+                       encode_s=np.zeros(N), deadline_missed=False, last=False)
     bus.put(bus.keys.commit, "commit", **last_commit)
     tick = 0
     while not stop.is_set():
         slot_ns = slot0 + int(tick * period_s * 1e9) if period_s else last_commit["commit_ns"]
-        deadline = time.monotonic() + max(0.0, (slot_ns - now_ns()) / 1e9) + args.ready_deadline_ms / 1e3
-        ready, capture_ns = readiness.wait(tick, lambda: live(needed[0]) & set(range(N)), deadline, stop)
+        if stop.wait(max(0.0, (slot_ns - now_ns()) / 1e9)):
+            break
+        features_due_ns = max(slot_ns, now_ns()) + int(args.ready_deadline_ms * 1e6)
+        plan_s, encode_s, fallbacks = np.zeros(N), np.zeros(N), []
+        start = time.perf_counter()
+        if learned:
+            targets, capture_ns, waited_s = consensus(bus, tick, current, live("agent"), world.dome.size,
+                                                      features_due_ns, args.plan_deadline_ms, plan_s, encode_s,
+                                                      fallbacks)
+            start += waited_s  # the round starts when the first agent could plan
+            capture_ns = capture_ns or readiness.capture_time(tick)
+        else:
+            ready, capture_ns = readiness.wait(tick, lambda: live("backbone") & set(range(N)),
+                                               time.monotonic() + (features_due_ns - now_ns()) / 1e9, stop)
+            start = time.perf_counter()
+            if capture_ns is not None:
+                if planner.uses_truth:  # the oracle's own reconstruction, as `maopose eval` keeps it
+                    obs = world.observe(scene_frame(tick, args.frames), current)
+                    recon.update(Cameras.from_dome(world.dome, current), obs.detections)
+                targets = np.asarray(planner.select(scene_frame(tick + 1, args.frames), current, recon))
+                world.forget()
         if stop.is_set():
             break
         if capture_ns is None:  # nothing came for this tick (the world missed the commit?): say it again
@@ -125,18 +146,6 @@ def main(argv=None):
             bus.log.warning("nothing arrived for tick %d; repeating the commit", tick)
             bus.put(bus.keys.commit, "commit", **{**last_commit, "next_capture_ns": 0})
             continue
-        start = time.perf_counter()
-        plan_s = np.zeros(N)
-        fallbacks = []
-        if learned:
-            targets = consensus(bus, queriers, tick, current, ready & live("agent"), world.dome.size, plan_s,
-                                args.plan_deadline_ms, fallbacks)
-        else:
-            if planner.uses_truth:  # the oracle's own reconstruction, as `maopose eval` keeps it
-                obs = world.observe(scene_frame(tick, args.frames), current)
-                recon.update(Cameras.from_dome(world.dome, current), obs.detections)
-            targets = np.asarray(planner.select(scene_frame(tick + 1, args.frames), current, recon))
-            world.forget()
         consensus_s = time.perf_counter() - start
         commit_ns = now_ns()
         missed = (commit_ns - capture_ns) / 1e9 > budget_s
@@ -150,7 +159,7 @@ def main(argv=None):
         next_ns = slot0 + int((tick + 1) * period_s * 1e9) if period_s else 0
         last_commit = dict(tick=tick, capture_ns=capture_ns, targets=[int(v) for v in targets], fallbacks=fallbacks,
                            next_capture_ns=next_ns, commit_ns=commit_ns, consensus_s=consensus_s, plan_s=plan_s,
-                           deadline_missed=bool(missed), last=last)
+                           encode_s=encode_s, deadline_missed=bool(missed), last=last)
         bus.put(bus.keys.commit, "commit", **last_commit)
         current = np.asarray(targets)
         tick += 1
@@ -160,27 +169,53 @@ def main(argv=None):
     bus.close()
 
 
-def consensus(bus, queriers, tick, current, ready, dome_size, plan_s, deadline_ms, fallbacks):
-    """Algorithm 1 over the bus: agent i hears the plans of agents 0..i-1. Returns the targets."""
-    targets = []
-    for i, querier in enumerate(queriers):
-        viewpoint = None
-        if i in ready:
-            request = schema.encode("plan_request", tick=tick, earlier=targets,
-                                    deadline_ns=now_ns() + int(deadline_ms * 1e6))
-            for reply in querier.get(payload=request):
+_fallback_log = {}
+
+
+def log_fallback(log, tick, agent, why):
+    """One line per agent and reason every 10 s at most (a dead agent must not flood the log)."""
+    last = _fallback_log.get((agent, why), -1e9)
+    if time.monotonic() - last >= 10.0:
+        log.warning("tick %d: agent %d holds its position: %s", tick, agent, why)
+        _fallback_log[(agent, why)] = time.monotonic()
+
+
+def consensus(bus, tick, current, live_agents, dome_size, features_due_ns, plan_deadline_ms, plan_s, encode_s,
+              fallbacks):
+    """Algorithm 1 over the bus: agent i is asked with the plans of agents 0..i-1. An agent may wait
+    for its feature until `features_due_ns`, then has `plan_deadline_ms`. Returns the targets and
+    the tick's capture time (None when no agent answered) and how long the first agent that answered
+    waited for its feature."""
+    targets, capture_ns, waited_s = [], None, 0.0
+    for i in range(len(current)):
+        viewpoint, why = None, "dead (no liveliness token)"
+        if i in live_agents:
+            why = "no reply by the deadline"
+            deadline_ns = max(features_due_ns, now_ns()) + int(plan_deadline_ms * 1e6)
+            request = schema.encode("plan_request", tick=tick, earlier=targets, deadline_ns=deadline_ns)
+            asked_ns = now_ns()
+            for reply in bus.session.get(bus.keys.plan(i), payload=request, timeout=(deadline_ns - now_ns()) / 1e9):
                 if reply.ok is None:
+                    why = (f"error reply: {reply.err.payload.to_string() if reply.err else '?'} after "
+                           f"{(now_ns() - asked_ns) / 1e6:.1f} ms")
                     continue
-                answer = bus.decode(str(reply.ok.key_expr), "plan_reply", reply.ok.payload.to_bytes())
+                key = str(reply.ok.key_expr)
+                answer = bus.decode(key, "plan_reply", reply.ok.payload.to_bytes())
                 if answer is not None and answer["tick"] == tick and 0 <= answer["viewpoint"] < dome_size:
-                    viewpoint, plan_s[i] = answer["viewpoint"], answer["compute_s"]
-                elif answer is not None:
-                    bus.telemetry.bad_message(str(reply.ok.key_expr), f"plan {answer} does not fit tick {tick}")
+                    if capture_ns is None:
+                        waited_s = answer["waited_s"]
+                    viewpoint, capture_ns = answer["viewpoint"], answer["capture_ns"]
+                    plan_s[i], encode_s[i] = answer["compute_s"], answer["encode_s"]
+                else:
+                    why = "a bad plan reply"
+                    if answer is not None:
+                        bus.telemetry.bad_message(key, f"plan {answer} does not fit tick {tick}")
         if viewpoint is None:  # late, dead, not ready or garbage: hold the position
             viewpoint = int(current[i])
             fallbacks.append(i)
+            log_fallback(bus.log, tick, i, why)
         targets.append(int(viewpoint))
-    return np.array(targets)
+    return np.array(targets), capture_ns, waited_s
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ import numpy as np
 from maopose.bus import Bus, env, now_ns, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
 from maopose.fusion.triangulation import Cameras
-from maopose.metrics import mpjpe_mm, visibility_per_person, visibility_reward
+from maopose.metrics import MISSING_ERROR_MM, mpjpe_mm, visibility_per_person, visibility_reward
 from maopose.node import dome_of, parser
 from maopose.schema import joints_from_wire, joints_to_wire
 from maopose.skeleton import J
@@ -31,6 +31,7 @@ class TickViews:
     def add_truth(self, m):
         with self.cond:
             self.truth[m["tick"]] = (m["joints_cm"], m["valid"])
+            self.cond.notify_all()
 
 
 def main(argv=None):
@@ -56,6 +57,7 @@ def main(argv=None):
     bus.subscribe(bus.keys.truth, "truth", lambda k, m: pending.add_truth(m))
     bus.announce()
     last_fused = -1
+    estimates = {}  # fused ticks waiting for their truth: tick -> (estimate, viewpoints)
     while not stop.is_set():
         with pending.cond:
             pending.cond.wait(0.005)
@@ -67,21 +69,30 @@ def main(argv=None):
                 complete = expected <= set(pending.views[t]) and pending.views[t]
                 late = now_ns() > pending.capture_ns[t] + args.deadline_ms * 1e6
                 if complete or late or t < ticks[-1]:
-                    due.append((t, pending.views.pop(t), pending.truth.pop(t, None)))
+                    due.append((t, pending.views.pop(t)))
+                    pending.capture_ns.pop(t, None)
                 else:
                     break
-            for old in [t for t in pending.views if t <= last_fused]:  # a view that came after its tick was fused
-                bus.telemetry.bad_message(bus.keys.pose2d(), f"view of tick {old} arrived after it was fused")
-                pending.views.pop(old)
+            for old in [t for t in pending.views if t <= last_fused]:  # views that came after their tick was fused
+                bus.telemetry.late_messages.labels(key=bus.keys.pose2d()).inc(len(pending.views.pop(old)))
+                pending.capture_ns.pop(old, None)
+            # MPJPE for fused ticks whose truth is in (it may come after the views)
+            scored = [(t, pending.truth.pop(t), estimates.pop(t)) for t in list(estimates) if t in pending.truth]
             for old in [t for t in pending.truth if t < last_fused - 10]:
                 pending.truth.pop(old)
-        for t, views, truth in due:
-            fuse(bus, recon, dome, t, views, truth)
+            for old in [t for t in estimates if t < last_fused - 10]:
+                estimates.pop(old)
+        for t, truth, (estimate, viewpoints) in scored:
+            bus.put(bus.keys.eval, "eval", tick=t, mpjpe_mm=mpjpe_mm(estimate, *truth) if truth[0].shape == estimate.shape
+                    else MISSING_ERROR_MM, viewpoints=[int(v) for v in viewpoints])
+        for t, views in due:
+            estimates[t] = fuse(bus, recon, dome, t, views)
             last_fused = t
     bus.close()
 
 
-def fuse(bus, recon, dome, tick, views, truth):
+def fuse(bus, recon, dome, tick, views):
+    """Triangulate and filter one tick; publish 3D poses and quality. Returns (estimate, viewpoints)."""
     start = time.perf_counter()
     cams = sorted(views)
     P = max(views[c]["id_space"] for c in cams)
@@ -97,14 +108,13 @@ def fuse(bus, recon, dome, tick, views, truth):
     people = np.concatenate([estimate, np.isfinite(estimate).all(-1, keepdims=True).astype(float)], -1)
     published_ns = now_ns()
     bus.put(bus.keys.pose3d, "pose3d", tick=tick, capture_ns=capture_ns, people=joints_to_wire(people),
-            ids=np.arange(P, dtype=np.int32), views=cams, stage_s=stage_s, published_ns=published_ns)
+            ids=np.arange(P, dtype=np.int32), views=cams, stage_s=stage_s, published_ns=published_ns,
+            backbone_s=np.array([views[c]["stage_s"] for c in cams]))
     bus.telemetry.end_to_end.labels(path="capture_to_pose3d").observe((published_ns - capture_ns) / 1e9)
     fraction, _ = visibility_per_person(detections)
     bus.put(bus.keys.quality, "quality", tick=tick, visibility=fraction.astype(float),
             reward_q=float(visibility_reward(detections)))
-    if truth is not None and truth[0].shape[0] == P:
-        bus.put(bus.keys.eval, "eval", tick=tick, mpjpe_mm=mpjpe_mm(estimate, *truth),
-                viewpoints=[int(v) for v in viewpoints])
+    return estimate, viewpoints
 
 
 if __name__ == "__main__":

@@ -38,12 +38,14 @@ def main(argv=None):
 
 
 def capture(bus, world, tick, viewpoints, frames):
-    capture_ns = now_ns()
+    """Simulate the exposure, then stamp it: capture_ns is when the frames exist, as a camera
+    stamps an image (the simulation's own cost is the `capture` stage, reported beside it)."""
     start = time.perf_counter()
     frame = scene_frame(tick, frames)
     uv, depth, in_view, seen = world.capture(frame, viewpoints)
     joints, valid = world.truth(frame)
     stage_s = time.perf_counter() - start
+    capture_ns = now_ns()
     bus.telemetry.observe_stage("capture", stage_s)
     header = dict(tick=tick, capture_ns=capture_ns, stage_s=stage_s)
     bus.put(bus.keys.truth, "truth", **header, joints_cm=np.where(valid[..., None], joints, 0.0), valid=valid)

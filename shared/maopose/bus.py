@@ -112,7 +112,7 @@ class Bus:
             if isinstance(result, str):
                 query.reply_err(result)
             else:
-                query.reply(key, schema.encode("plan_reply", **result))
+                query.reply(key, schema.encode("plan_reply", **result), express=True)
         self._keep.append(self.session.declare_queryable(key, on_query))
 
     def announce(self, service=None, ident=None):

@@ -46,6 +46,8 @@ class StackOptions:
     fusion_deadline_ms: float = 80.0
     log_dir: str = None
     prefix: str = "maopose"
+    cameras_per_backbone: int = 1   # cameras one backbone process serves
+    mode: str = "peer"          # how the services join the bus (peer or client of this process's router)
 
 
 def default_policy(cameras):
@@ -74,21 +76,25 @@ class Monitor:
         self.commits, self.evals, self.pose3d = {}, {}, {}
         self.stage_s = {s: [] for s in STAGES}
         self.first_tick_at = None
+        self.joined = {}     # (service, id) -> monotonic times its liveliness token appeared
         k = bus.keys
+        for service in ("agent", "backbone"):
+            bus.watch_alive(service, self._presence(service))
         bus.subscribe(k.commit, "commit", self._on_commit)
         bus.subscribe(k.eval, "eval", lambda key, m: self._put(self.evals, m["tick"], m["mpjpe_mm"]))
         bus.subscribe(k.pose3d, "pose3d", self._on_pose3d)
         bus.subscribe(k.truth, "truth", self._on_truth)
-        bus.subscribe(k.pose2d(), "pose2d", lambda key, m: self._stage("backbone", m["stage_s"]))
-        bus.subscribe(k.ready(), "ready", lambda key, m: self._stage("agent_encode", m["stage_s"]))
+
+    def _presence(self, service):
+        def on_change(ident, present):
+            if present:
+                with self.lock:
+                    self.joined.setdefault((service, ident), []).append(time.monotonic())
+        return on_change
 
     def _put(self, table, tick, value):
         with self.lock:
             table[tick] = value
-
-    def _stage(self, stage, seconds):
-        with self.lock:
-            self.stage_s[stage].append(seconds)
 
     def _on_truth(self, key, m):
         with self.lock:
@@ -97,17 +103,20 @@ class Monitor:
             self.stage_s["capture"].append(m["stage_s"])
 
     def _on_commit(self, key, m):
+        m["received_at"] = time.monotonic()
         with self.lock:
             self.commits[m["tick"]] = m
             if m["tick"] >= 0:
                 self.stage_s["consensus"].append(m["consensus_s"])
-                planned = [s for i, s in enumerate(m["plan_s"]) if i not in m["fallbacks"] and s > 0]
-                self.stage_s["agent_plan"].extend(planned)
+                planned = [i for i, s in enumerate(m["plan_s"]) if i not in m["fallbacks"] and s > 0]
+                self.stage_s["agent_plan"].extend(m["plan_s"][planned])
+                self.stage_s["agent_encode"].extend(m["encode_s"][planned])
 
     def _on_pose3d(self, key, m):
         with self.lock:
             self.pose3d[m["tick"]] = (m["published_ns"] - m["capture_ns"]) / 1e9
             self.stage_s["fusion"].append(m["stage_s"])
+            self.stage_s["backbone"].extend(m["backbone_s"])
 
     def ticks(self):
         with self.lock:
@@ -183,7 +192,7 @@ class Stack:
 
     def bus_args(self, name):
         port = self.metrics[name] = free_port()
-        return ["--mode", "peer", "--connect", self.endpoint, "--prefix", self.o.prefix,
+        return ["--mode", self.o.mode, "--connect", self.endpoint, "--prefix", self.o.prefix,
                 "--metrics-port", str(port)]
 
     def spawn(self, name, module, args):
@@ -202,8 +211,10 @@ class Stack:
         o = self.o
         scene = self.scene_args()
         self.spawn("fusion", "fusion", scene + ["--deadline-ms", str(o.fusion_deadline_ms)])
-        for cam in range(o.cameras):
-            self.spawn(f"backbone-{cam}", "backbone", ["--camera", str(cam)])
+        per = max(1, o.cameras_per_backbone)
+        for first in range(0, o.cameras, per):
+            cams = range(first, min(first + per, o.cameras))
+            self.spawn(f"backbone-{'-'.join(map(str, cams))}", "backbone", [a for c in cams for a in ("--camera", str(c))])
         if learned:
             path = self.policy.split("=", 1)[1]
             for i in range(o.cameras):

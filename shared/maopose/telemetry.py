@@ -27,6 +27,8 @@ class Telemetry:
         self.fallback = Counter("maopose_agent_fallback", "agents that held their position (late, dead, garbage)",
                                 ["agent"], registry=r)
         self.bad_messages = Counter("maopose_bad_messages", "messages dropped as unusable", ["key"], registry=r)
+        self.late_messages = Counter("maopose_late_messages", "good messages that came after their tick was done",
+                                     ["key"], registry=r)
         self.deadline_miss.inc(0)
         self._bad_logged = {}
         self.port = None

@@ -1,14 +1,19 @@
 """One camera's agent, as the agent service and the in-process planner both run it: the heavy
 encoding when the camera's feature arrives, then, when Consensus reaches it, a plan from what the
-earlier agents planned (only the small heads depend on them)."""
+earlier agents planned (only the small heads depend on them).
+
+The plan runs the policy head in numpy: three small matrix products take ~50 us there, against
+~2 ms of torch dispatch in a process woken from idle, and Consensus waits on every agent in turn.
+"""
 
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.special import i0e
+from torch import nn
 
 from .consensus import heard_c1
-from .networks import action_distributions
 
 
 @dataclass
@@ -25,16 +30,22 @@ class CameraAgent:
         self.kappa, self.communicate = tuple(kappa), communicate
         self.local_bins, self.local_c2 = dome.local_bins()
         self.tick = None
+        linears = [m for m in self.net.head if isinstance(m, nn.Linear)]
+        self.head = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linears]
+        self.elevation_span = float(self.net.elevation_span)
+        # log-density of a von Mises at its mode: -log(2 pi I0(kappa)), I0(k) = i0e(k) e^k
+        self.logp_mode = float(sum(-np.log(2 * np.pi) - np.log(i0e(k)) for k in self.kappa))
 
     @torch.no_grad()
     def ingest(self, tick, feature, n_people, viewpoint, first):
         """Encode this tick's feature (C, H, W) seen from `viewpoint`."""
-        self.z = self.net.encode(torch.from_numpy(np.asarray(feature, np.float32)[None]))
+        self.z = self.net.encode(torch.from_numpy(np.asarray(feature, np.float32)[None])).numpy()
         self.viewpoint = int(viewpoint)
         self.c1_own = np.zeros((1, self.dome.grid_h, self.dome.grid_w), np.float32)
         self.c1_own.reshape(1, -1)[0, self.local_bins[viewpoint, viewpoint]] = 1.0
-        self.u = (torch.from_numpy(self.local_c2[viewpoint][None]),
-                  torch.tensor([float(n_people)]), torch.tensor([float(first)]))
+        # the state S_i as PolicyNet.plan assembles it: [z, C1, C2 / 4, N1 / 10, N2]
+        self.u = np.concatenate([self.local_c2[viewpoint].reshape(1, -1) / 4.0,
+                                 [[float(n_people) / 10.0, float(first)]]], 1).astype(np.float32)
         self.tick = tick
 
     def heard(self, earlier):
@@ -48,8 +59,14 @@ class CameraAgent:
     @torch.no_grad()
     def plan(self, c1):
         """The mode of the policy given C1 (1, h, w)."""
-        loc_az, loc_el, _ = self.net.plan(self.z, torch.from_numpy(c1), *self.u)
-        d_az, d_el = action_distributions(loc_az, loc_el, *self.kappa)
-        logp = float(d_az.log_prob(loc_az) + d_el.log_prob(loc_el))
-        az, el = self.dome.to_global(loc_az.numpy(), loc_el.numpy(), np.array([self.viewpoint]))
-        return Plan(int(self.dome.snap(az, el)[0]), float(az[0]), float(el[0]), logp)
+        x = np.concatenate([self.z, c1.reshape(1, -1), self.u], 1)
+        if self.net.prophet is not None:
+            x = self.net.prophet.next_state(torch.from_numpy(x)).numpy()
+        for k, (w, b) in enumerate(self.head):
+            x = x @ w + b
+            if k < len(self.head) - 1:
+                x = np.maximum(x, 0.0)
+        loc_az = np.arctan2(x[:, 1], x[:, 0] + 1e-6)
+        loc_el = np.tanh(x[:, 2]) * self.elevation_span
+        az, el = self.dome.to_global(loc_az, loc_el, np.array([self.viewpoint]))
+        return Plan(int(self.dome.snap(az, el)[0]), float(az[0]), float(el[0]), self.logp_mode)

@@ -1,0 +1,151 @@
+"""The distributed stack on loopback zenoh: real processes, a real bus, real Prometheus endpoints.
+
+Parity with the in-process evaluation, an agent killed and restarted, a backbone killed, and every
+kind of bad message sent to running services.
+"""
+
+import signal
+import threading
+import time
+import urllib.request
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from maopose import schema
+from maopose.bus import zenoh_config
+from maopose.keys import Keys
+from maopose.stack import StackOptions, check_parity, run
+
+SHIPPED = "maopose=models/maopose-5cam.pt"
+GENEROUS_MS = 5000.0  # parity: no agent may fall back for being slow on a loaded CI machine
+
+
+def parity_options(policy, frames):
+    return StackOptions(policy=policy, frames=frames, rate=0, ready_deadline_ms=GENEROUS_MS,
+                        plan_deadline_ms=GENEROUS_MS, fusion_deadline_ms=GENEROUS_MS)
+
+
+@pytest.mark.parametrize("policy, frames", [("random", 15), ("greedy", 8), (SHIPPED, 12)])
+def test_distributed_run_has_the_paths_and_mpjpe_of_maopose_eval(policy, frames):
+    options = parity_options(policy, frames)
+    summary, _ = run(options)
+    assert summary["ticks"] == frames and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
+    parity = check_parity(options, summary)
+    assert parity["paths_equal"], (summary["paths"], parity)
+    assert parity["max_abs_mpjpe_diff_mm"] <= 1e-6
+
+
+def metric(text, name, **labels):
+    from prometheus_client.parser import text_string_to_metric_families
+    total = 0.0
+    for family in text_string_to_metric_families(text):
+        for s in family.samples:
+            if s.name == name and all(s.labels.get(k) == v for k, v in labels.items()):
+                total += s.value
+    return total
+
+
+def bus_client(stack):
+    return zenoh.open(zenoh_config("client", connect=stack.endpoint))
+
+
+def send_bad_messages(stack):
+    """Every kind of bad input to running services: garbage, wrong version, wrong shape, NaN."""
+    keys = Keys()
+    session = bus_client(stack)
+    good = msgpack.unpackb(schema.encode("feature", tick=10 ** 6, capture_ns=0, camera=0, viewpoint=0, n_people=0,
+                                         feature=np.zeros((21, 14, 24), np.float16), stage_s=0.0))
+    nan = np.zeros((21, 14, 24), np.float16)
+    nan[1, 2, 3] = np.nan
+    wrong_shape = schema._pack_value(np.zeros((21, 7, 24), np.float16))  # valid message, not the policy's shape
+    bad = [b"\x00\xffnot msgpack", msgpack.packb({**good, "v": 42}), msgpack.packb({**good, "feature": wrong_shape}),
+           msgpack.packb({**good, "feature": schema._pack_value(nan)})]
+    for payload in bad:
+        session.put(keys.feature(0), payload)    # agent 0
+        session.put(keys.frame(1), payload)      # backbone 1
+        session.put(keys.pose2d(2), payload)     # fusion and coordinator
+        session.put(keys.commit, payload)        # world
+    replies = list(session.get(keys.plan(3), payload=b"garbage", timeout=2.0))  # agent 3's queryable
+    session.close()
+    return len(bad), replies
+
+
+def test_agent_killed_keeps_ticking_and_rejoins_within_a_second_and_bad_messages_are_dropped():
+    events = {}
+
+    def faults(stack, monitor):
+        def script():
+            while monitor.ticks() < 15:
+                time.sleep(0.02)
+            events["bad"] = send_bad_messages(stack)
+            stack.kill("agent-2", signal.SIGKILL)
+            events["killed"] = time.monotonic()
+            time.sleep(2.0)
+            events["restarted"] = time.monotonic()
+            stack.start("agent-2")
+            while len(monitor.joined.get(("agent", "2"), [])) < 2:
+                time.sleep(0.02)
+            events["rejoined"] = monitor.joined[("agent", "2")][-1]
+            time.sleep(2.0)
+            events["metrics"] = {n: stack.scrape(n) for n in ("agent-0", "backbone-1", "fusion", "world",
+                                                              "agent-3", "coordinator")}
+            events["alive"] = {n: p.poll() is None for n, p in stack.procs.items()}
+            events["monitor"] = monitor
+            events["stop"].set()
+        threading.Thread(target=script, daemon=True).start()
+
+    events["stop"] = threading.Event()
+    summary, _ = run(StackOptions(policy=SHIPPED, seconds=60, rate=10), stop=events["stop"], on_start=faults)
+    commits = [c for _, c in sorted(events["monitor"].commits.items()) if c["tick"] >= 0]
+
+    # while agent 2 was dead, ticks kept coming at 10 Hz and agent 2 held its position
+    dead = [c for c in commits if events["killed"] + 0.5 < c["received_at"] < events["restarted"]]
+    assert len(dead) >= 12, len(dead)
+    assert all(2 in c["fallbacks"] for c in dead)
+    assert all(c["targets"][2] == dead[0]["targets"][2] for c in dead)
+    rate = (len(dead) - 1) / (dead[-1]["received_at"] - dead[0]["received_at"])
+    assert 8.0 < rate < 12.0, rate
+    # once its token is back it plans again within a second
+    planning = [c for c in commits if c["received_at"] > events["rejoined"] and 2 not in c["fallbacks"]]
+    assert planning and planning[0]["received_at"] - events["rejoined"] < 1.0
+
+    # every bad message was dropped and counted where it landed; nobody died
+    n_bad, replies = events["bad"]
+    m = events["metrics"]
+    assert metric(m["agent-0"], "maopose_bad_messages_total", key="maopose/feature/0") == n_bad
+    assert metric(m["backbone-1"], "maopose_bad_messages_total", key="maopose/frame/1") == n_bad
+    assert metric(m["fusion"], "maopose_bad_messages_total", key="maopose/pose2d/2") == n_bad
+    assert metric(m["world"], "maopose_bad_messages_total", key="maopose/commit") == n_bad
+    assert metric(m["agent-3"], "maopose_bad_messages_total", key="maopose/agent/3/plan") == 1
+    assert [r.err is not None for r in replies] == [True]
+    assert metric(m["coordinator"], "maopose_agent_fallback_total", agent="2") >= len(dead)
+    assert all(events["alive"].values()), events["alive"]
+    assert summary["deadline_misses"] <= 2
+
+
+def test_killed_backbone_costs_its_views_not_the_tick():
+    events = {}
+
+    def kill_backbone(stack, monitor):
+        def script():
+            while monitor.ticks() < 10:
+                time.sleep(0.02)
+            stack.kill("backbone-1", signal.SIGKILL)
+            events["killed_at_tick"] = max(monitor.commits)
+            while monitor.ticks() < 40:
+                time.sleep(0.02)
+            events["monitor"] = monitor
+            events["stop"].set()
+        threading.Thread(target=script, daemon=True).start()
+
+    events["stop"] = threading.Event()
+    summary, stack = run(StackOptions(policy="random", seconds=60, rate=20), stop=events["stop"],
+                         on_start=kill_backbone)
+    monitor = events["monitor"]
+    after = [t for t in monitor.evals if t > events["killed_at_tick"] + 5]
+    assert len(after) >= 20                  # fusion kept producing 3D poses and MPJPE
+    assert summary["ticks"] >= 40            # and the clock kept ticking
+    assert all(np.isfinite(monitor.evals[t]) for t in after)
