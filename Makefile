@@ -1,15 +1,19 @@
-# make demo | make test | make bench — each creates .venv and installs the project first.
+# make up | make test | make demo | make bench — each creates .venv and installs the project first.
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: up demo test bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[dev]'
 	touch $(STAMP)
+
+up: $(STAMP)
+	mkdir -p out
+	$(BIN)/maopose up --seconds 30 --summary-json out/up.json
 
 demo: $(STAMP)
 	mkdir -p out
@@ -23,6 +27,8 @@ bench: $(STAMP)
 	mkdir -p out
 	$(BIN)/maopose bench fusion --out out/bench-fusion.json
 	$(BIN)/maopose bench env --out out/bench-env.json
+	$(BIN)/maopose bench pipeline --seconds 30 --rate 10 --out out/bench-pipeline-10hz.json
+	$(BIN)/maopose bench pipeline --seconds 30 --rate 0 --out out/bench-pipeline-free.json
 
 clean:
 	rm -rf $(VENV) out

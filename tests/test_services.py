@@ -149,3 +149,17 @@ def test_killed_backbone_costs_its_views_not_the_tick():
     assert len(after) >= 20                  # fusion kept producing 3D poses and MPJPE
     assert summary["ticks"] >= 40            # and the clock kept ticking
     assert all(np.isfinite(monitor.evals[t]) for t in after)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--cameras", "99"], "cameras"),
+    (["--policy", "maopose=models/missing.pt"], "checkpoint not found"),
+    (["--policy", "maopose=models/maopose-5cam.pt", "--cameras", "4"], "trained for 5 cameras"),
+    (["--scene", "nowhere"], "--scene 'nowhere'"),
+    (["--parity"], "--parity needs --frames"),
+])
+def test_up_refuses_bad_input_before_starting_anything(args, message, capsys):
+    from maopose.cli import main
+    assert main(["up", "--quiet"] + args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err

@@ -127,7 +127,7 @@ def main(argv=None):
             targets, capture_ns, waited_s = consensus(bus, tick, current, live("agent"), world.dome.size,
                                                       features_due_ns, args.plan_deadline_ms, plan_s, encode_s,
                                                       fallbacks)
-            start += waited_s  # the round starts when the first agent could plan
+            start += waited_s  # the round's own time: not the agents' waits for their features
             capture_ns = capture_ns or readiness.capture_time(tick)
         else:
             ready, capture_ns = readiness.wait(tick, lambda: live("backbone") & set(range(N)),
@@ -184,8 +184,8 @@ def consensus(bus, tick, current, live_agents, dome_size, features_due_ns, plan_
               fallbacks):
     """Algorithm 1 over the bus: agent i is asked with the plans of agents 0..i-1. An agent may wait
     for its feature until `features_due_ns`, then has `plan_deadline_ms`. Returns the targets and
-    the tick's capture time (None when no agent answered) and how long the first agent that answered
-    waited for its feature."""
+    the tick's capture time (None when no agent answered) and how long, in all, the agents' plans
+    waited inside the agents for their features."""
     targets, capture_ns, waited_s = [], None, 0.0
     for i in range(len(current)):
         viewpoint, why = None, "dead (no liveliness token)"
@@ -202,8 +202,7 @@ def consensus(bus, tick, current, live_agents, dome_size, features_due_ns, plan_
                 key = str(reply.ok.key_expr)
                 answer = bus.decode(key, "plan_reply", reply.ok.payload.to_bytes())
                 if answer is not None and answer["tick"] == tick and 0 <= answer["viewpoint"] < dome_size:
-                    if capture_ns is None:
-                        waited_s = answer["waited_s"]
+                    waited_s += answer["waited_s"]
                     viewpoint, capture_ns = answer["viewpoint"], answer["capture_ns"]
                     plan_s[i], encode_s[i] = answer["compute_s"], answer["encode_s"]
                 else:
