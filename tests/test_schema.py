@@ -86,4 +86,3 @@ def test_keys_name_every_kind():
     assert [k.kind_of(x) for x in (k.frame(1), k.feature(0), k.pose2d(4), k.ready(1), k.plan(1), k.commit,
                                     k.truth, k.pose3d, k.quality, k.eval, "lab/other")] == \
         ["frame", "feature", "pose2d", "ready", "plan_reply", "commit", "truth", "pose3d", "quality", "eval", None]
-    assert Keys.last_id(k.plan(12)) == 12

@@ -7,7 +7,6 @@ kind of bad message sent to running services.
 import signal
 import threading
 import time
-import urllib.request
 
 import msgpack
 import numpy as np

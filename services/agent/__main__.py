@@ -1,7 +1,7 @@
 """One camera's MAO-Pose agent: encodes its camera's feature map as soon as it arrives, says it is
 ready, and answers the coordinator's plan query (Consensus) with only the work that depends on the
-earlier agents' plans. A query that comes before this tick's feature waits for it (up to the
-request's deadline), so the coordinator need not wait for every agent's `ready` first."""
+earlier agents' plans. A query that comes before this tick's feature is answered when the feature
+is in (the asker's timeout is its deadline), so the coordinator need not wait for every `ready`."""
 
 import os
 import threading
@@ -11,7 +11,7 @@ import numpy as np
 import torch
 import zenoh
 
-from maopose.bus import Bus, env, now_ns, stop_event
+from maopose.bus import Bus, env, stop_event
 from maopose.node import dome_of, parser
 from maopose.policy.camera_agent import CameraAgent
 from maopose.policy.planner import load_planner
@@ -37,6 +37,17 @@ def main(argv=None):
     state = threading.Condition()   # guards the agent between the feature thread and the query callback
     encoded = {"tick": None, "capture_ns": 0, "encode_s": 0.0}
 
+    pending = {}  # a plan query that came before its tick's feature: request, respond, arrival
+
+    def answer(request, respond, arrived):
+        start = time.perf_counter()
+        plan = agent.plan(agent.heard(request["earlier"]))
+        compute_s = time.perf_counter() - start
+        bus.telemetry.observe_stage("agent_plan", compute_s)
+        respond(dict(tick=request["tick"], capture_ns=encoded["capture_ns"], agent=args.agent,
+                     viewpoint=plan.viewpoint, azimuth=plan.azimuth, elevation=plan.elevation, logp=plan.logp,
+                     compute_s=compute_s, encode_s=encoded["encode_s"], waited_s=start - arrived))
+
     def on_feature(key, m):
         if m["feature"].shape != feature_shape or not 0 <= m["viewpoint"] < dome.size:
             bus.telemetry.bad_message(key, f"feature {list(m['feature'].shape)} at viewpoint {m['viewpoint']}, "
@@ -47,31 +58,35 @@ def main(argv=None):
             agent.ingest(m["tick"], m["feature"], m["n_people"], m["viewpoint"], first=m["tick"] == 0)
             stage_s = time.perf_counter() - start
             encoded.update(tick=m["tick"], capture_ns=m["capture_ns"], encode_s=stage_s)
-            state.notify_all()
+            waiting = pending.pop("query", None)
+            if waiting and waiting[0]["tick"] == m["tick"]:
+                answer(*waiting)
+            elif waiting and waiting[0]["tick"] > m["tick"]:
+                pending["query"] = waiting
+            elif waiting:
+                waiting[1](f"agent {args.agent}: the feature of tick {waiting[0]['tick']} never came")
         bus.telemetry.observe_stage("agent_encode", stage_s)
         bus.put(bus.keys.ready(args.agent), "ready", tick=m["tick"], capture_ns=m["capture_ns"], agent=args.agent,
                 viewpoint=m["viewpoint"], stage_s=stage_s)
 
-    def on_plan(request):
+    def on_plan(request, respond):
         tick, earlier = request["tick"], request["earlier"]
         if len(earlier) != args.agent or not all(0 <= v < dome.size for v in earlier):
-            return f"agent {args.agent} expected {args.agent} earlier plans on the dome, got {earlier}"
-        arrived = time.perf_counter()
+            respond(f"agent {args.agent} expected {args.agent} earlier plans on the dome, got {earlier}")
+            return
         with state:
-            state.wait_for(lambda: encoded["tick"] is not None and encoded["tick"] >= tick, (request["deadline_ns"] - now_ns()) / 1e9)
-            if encoded["tick"] != tick:
-                return f"agent {args.agent} has no feature for tick {tick} (last {encoded['tick']})"
-            start = time.perf_counter()
-            waited_s = start - arrived
-            plan = agent.plan(agent.heard(earlier))
-            compute_s = time.perf_counter() - start
-        bus.telemetry.observe_stage("agent_plan", compute_s)
-        return dict(tick=tick, capture_ns=encoded["capture_ns"], agent=args.agent, viewpoint=plan.viewpoint,
-                    azimuth=plan.azimuth, elevation=plan.elevation, logp=plan.logp, compute_s=compute_s,
-                    encode_s=encoded["encode_s"], waited_s=waited_s)
+            if encoded["tick"] == tick:
+                answer(request, respond, time.perf_counter())
+            elif encoded["tick"] is not None and encoded["tick"] > tick:
+                respond(f"agent {args.agent} is past tick {tick} (at {encoded['tick']})")
+            else:  # answered when the feature comes; a newer query replaces an older one
+                older = pending.pop("query", None)
+                if older:
+                    older[1](f"agent {args.agent}: superseded by the query of tick {tick}")
+                pending["query"] = (request, respond, time.perf_counter())
 
-    # Features come through a channel read by a thread of our own: the query callback may wait for
-    # a feature, and zenoh runs one session's callbacks one after another.
+    # Features come through a channel read by a thread of our own, so that encoding never holds up
+    # the session's callbacks (zenoh runs them one after another).
     features = bus.session.declare_subscriber(bus.keys.feature(args.agent), zenoh.handlers.FifoChannel(16))
     threading.Thread(target=read_features, args=(bus, features, on_feature), daemon=True).start()
     bus.queryable(bus.keys.plan(args.agent), on_plan)

@@ -101,18 +101,24 @@ class Bus:
         self._keep.append(self.session.declare_subscriber(key, on_sample))
 
     def queryable(self, key, handler):
-        """handler(request fields) -> reply fields (a plan_reply) or an error string."""
+        """handler(request fields, respond) for every good plan request; respond(reply fields or an
+        error string) may be called at once or later, from another thread (the query stays open
+        until then)."""
         def on_query(query):
             k = str(query.key_expr)
             request = self.decode(k, "plan_request", query.payload.to_bytes() if query.payload else b"")
             if request is None:
                 query.reply_err("bad plan request")
+                query.drop()
                 return
-            result = handler(request)
-            if isinstance(result, str):
-                query.reply_err(result)
-            else:
-                query.reply(key, schema.encode("plan_reply", **result), express=True)
+
+            def respond(result):
+                if isinstance(result, str):
+                    query.reply_err(result)
+                else:
+                    query.reply(key, schema.encode("plan_reply", **result), express=True)
+                query.drop()  # the query's end: the asker stops waiting
+            handler(request, respond)
         self._keep.append(self.session.declare_queryable(key, on_query))
 
     def announce(self, service=None, ident=None):

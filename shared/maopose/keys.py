@@ -47,10 +47,6 @@ class Keys:
     def alive(self, service="*", ident="*"):
         return f"{self.prefix}/alive/{service}/{ident}"
 
-    @property
-    def everything(self):
-        return f"{self.prefix}/**"
-
     def kind_of(self, key):
         """The message kind carried on a concrete key ('frame', 'plan_reply', ...), or None."""
         parts = str(key).split("/")[len(self.prefix.split("/")):]
@@ -61,11 +57,3 @@ class Keys:
         if len(parts) == 1 and parts[0] in ("truth", "commit", "pose3d", "quality", "eval"):
             return parts[0]
         return None
-
-    @staticmethod
-    def last_id(key):
-        """The numeric id in `.../frame/3` or `.../agent/3/plan` (the first integer segment from the end)."""
-        for part in reversed(str(key).split("/")):
-            if part.isdigit():
-                return int(part)
-        raise ValueError(f"no numeric id in key {key!r}")

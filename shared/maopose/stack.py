@@ -46,8 +46,6 @@ class StackOptions:
     fusion_deadline_ms: float = 80.0
     log_dir: str = None
     prefix: str = "maopose"
-    cameras_per_backbone: int = 1   # cameras one backbone process serves
-    mode: str = "peer"          # how the services join the bus (peer or client of this process's router)
 
 
 def default_policy(cameras):
@@ -192,7 +190,7 @@ class Stack:
 
     def bus_args(self, name):
         port = self.metrics[name] = free_port()
-        return ["--mode", self.o.mode, "--connect", self.endpoint, "--prefix", self.o.prefix,
+        return ["--mode", "peer", "--connect", self.endpoint, "--prefix", self.o.prefix,
                 "--metrics-port", str(port)]
 
     def spawn(self, name, module, args):
@@ -211,10 +209,8 @@ class Stack:
         o = self.o
         scene = self.scene_args()
         self.spawn("fusion", "fusion", scene + ["--deadline-ms", str(o.fusion_deadline_ms)])
-        per = max(1, o.cameras_per_backbone)
-        for first in range(0, o.cameras, per):
-            cams = range(first, min(first + per, o.cameras))
-            self.spawn(f"backbone-{'-'.join(map(str, cams))}", "backbone", [a for c in cams for a in ("--camera", str(c))])
+        for cam in range(o.cameras):
+            self.spawn(f"backbone-{cam}", "backbone", ["--camera", str(cam)])
         if learned:
             path = self.policy.split("=", 1)[1]
             for i in range(o.cameras):

@@ -3,7 +3,8 @@
 What a 2D backbone's feature map would carry, rendered directly (as the MAO-Pose paper did for its
 drone experiment): one heat map per joint from the detections (height = confidence), a depth-coded
 skeleton (nearer bones brighter), and an occlusion cue (joints reported with low confidence).
-Gaussians are separable, so every map is a batched matrix product rather than a loop over pixels.
+Every joint and bone sample is splatted as a 3x3 patch and all maps are summed by one bincount,
+never a loop over pixels.
 """
 
 from dataclasses import dataclass
