@@ -99,13 +99,13 @@ def main(argv=None):
         with lock:
             return {int(i) for i in alive[service] if str(i).isdigit()}
 
-    needed = ("agent" if learned else "backbone", N)
+    needed = "agent" if learned else "backbone"  # who must be up before the first tick
     start_wait = time.monotonic()
     while not stop.is_set() and time.monotonic() - start_wait < args.startup_timeout_s:
-        if alive["world"] and alive["fusion"] and len(live(needed[0]) & set(range(N))) == N:
+        if alive["world"] and alive["fusion"] and live(needed) >= set(range(N)):
             break
         time.sleep(0.05)
-    bus.log.info("starting: %s; %d live %ss", args.policy, len(live(needed[0])), needed[0])
+    bus.log.info("starting: %s; %d live %ss", args.policy, len(live(needed)), needed)
 
     period_s = 1.0 / args.rate if args.rate > 0 else 0.0
     budget_s = period_s or 0.1
