@@ -9,7 +9,6 @@ import time
 
 import numpy as np
 import torch
-import zenoh
 
 from maopose.bus import Bus, env, stop_event
 from maopose.node import dome_of, parser
@@ -87,25 +86,17 @@ def main(argv=None):
 
     # Features come through a channel read by a thread of our own, so that encoding never holds up
     # the session's callbacks (zenoh runs them one after another).
-    features = bus.session.declare_subscriber(bus.keys.feature(args.agent), zenoh.handlers.FifoChannel(16))
-    threading.Thread(target=read_features, args=(bus, features, on_feature), daemon=True).start()
+    def on_feature_bytes(key, payload, received_ns):
+        message = bus.decode(key, "feature", payload)
+        if message is not None:
+            on_feature(key, message)
+
+    bus.subscribe_raw(bus.keys.feature(args.agent), on_feature_bytes)
     bus.queryable(bus.keys.plan(args.agent), on_plan)
     bus.announce()
     bus.log.info("policy %s (%s) ready on camera %d", args.policy, planner.name, args.agent)
     stop.wait()
     bus.close()  # ends the feature thread's recv() too
-
-
-def read_features(bus, subscriber, handler):
-    while True:
-        try:
-            sample = subscriber.recv()
-        except Exception:  # the subscriber was undeclared: the service is stopping
-            return
-        key = str(sample.key_expr)
-        message = bus.decode(key, "feature", sample.payload.to_bytes())
-        if message is not None:
-            handler(key, message)
 
 
 def warm_up(agent, feature_shape):

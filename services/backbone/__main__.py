@@ -11,10 +11,10 @@ from maopose.schema import joints_to_wire
 def main(argv=None):
     p = service_parser(__doc__)
     p.add_argument("--camera", type=int, action="append",
-                   help="camera id to serve (repeatable; env MAOPOSE_CAMERAS='0,1,...')")
+                   help="camera id to serve (repeatable; env MAOPOSE_BACKBONE_CAMERAS='0,1,...')")
     p.add_argument("--backend", default=env("BACKEND", "sim"), help="2D backbone backend (sim)")
     args = p.parse_args(argv)
-    cameras = args.camera or [int(c) for c in env("CAMERAS", "0").split(",") if c != ""]
+    cameras = args.camera or [int(c) for c in env("BACKBONE_CAMERAS", "0").split(",") if c != ""]
     backend = make_backend(args.backend)
     bus = Bus("backbone", ",".join(map(str, cameras)), args)
     stop = stop_event()

@@ -8,11 +8,10 @@ import numpy as np
 
 from maopose.bus import Bus, env, now_ns, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
-from maopose.fusion.triangulation import Cameras
+from maopose.fusion.views import fuse_views, people_of
 from maopose.metrics import MISSING_ERROR_MM, mpjpe_mm, visibility_per_person, visibility_reward
-from maopose.node import dome_of, parser
-from maopose.schema import joints_from_wire, joints_to_wire
-from maopose.skeleton import J
+from maopose.node import add_fusion_args, dome_of, parser
+from maopose.schema import joints_to_wire
 
 
 class TickViews:
@@ -38,8 +37,7 @@ def main(argv=None):
     p = parser(__doc__)
     p.add_argument("--deadline-ms", type=float, default=float(env("FUSION_DEADLINE_MS", "80")),
                    help="fuse a tick this long after its capture even if some views are missing")
-    p.add_argument("--triangulation", choices=("dlt", "pairwise-median"), default=env("TRIANGULATION", "dlt"))
-    args = p.parse_args(argv)
+    args = add_fusion_args(p).parse_args(argv)
     dome = dome_of(args)
     recon = Reconstructor(FusionConfig(method=args.triangulation), args.fps)
     bus = Bus("fusion", 0, args)
@@ -94,21 +92,13 @@ def main(argv=None):
 def fuse(bus, recon, dome, tick, views):
     """Triangulate and filter one tick; publish 3D poses and quality. Returns (estimate, viewpoints)."""
     start = time.perf_counter()
-    cams = sorted(views)
-    P = max(views[c]["id_space"] for c in cams)
-    detections = np.full((len(cams), P, J, 3), np.nan)
-    detections[..., 2] = 0.0
-    for v, c in enumerate(cams):
-        detections[v, views[c]["ids"]] = joints_from_wire(views[c]["people"])
-    viewpoints = np.array([views[c]["viewpoint"] for c in cams])
-    estimate = recon.update(Cameras.from_dome(dome, viewpoints), detections)
+    cams, detections, viewpoints, estimate = fuse_views(recon, dome, views)
     stage_s = time.perf_counter() - start
     capture_ns = views[cams[0]]["capture_ns"]
     bus.telemetry.observe_stage("fusion", stage_s)
-    people = np.concatenate([estimate, np.isfinite(estimate).all(-1, keepdims=True).astype(float)], -1)
     published_ns = now_ns()
-    bus.put(bus.keys.pose3d, "pose3d", tick=tick, capture_ns=capture_ns, people=joints_to_wire(people),
-            ids=np.arange(P, dtype=np.int32), views=cams, stage_s=stage_s, published_ns=published_ns,
+    bus.put(bus.keys.pose3d, "pose3d", tick=tick, capture_ns=capture_ns, people=joints_to_wire(people_of(estimate)),
+            ids=np.arange(len(estimate), dtype=np.int32), views=cams, stage_s=stage_s, published_ns=published_ns,
             backbone_s=np.array([views[c]["stage_s"] for c in cams]))
     bus.telemetry.end_to_end.labels(path="capture_to_pose3d").observe((published_ns - capture_ns) / 1e9)
     fraction, _ = visibility_per_person(detections)

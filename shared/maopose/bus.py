@@ -54,6 +54,9 @@ def zenoh_config(mode="peer", connect="", listen="", path=None):
         config.insert_json5("scouting/multicast/enabled", "false")
     # small payloads: shared memory gave worse tails here
     config.insert_json5("transport/shared_memory/enabled", "false")
+    # Every put is its own batch (express); the default queue of 2 batches per link drops a tick's
+    # burst (truth + one frame per camera) to a subscriber of them all, such as the recorder.
+    config.insert_json5("transport/link/tx/queue/size/data", "16")
     return config
 
 
@@ -73,10 +76,7 @@ class Bus:
         self._publishers = {}
 
     def put(self, key, kind, **fields):
-        publisher = self._publishers.get(key)
-        if publisher is None:
-            publisher = self._publishers[key] = self.session.declare_publisher(key, express=True)  # no batching delay
-        publisher.put(schema.encode(kind, **fields))
+        self.put_raw(key, schema.encode(kind, **fields))
 
     def decode(self, key, kind, payload):
         """The fields of a message, or None after counting and logging it as bad."""
@@ -99,6 +99,29 @@ class Bus:
                     self.telemetry.bad_message(k, "handler failed")
                     self.log.exception("handling a message on %s failed", k)
         self._keep.append(self.session.declare_subscriber(key, on_sample))
+
+    def subscribe_raw(self, key, handler, capacity=16):
+        """handler(key, payload bytes, received_ns) for every sample on `key`, undecoded, on a thread
+        of its own: samples wait in zenoh's channel, so slow handling never holds up the session's
+        receiving (a held-up session makes the router drop what it sends us)."""
+        subscriber = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+
+        def read():
+            while True:
+                try:
+                    sample = subscriber.recv()
+                except Exception:  # the subscriber was undeclared: the service is stopping
+                    return
+                handler(str(sample.key_expr), sample.payload.to_bytes(), now_ns())
+        threading.Thread(target=read, daemon=True).start()
+        self._keep.append(subscriber)
+
+    def put_raw(self, key, payload):
+        """Bytes as they are (a replayed message)."""
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self._publishers[key] = self.session.declare_publisher(key, express=True)  # no batching delay
+        publisher.put(payload)
 
     def queryable(self, key, handler):
         """handler(request fields, respond) for every good plan request; respond(reply fields or an

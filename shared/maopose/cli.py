@@ -101,7 +101,8 @@ def _stack_options(args):
                         calibration=args.calibration, seed=args.seed, fps=args.fps, policy=args.policy,
                         rate=args.rate, frames=args.frames, seconds=args.seconds, log_dir=args.log_dir,
                         ready_deadline_ms=args.ready_deadline_ms, plan_deadline_ms=args.plan_deadline_ms,
-                        fusion_deadline_ms=args.fusion_deadline_ms)
+                        fusion_deadline_ms=args.fusion_deadline_ms, record=args.record, live=args.live,
+                        live_port=args.live_port)
 
 
 def _cmd_up(args):
@@ -167,6 +168,9 @@ def _add_stack_args(p):
     p.add_argument("--plan-deadline-ms", type=float, default=10.0)
     p.add_argument("--fusion-deadline-ms", type=float, default=80.0)
     p.add_argument("--log-dir", default=None, help="where the services' logs go (default: a new temp dir)")
+    p.add_argument("--record", metavar="FILE.mcap", help="record the session to this MCAP file")
+    p.add_argument("--live", action="store_true", help="serve a live Foxglove view (WebSocket, foxglove-sdk)")
+    p.add_argument("--live-port", type=int, default=8765)
 
 
 def _cmd_bench(args):
@@ -181,6 +185,48 @@ def _cmd_bench(args):
     if args.out:
         with open(args.out, "w") as f:
             f.write(text + "\n")
+    return 0
+
+
+def _cmd_inspect(args):
+    from .record.inspect import format_summary, inspect_session
+
+    summary = inspect_session(args.file)
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    if args.render:
+        from .record.render import render_session
+        tick = render_session(args.file, args.render, args.tick)
+        sys.stderr.write(f"drew tick {tick} to {args.render}\n")
+    return 0
+
+
+def _cmd_replay(args):
+    from .record import replay
+
+    if args.fusion_only:
+        result = replay.fusion_only(args.file)
+        if args.json:
+            print(json.dumps(result))
+        else:
+            print(f"fusion on the recorded 2D poses of {result['ticks']} ticks: max |difference| from the "
+                  f"recorded 3D poses {result['max_abs_diff_mm']:.3g} mm")
+        return 0
+    import signal
+    import threading
+
+    from .bus import Bus
+
+    replay.read_whole(args.file)  # a bad file fails before the bus opens
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    bus = Bus("replay", 0, args)
+    try:
+        result = replay.publish(args.file, bus, args.speed, args.as_fast_as_possible, stop,
+                                prefix=args.prefix)
+    finally:
+        bus.close()
+    print(json.dumps(result) if args.json else
+          f"replayed {result['messages']} messages ({result['recorded_s']:.1f} s recorded) in {result['wall_s']:.1f} s")
     return 0
 
 
@@ -236,6 +282,24 @@ def build_parser():
                    help="after the run, play the same frames in process and compare paths and MPJPE")
     p.add_argument("--quiet", action="store_true", help="no status line")
     p.set_defaults(func=_cmd_up)
+
+    p = sub.add_parser("inspect", help="an MCAP session: channels, message counts, duration, whole ticks, MPJPE")
+    p.add_argument("file")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--render", metavar="PNG", help="also draw one tick (3D) and MPJPE over the session")
+    p.add_argument("--tick", type=int, default=None, help="the tick --render draws (default: the middle one)")
+    p.set_defaults(func=_cmd_inspect)
+
+    p = sub.add_parser("replay", help="publish an MCAP session back onto zenoh, or re-run fusion on it")
+    p.add_argument("file")
+    p.add_argument("--speed", type=float, default=1.0, help="play this many times faster than recorded")
+    p.add_argument("--as-fast-as-possible", action="store_true", help="no waiting between messages")
+    p.add_argument("--fusion-only", action="store_true",
+                   help="no bus: fuse the recorded 2D poses again and compare with the recorded 3D poses")
+    p.add_argument("--json", action="store_true")
+    from .bus import add_bus_args
+    add_bus_args(p)  # --prefix: the prefix published under (the recorded one is replaced)
+    p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser("bench", help="benchmarks: fusion | env | consensus | pipeline")
     p.add_argument("what", choices=("fusion", "env", "consensus", "pipeline"))

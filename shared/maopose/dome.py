@@ -44,6 +44,10 @@ class Dome:
     def size(self):
         return len(self.names)
 
+    def axes(self):
+        """(3, 3) rows: the dome's east, north and up directions (a right-handed, up-as-z frame)."""
+        return np.stack([self._east, self._north, self.up])
+
     # --- angles and bins ---------------------------------------------------------------------------
     def angles_of(self, unit):
         """Azimuth, elevation (rad) of unit directions from the centre, shape (..., 3)."""

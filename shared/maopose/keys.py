@@ -49,7 +49,11 @@ class Keys:
 
     def kind_of(self, key):
         """The message kind carried on a concrete key ('frame', 'plan_reply', ...), or None."""
-        parts = str(key).split("/")[len(self.prefix.split("/")):]
+        prefix = self.prefix.split("/")
+        parts = str(key).split("/")
+        if parts[:len(prefix)] != prefix:
+            return None
+        parts = parts[len(prefix):]
         if len(parts) == 2 and parts[0] in ("frame", "pose2d", "feature"):
             return parts[0]
         if len(parts) == 3 and parts[0] == "agent":

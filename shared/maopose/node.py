@@ -24,6 +24,13 @@ def add_scene_args(parser):
     return parser
 
 
+def add_fusion_args(parser):
+    """How fusion triangulates: the fusion service runs with it, the recorder writes it down so that
+    a replay fuses the same way."""
+    parser.add_argument("--triangulation", choices=("dlt", "pairwise-median"), default=env("TRIANGULATION", "dlt"))
+    return parser
+
+
 def parser(description):
     return add_scene_args(service_parser(description))
 

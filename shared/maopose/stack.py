@@ -46,6 +46,9 @@ class StackOptions:
     fusion_deadline_ms: float = 80.0
     log_dir: str = None
     prefix: str = "maopose"
+    record: str = None          # an MCAP file the recorder writes
+    live: bool = False          # a live Foxglove WebSocket view
+    live_port: int = 8765
 
 
 def default_policy(cameras):
@@ -53,10 +56,21 @@ def default_policy(cameras):
     return f"maopose={shipped}" if shipped.is_file() else "random"
 
 
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def free_port(taken=(), low=20000, high=32000):
+    """A free TCP port below Linux's ephemeral range (32768-60999), so that no zenoh session, which
+    listens on an ephemeral port, can take it before the service that is given it starts."""
+    rng = np.random.default_rng()
+    for _ in range(200):
+        port = int(rng.integers(low, high))
+        if port in taken:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise InputError(f"no free TCP port in {low}-{high}")
 
 
 def percentiles_ms(values_s):
@@ -173,7 +187,8 @@ class Stack:
         self.o, self.policy = options, policy
         self.log_dir = Path(options.log_dir or tempfile.mkdtemp(prefix="maopose-up-"))
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.router_port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.router_port}"
         self.procs = {}      # name -> Popen
         self.metrics = {}    # name -> port
         self.commands = {}   # name -> argv (to restart one)
@@ -189,7 +204,7 @@ class Stack:
         return a
 
     def bus_args(self, name):
-        port = self.metrics[name] = free_port()
+        port = self.metrics[name] = free_port(taken={self.router_port, *self.metrics.values()})
         return ["--mode", "peer", "--connect", self.endpoint, "--prefix", self.o.prefix,
                 "--metrics-port", str(port)]
 
@@ -204,6 +219,11 @@ class Stack:
         self.procs[name] = subprocess.Popen(self.commands[name], stdout=log, stderr=subprocess.STDOUT, env=env,
                                             cwd=Path(__file__).resolve().parents[2], start_new_session=True)
         log.close()
+
+    def launch_recorder(self):
+        o = self.o
+        self.spawn("recorder", "recorder", self.scene_args() + (["--out", str(o.record)] if o.record else []) +
+                   (["--live", "--live-port", str(o.live_port)] if o.live else []))
 
     def launch(self, learned):
         o = self.o
@@ -241,16 +261,19 @@ class Stack:
             return ""
 
     def stop(self):
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + 10
-        for proc in self.procs.values():
-            try:
-                proc.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        """SIGTERM to every service, the recorder last so that it writes what they sent."""
+        order = [n for n in self.procs if n != "recorder"], [n for n in self.procs if n == "recorder"]
+        for names in order:
+            for name in names:
+                if self.procs[name].poll() is None:
+                    self.procs[name].send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + 10
+            for name in names:
+                try:
+                    self.procs[name].wait(max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.procs[name].kill()
+                    self.procs[name].wait()
 
 
 def bad_messages(text):
@@ -296,6 +319,12 @@ def run(options, status=None, stop=None, on_start=None):
     monitor = Monitor(bus)
     stop = stop or threading.Event()
     try:
+        if options.record or options.live:  # the recorder first, so that the file holds every tick
+            recorder_up = threading.Event()
+            bus.watch_alive("recorder", lambda ident, present: present and recorder_up.set())
+            stack.launch_recorder()
+            if not recorder_up.wait(60):
+                raise InputError(f"the recorder did not start within 60 s (logs in {stack.log_dir})")
         stack.launch(learned)
         if on_start:
             on_start(stack, monitor)

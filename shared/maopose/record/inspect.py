@@ -1,0 +1,70 @@
+"""`maopose inspect`: what a session file holds, whether every tick is whole, and its MPJPE."""
+
+import numpy as np
+import msgpack
+
+from ..keys import Keys
+from .session import SESSION_METADATA, Session
+
+
+def tick_of(payload):
+    """The tick a raw bus message is about, or None (undecodable or without one)."""
+    try:
+        message = msgpack.unpackb(payload, raw=False)
+        tick = message.get("tick")
+    except Exception:
+        return None
+    return tick if isinstance(tick, int) and not isinstance(tick, bool) else None
+
+
+def inspect_session(path):
+    """A summary of a session; SessionError if the file cannot be read to its end."""
+    session = Session(path)
+    channels, ticks_of = {}, {}
+    first_ns = last_ns = None
+    mpjpe, messages = [], 0
+    keys = None
+    for m in session.messages():
+        if keys is None:
+            keys = Keys(session.metadata.get(SESSION_METADATA, {}).get("prefix", "maopose"))
+        messages += 1
+        c = channels.setdefault(m.topic, {"topic": m.topic, "schema": m.schema, "encoding": m.encoding,
+                                          "messages": 0})
+        c["messages"] += 1
+        first_ns = m.log_ns if first_ns is None else min(first_ns, m.log_ns)
+        last_ns = m.log_ns if last_ns is None else max(last_ns, m.log_ns)
+        if m.encoding != "msgpack":
+            continue
+        tick = tick_of(m.data)
+        if tick is not None and tick >= 0:
+            ticks_of.setdefault(m.topic, set()).add(tick)
+        if keys.kind_of(m.topic) == "eval":
+            mpjpe.append(msgpack.unpackb(m.data)["mpjpe_mm"])
+    captured = ticks_of.get(keys.truth, set()) if keys else set()
+    # every tick the world captured should be on every per-tick channel of the session
+    missing = {topic: len(captured - ticks) for topic, ticks in sorted(ticks_of.items()) if captured - ticks}
+    complete = sum(all(t in ticks for ticks in ticks_of.values()) for t in captured)
+    return {
+        "path": str(path),
+        "bytes": session.size,
+        "messages": messages,
+        "duration_s": (last_ns - first_ns) / 1e9 if messages else 0.0,
+        "ticks": len(captured),
+        "complete_ticks": complete,
+        "missing_messages": missing,
+        "mpjpe_mm": float(np.mean(mpjpe)) if mpjpe else None,
+        "metadata": session.metadata.get(SESSION_METADATA, {}),
+        "channels": sorted(channels.values(), key=lambda c: c["topic"]),
+    }
+
+
+def format_summary(s):
+    width = max((len(c["topic"]) for c in s["channels"]), default=5)
+    lines = [f"{s['path']}: {s['messages']} messages, {s['bytes'] / 1e6:.1f} MB, {s['duration_s']:.1f} s",
+             f"{s['ticks']} ticks captured, {s['complete_ticks']} with every message"
+             + (f"; missing: {s['missing_messages']}" if s["missing_messages"] else ""),
+             "MPJPE over the session: " + ("-" if s["mpjpe_mm"] is None else f"{s['mpjpe_mm']:.2f} mm"),
+             "session: " + ", ".join(f"{k}={v}" for k, v in s["metadata"].items() if v != ""),
+             "", f"{'topic':<{width}}  {'schema':<28} {'encoding':<9} messages"]
+    lines += [f"{c['topic']:<{width}}  {c['schema']:<28} {c['encoding']:<9} {c['messages']:8d}" for c in s["channels"]]
+    return "\n".join(lines)

@@ -1,0 +1,24 @@
+"""A live Foxglove view: a WebSocket server (foxglove-sdk) carrying the drawn channels of a run."""
+
+import foxglove
+
+
+class LiveView:
+    def __init__(self, host="127.0.0.1", port=8765):
+        self.context = foxglove.Context()  # our own: nothing else logs to this server
+        self.server = foxglove.start_server(name="maopose", host=host, port=port, context=self.context)
+        self.port = self.server.port
+        self.channels = {}
+
+    def log(self, topic, message, log_ns):
+        channel = self.channels.get(topic)
+        if channel is None:
+            s = type(message).get_schema()
+            channel = self.channels[topic] = foxglove.Channel(
+                topic, schema=foxglove.Schema(name=s.name, encoding=s.encoding, data=bytes(s.data)),
+                message_encoding="protobuf", context=self.context)
+        if channel.has_sinks():  # encode only while someone watches
+            channel.log(message.encode(), log_time=log_ns)
+
+    def close(self):
+        self.server.stop()

@@ -1,0 +1,188 @@
+"""MCAP session files: writing the bus (every message as it came, plus what Foxglove draws) and
+reading it back, truncated files included.
+
+Raw bus messages keep their key expression as the topic, `msgpack` as the message encoding and a
+JSON schema `maopose.<kind>` generated from schema.SPECS, so a file says what it holds and replay
+is byte-exact. Drawn channels use the Foxglove protobuf schemas. A file cut short (SIGKILL, full
+disk) loses only its open chunk: the stream reader reads every complete chunk before it.
+"""
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.records import Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from .. import schema
+from ..errors import InputError
+
+PROFILE = "maopose"
+SESSION_METADATA = "maopose.session"
+CHUNK_SIZE = 1 << 20
+
+
+class RecordingError(OSError):
+    """Writing the file failed (disk full, file too large, I/O error): recording cannot go on."""
+
+
+class SessionError(InputError):
+    """A file that cannot be read (empty, not MCAP, truncated, corrupt)."""
+
+
+def kind_schema(kind):
+    """A JSON schema of one message kind as it travels (a msgpack map); arrays are
+    {"__nd__": true, "dtype", "shape", "data"} maps."""
+    def field(spec):
+        if isinstance(spec, tuple):
+            _, dtypes, shape, _ = spec
+            return {"type": "object", "description": f"array dtype {'|'.join(map(str, dtypes))} shape {list(shape)}",
+                    "properties": {"dtype": {"type": "string"}, "shape": {"type": "array"}, "data": {}}}
+        return {schema.INT: {"type": "integer"}, schema.FLOAT: {"type": "number"}, schema.BOOL: {"type": "boolean"},
+                schema.STR: {"type": "string"}, schema.INTS: {"type": "array", "items": {"type": "integer"}}}[spec]
+    props = {"v": {"const": schema.SCHEMA_VERSION}, "kind": {"const": kind},
+             **{name: field(spec) for name, spec in schema.SPECS[kind].items()}}
+    return {"title": f"maopose.{kind}", "type": "object", "properties": props, "required": list(props)}
+
+
+class SessionWriter:
+    """One MCAP file, chunked and compressed (zstd)."""
+
+    def __init__(self, path, metadata, chunk_size=CHUNK_SIZE):
+        self.path = Path(path)
+        self.file = open(self.path, "wb")
+        self.writer = Writer(self.file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self.schemas, self.channels = {}, {}
+        self.messages = 0
+        self._guard(lambda: (self.writer.start(profile=PROFILE, library="maopose"),
+                             self.writer.add_metadata(SESSION_METADATA, {k: str(v) for k, v in metadata.items()})))
+
+    def _guard(self, write):
+        try:
+            write()
+            self.file.flush()  # a chunk written is a chunk on disk, even if this process is killed next
+        except OSError as exc:
+            raise RecordingError(exc.errno, f"writing {self.path} failed after {self.messages} messages "
+                                            f"({self.file.tell() / 1e6:.1f} MB): {exc.strerror or exc}") from None
+
+    def _channel(self, topic, schema_name, schema_encoding, schema_data, message_encoding):
+        channel = self.channels.get(topic)
+        if channel is None:
+            schema_id = self.schemas.get(schema_name)
+            if schema_id is None:
+                schema_id = self.schemas[schema_name] = self.writer.register_schema(
+                    schema_name, schema_encoding, schema_data)
+            channel = self.channels[topic] = self.writer.register_channel(topic, message_encoding, schema_id)
+        return channel
+
+    def _add(self, channel, data, log_ns, publish_ns):
+        self._guard(lambda: self.writer.add_message(channel, log_time=log_ns, data=data,
+                                                    publish_time=publish_ns or log_ns, sequence=self.messages))
+        self.messages += 1
+
+    def raw(self, key, kind, payload, log_ns, publish_ns=None):
+        """A bus message exactly as it came; `kind` None (a key outside the schema) is kept schemaless."""
+        if kind is None:
+            channel = self._channel(key, "", "", b"", "msgpack")
+        else:
+            channel = self._channel(key, f"maopose.{kind}", "jsonschema", json.dumps(kind_schema(kind)).encode(),
+                                    "msgpack")
+        self._add(channel, bytes(payload), log_ns, publish_ns)
+
+    def drawn(self, topic, message, log_ns):
+        """A Foxglove message (foxglove.messages.*)."""
+        s = type(message).get_schema()
+        self._add(self._channel(topic, s.name, s.encoding, bytes(s.data), "protobuf"), message.encode(), log_ns, None)
+
+    def json(self, topic, schema_json, value, log_ns):
+        channel = self._channel(topic, schema_json["title"], "jsonschema", json.dumps(schema_json).encode(), "json")
+        self._add(channel, json.dumps(value).encode(), log_ns, None)
+
+    def close(self):
+        try:
+            self._guard(self.writer.finish)
+        finally:
+            self.file.close()
+
+    def abandon(self):
+        """Close the file after a write error, without the summary (the stream reader still reads it)."""
+        try:
+            self.file.close()
+        except OSError:
+            pass
+
+
+@dataclass
+class RecordedMessage:
+    topic: str
+    schema: str
+    encoding: str
+    log_ns: int
+    publish_ns: int
+    data: bytes
+
+
+class Session:
+    """A session file read with the stream reader: messages, channels and metadata."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise SessionError(f"{self.path}: no such file")
+        self.size = self.path.stat().st_size
+        if self.size == 0:
+            raise SessionError(f"{self.path}: empty file (0 bytes), expected an MCAP session")
+        self.metadata = {}
+
+    def messages(self):
+        """Every message in file order; SessionError says what is wrong and how much was read."""
+        channels, schemas = {}, {}
+        count, complete = 0, False
+        with open(self.path, "rb") as f:
+            try:
+                for record in StreamReader(f, skip_magic=False).records:
+                    if isinstance(record, Schema):
+                        schemas[record.id] = record
+                    elif isinstance(record, Channel):
+                        channels[record.id] = record
+                    elif isinstance(record, Metadata):
+                        self.metadata[record.name] = dict(record.metadata)
+                    elif isinstance(record, Message):
+                        channel = channels[record.channel_id]
+                        s = schemas.get(channel.schema_id)
+                        count += 1
+                        yield RecordedMessage(channel.topic, s.name if s else "", channel.message_encoding,
+                                              record.log_time, record.publish_time, record.data)
+                    elif isinstance(record, Footer):
+                        complete = True
+            except SessionError:
+                raise
+            except Exception as exc:  # the reader raises its own and struct/zstd errors on damage
+                raise SessionError(self._damage(exc, count, f.tell())) from None
+        if not complete:
+            raise SessionError(f"{self.path}: truncated (no footer): {count} messages read before the end "
+                               f"at byte {self.size} (the open chunk of a killed recorder is lost)")
+
+    def _damage(self, exc, count, offset):
+        name = type(exc).__name__
+        if count == 0 and name == "InvalidMagic":
+            return f"{self.path}: not an MCAP file (bad magic bytes), expected an MCAP session"
+        what = "truncated" if name == "EndOfFile" else f"unreadable ({name}: {exc})"
+        return f"{self.path}: {what} after {count} messages, at byte {min(offset, self.size)} of {self.size}"
+
+    def read_all(self):
+        """(messages, error or None): everything readable, and what stopped the reading."""
+        out = []
+        try:
+            for m in self.messages():
+                out.append(m)
+        except SessionError as exc:
+            return out, exc
+        return out, None
+
+
+def disk_free_mb(path):
+    st = os.statvfs(Path(path).parent)
+    return st.f_bavail * st.f_frsize / 1e6
