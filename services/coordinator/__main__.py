@@ -78,6 +78,8 @@ def main(argv=None):
     bus = Bus("coordinator", 0, args)
     stop = stop_event()
     N = args.cameras
+    for i in range(N):  # every agent's series exists from the start, at 0
+        bus.telemetry.fallback.labels(agent=str(i))
     readiness = Readiness()
     alive = {"agent": set(), "backbone": set(), "world": set(), "fusion": set()}
     lock = threading.Lock()
@@ -154,6 +156,7 @@ def main(argv=None):
         for i in fallbacks:
             bus.telemetry.fallback.labels(agent=str(i)).inc()
         bus.telemetry.observe_stage("consensus", consensus_s)
+        bus.telemetry.ticks.inc()
         bus.telemetry.end_to_end.labels(path="capture_to_commit").observe((commit_ns - capture_ns) / 1e9)
         last = args.ticks > 0 and tick >= args.ticks - 1
         next_ns = slot0 + int((tick + 1) * period_s * 1e9) if period_s else 0

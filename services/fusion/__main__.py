@@ -81,8 +81,9 @@ def main(argv=None):
             for old in [t for t in estimates if t < last_fused - 10]:
                 estimates.pop(old)
         for t, truth, (estimate, viewpoints) in scored:
-            bus.put(bus.keys.eval, "eval", tick=t, mpjpe_mm=mpjpe_mm(estimate, *truth) if truth[0].shape == estimate.shape
-                    else MISSING_ERROR_MM, viewpoints=[int(v) for v in viewpoints])
+            error_mm = mpjpe_mm(estimate, *truth) if truth[0].shape == estimate.shape else MISSING_ERROR_MM
+            bus.telemetry.mpjpe_mm.set(error_mm)
+            bus.put(bus.keys.eval, "eval", tick=t, mpjpe_mm=error_mm, viewpoints=[int(v) for v in viewpoints])
         for t, views in due:
             estimates[t] = fuse(bus, recon, dome, t, views)
             last_fused = t

@@ -10,6 +10,7 @@ view and the rest of the stack go on.
 import queue
 import socket
 import time
+from pathlib import Path
 
 from prometheus_client import Counter, Gauge
 
@@ -32,6 +33,18 @@ def session_metadata(args):
             "fps": args.fps, "dome": args.dome, "calibration": args.calibration or "", "cameras": args.cameras,
             "prefix": args.prefix, "triangulation": args.triangulation, "schema_version": SCHEMA_VERSION,
             "started_ns": now_ns(), "host": socket.gethostname()}
+
+
+def session_path(out):
+    """`out` itself, or a new time-stamped file in it when it is a directory (a restarted recorder
+    starts a new file rather than overwrite the last)."""
+    if not out:
+        return None
+    path = Path(out)
+    if out.endswith("/") or path.is_dir():
+        path.mkdir(parents=True, exist_ok=True)
+        return path / time.strftime("session-%Y%m%d-%H%M%S.mcap")
+    return path
 
 
 def drawings(drawer, kind, m):
@@ -58,11 +71,14 @@ def drawings(drawer, kind, m):
 
 def main(argv=None):
     p = add_fusion_args(parser(__doc__))
-    p.add_argument("--out", default=env("RECORD", ""), help="MCAP file to write (env MAOPOSE_RECORD; empty: none)")
+    p.add_argument("--out", default=env("RECORD", ""),
+                   help="MCAP file to write, or a directory for session-<time>.mcap (env MAOPOSE_RECORD; empty: none)")
     p.add_argument("--live", action="store_true", default=env("LIVE", "") == "1",
                    help="serve a live Foxglove WebSocket view (env MAOPOSE_LIVE=1)")
     p.add_argument("--live-host", default=env("LIVE_HOST", "127.0.0.1"))
     p.add_argument("--live-port", type=int, default=int(env("LIVE_PORT", "8765")))
+    p.add_argument("--chunk-size-kb", type=int, default=int(env("RECORD_CHUNK_KB", "1024")),
+                   help="MCAP chunk size: what a killed recorder can lose at most")
     p.add_argument("--queue-limit", type=int, default=50000, help="messages waiting to be written before drops")
     args = p.parse_args(argv)
     drawer = SceneDrawer(dome_of(args))
@@ -75,7 +91,8 @@ def main(argv=None):
     recording = Gauge("maopose_recorder_recording", "1 while a session file is being written", registry=registry)
     written = Gauge("maopose_recorder_file_bytes", "size of the session file so far", registry=registry)
     stop = stop_event()
-    session = Recording(args.out, session_metadata(args), bus.log, recording, written)
+    session = Recording(session_path(args.out), session_metadata(args), args.chunk_size_kb * 1024, bus.log,
+                        recording, written)
     live = LiveView(args.live_host, args.live_port) if args.live else None
     if live:
         bus.log.info("live Foxglove view on ws://%s:%d", args.live_host, live.port)
@@ -90,7 +107,7 @@ def main(argv=None):
 
     bus.subscribe_raw(f"{args.prefix}/**", on_sample, capacity=4096)
     bus.announce()
-    bus.log.info("recording %s to %s", f"{args.prefix}/**", args.out or "(no file)")
+    bus.log.info("recording %s to %s", f"{args.prefix}/**", session.writer.path if session.writer else "(no file)")
 
     def record(key, payload, log_ns):
         start = time.perf_counter()
@@ -128,8 +145,8 @@ def main(argv=None):
 class Recording:
     """The session file, until a write fails: then one log line, and the stack goes on without it."""
 
-    def __init__(self, path, metadata, log, recording, written):
-        self.writer = SessionWriter(path, metadata) if path else None
+    def __init__(self, path, metadata, chunk_size, log, recording, written):
+        self.writer = SessionWriter(path, metadata, chunk_size) if path else None
         self.log, self.recording, self.written = log, recording, written
         recording.set(self.writer is not None)
 

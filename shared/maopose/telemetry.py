@@ -6,7 +6,7 @@ Seconds are the unit; the latency buckets have one at exactly 0.1 s, the 10 Hz b
 import logging
 import time
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, start_http_server
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
 BUDGET_S = 0.1
 BUCKETS_S = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02, 0.05, 0.075, BUDGET_S, 0.2, 0.5, 1.0)
@@ -27,6 +27,9 @@ class Telemetry:
         self.fallback = Counter("maopose_agent_fallback", "agents that held their position (late, dead, garbage)",
                                 ["agent"], registry=r)
         self.bad_messages = Counter("maopose_bad_messages", "messages dropped as unusable", ["key"], registry=r)
+        self.ticks = Counter("maopose_ticks", "ticks committed", registry=r)
+        self.mpjpe_mm = Gauge("maopose_mpjpe_mm", "MPJPE of the last fused tick against the truth (simulation)",
+                              registry=r)
         self.late_messages = Counter("maopose_late_messages", "good messages that came after their tick was done",
                                      ["key"], registry=r)
         self.deadline_miss.inc(0)

@@ -1,0 +1,184 @@
+"""Sessions on disk: a real stack recorded to a real MCAP file, read back, inspected, replayed onto
+zenoh and fused again; the live Foxglove server; bad files; a recorder killed, and one whose disk fills."""
+
+import json
+import resource
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from websockets.sync.client import connect
+
+from maopose.bus import zenoh_config
+from maopose.record.inspect import inspect_session
+from maopose.record.replay import fusion_only
+from maopose.record.session import Session
+from maopose.stack import StackOptions, free_port, run
+
+FRAMES = 30
+ROOT = Path(__file__).resolve().parents[1]
+DRAWN = {"/pose3d": "foxglove.SceneUpdate", "/truth": "foxglove.SceneUpdate", "/dome": "foxglove.SceneUpdate",
+         "/cameras": "foxglove.SceneUpdate", "/tf": "foxglove.FrameTransform",
+         "/camera_0/keypoints": "foxglove.ImageAnnotations", "/camera_0/calibration": "foxglove.CameraCalibration"}
+
+
+def watch_live(port, seen):
+    """A Foxglove client: collect the advertised channels, subscribe to /pose3d, wait for data."""
+    for _ in range(100):
+        try:
+            ws = connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=2)
+            break
+        except OSError:
+            time.sleep(0.2)
+    with ws:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and "data" not in seen:
+            message = ws.recv(timeout=10)
+            if isinstance(message, bytes):
+                seen["data"] = message[0]  # opcode 1: message data
+                continue
+            message = json.loads(message)
+            if message["op"] == "advertise":
+                for channel in message["channels"]:
+                    seen.setdefault("topics", {})[channel["topic"]] = channel["schemaName"]
+                    if channel["topic"] == "/pose3d":
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": channel["id"]}]}))
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    path = tmp_path_factory.mktemp("session") / "run.mcap"
+    live = {}
+    port = free_port()
+
+    def started(stack, monitor):
+        threading.Thread(target=watch_live, args=(port, live), daemon=True).start()
+
+    summary, _ = run(StackOptions(frames=FRAMES, record=str(path), live=True, live_port=port), on_start=started)
+    return path, summary, live
+
+
+def test_the_file_holds_every_message_of_every_tick(recorded):
+    path, summary, _ = recorded
+    s = inspect_session(path)
+    assert s["ticks"] == FRAMES and s["complete_ticks"] == FRAMES and s["missing_messages"] == {}
+    channels = {c["topic"]: c for c in s["channels"]}
+    for cam in range(5):
+        for kind in ("frame", "pose2d", "feature"):
+            c = channels[f"maopose/{kind}/{cam}"]
+            assert (c["schema"], c["encoding"], c["messages"]) == (f"maopose.{kind}", "msgpack", FRAMES)
+    for topic, schema_name in DRAWN.items():
+        assert channels[topic]["schema"] == schema_name and channels[topic]["encoding"] == "protobuf"
+    assert s["mpjpe_mm"] == pytest.approx(summary["mpjpe_mm"], abs=1e-9)
+    assert s["metadata"]["scene"] == "mafia" and s["metadata"]["cameras"] == "5"
+
+
+def test_fusion_on_the_recorded_2d_poses_gives_the_recorded_3d_poses(recorded):
+    path, _, _ = recorded
+    assert fusion_only(path) == {"ticks": FRAMES, "max_abs_diff_mm": 0.0, "bad_messages": 0}
+    out = subprocess.run([sys.executable, "-m", "maopose.cli", "replay", "--fusion-only", str(path), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["max_abs_diff_mm"] == 0.0
+
+
+def test_replay_puts_every_message_back_on_the_bus_in_order_and_on_time(recorded, tmp_path):
+    path, _, _ = recorded
+    raw = [m for m in Session(path).messages() if m.encoding == "msgpack"]
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(zenoh_config("router", listen=endpoint))
+    got = []
+    sub = router.declare_subscriber("maopose/**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
+    try:
+        time.sleep(0.5)
+        out = subprocess.run([sys.executable, "-m", "maopose.cli", "replay", str(path), "--speed", "4", "--json",
+                              "--mode", "peer", "--connect", endpoint], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        time.sleep(1.0)
+    finally:
+        sub.undeclare()
+        router.close()
+    result = json.loads(out.stdout)
+    assert result["messages"] == len(raw)
+    assert result["wall_s"] >= result["recorded_s"] / 4 * 0.95  # spaced as recorded, never faster
+    for key in {m.topic for m in raw}:  # byte-exact and in order on every key
+        assert [p for k, p in got if k == key] == [m.data for m in raw if m.topic == key]
+
+
+def test_the_live_view_serves_the_drawn_channels(recorded):
+    _, _, live = recorded
+    assert live.get("data") == 1, live
+    for topic, schema_name in DRAWN.items():
+        assert live["topics"].get(topic) == schema_name
+
+
+@pytest.mark.parametrize("damage", ["empty", "not-mcap", "truncated"])
+def test_bad_files_are_refused_with_what_is_wrong(recorded, tmp_path, damage):
+    path, _, _ = recorded
+    bad = tmp_path / f"{damage}.mcap"
+    data = path.read_bytes()
+    bad.write_bytes({"empty": b"", "not-mcap": b"PK\x03\x04 a zip, not a session" * 10,
+                     "truncated": data[:len(data) // 2]}[damage])
+    expected = {"empty": "empty file", "not-mcap": "not an MCAP file", "truncated": "truncated"}[damage]
+    for command in (["inspect", str(bad)], ["replay", str(bad), "--as-fast-as-possible"],
+                    ["replay", "--fusion-only", str(bad)]):
+        out = subprocess.run([sys.executable, "-m", "maopose.cli", *command], capture_output=True, text=True,
+                             timeout=60)
+        assert out.returncode == 2, out
+        assert out.stdout == "" and len(out.stderr.strip().splitlines()) == 1 and expected in out.stderr
+        if damage == "truncated":
+            assert " messages" in out.stderr  # how much could be read
+
+
+def limit_file_size(max_bytes):
+    def apply():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG, as on a full disk
+        resource.setrlimit(resource.RLIMIT_FSIZE, (max_bytes, max_bytes))
+    return apply
+
+
+def test_a_killed_recorder_leaves_a_readable_file_and_a_full_disk_stops_only_the_recording(tmp_path):
+    killed, full = tmp_path / "killed.mcap", tmp_path / "full.mcap"
+    report = {}
+
+    def faults(stack, monitor):
+        stack.spawn("recorder", "recorder", stack.scene_args() + ["--out", str(killed)])
+        argv = [sys.executable, "-m", "services.recorder", *stack.bus_args("recorder-full"), *stack.scene_args(),
+                "--out", str(full)]
+        log = open(tmp_path / "recorder-full.log", "wb")
+        full_proc = subprocess.Popen(argv + ["--chunk-size-kb", "64"], stdout=log, stderr=subprocess.STDOUT,
+                                     preexec_fn=limit_file_size(300_000), cwd=ROOT)
+        while monitor.ticks() < 40:
+            time.sleep(0.1)
+        stack.kill("recorder")  # SIGKILL mid-run
+        at_kill = monitor.ticks()
+        while monitor.ticks() < at_kill + 20:
+            time.sleep(0.1)
+        report["full_alive"] = full_proc.poll() is None
+        report["full_metrics"] = stack.scrape("recorder-full")
+        full_proc.terminate()
+        full_proc.wait(10)
+        log.close()
+        stop.set()
+
+    stop = threading.Event()
+    summary, _ = run(StackOptions(policy="random", rate=10), stop=stop, on_start=faults)
+    assert summary["ticks"] >= 60  # the stack went on through both faults
+    messages, error = Session(killed).read_all()
+    assert error is not None and "truncated" in str(error) and len(messages) > 100
+    out = subprocess.run([sys.executable, "-m", "maopose.cli", "inspect", str(killed)], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 2 and "truncated" in out.stderr and " messages" in out.stderr
+
+    assert report["full_alive"], "the recorder whose disk filled must keep running"
+    assert "maopose_recorder_recording 0.0" in report["full_metrics"]
+    log = (tmp_path / "recorder-full.log").read_text()
+    assert log.count("recording stopped:") == 1 and "File too large" in log
+    assert full.stat().st_size <= 300_000
+    messages, error = Session(full).read_all()
+    assert error is not None and len(messages) > 0  # complete chunks before the failure are readable
