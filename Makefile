@@ -4,6 +4,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
+PROMETHEUS := $(VENV)/opt/prometheus/usr/bin/prometheus
+
 .PHONY: up demo test bench clean
 
 $(STAMP): pyproject.toml
@@ -20,7 +22,15 @@ demo: $(STAMP)
 	$(BIN)/maopose eval --scene mafia --cameras 5 --frames 100 --seeds 3 \
 	    --json out/demo.json --markdown out/demo.md --plot out/demo.png
 
-test: $(STAMP)
+# The compose tests scrape the services with a real Prometheus: Debian's package, unpacked (not
+# installed: no service is started) where none is on the PATH.
+$(PROMETHEUS): | $(STAMP)
+	@if command -v prometheus >/dev/null; then mkdir -p $(dir $@) && ln -sf "$$(command -v prometheus)" $@; else \
+	  mkdir -p $(VENV)/opt && cd $(VENV)/opt && \
+	  { apt-get download prometheus 2>/dev/null || { apt-get update -qq && apt-get download prometheus; }; } && \
+	  dpkg -x prometheus_*.deb prometheus && rm -f prometheus_*.deb; fi
+
+test: $(STAMP) $(PROMETHEUS)
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
