@@ -5,8 +5,11 @@ ARG BASE=python:3.11-slim
 FROM ${BASE}
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
-RUN command -v python >/dev/null || (apt-get update && apt-get install -y --no-install-recommends python3.11 python3-pip \
-        && ln -s /usr/bin/python3.11 /usr/local/bin/python && rm -rf /var/lib/apt/lists/*)
+# a CUDA base has no Python of its own: give it 3.11 in a venv
+RUN if ! command -v python >/dev/null; then apt-get update \
+        && apt-get install -y --no-install-recommends python3.11 python3.11-venv \
+        && python3.11 -m venv /opt/venv && rm -rf /var/lib/apt/lists/*; fi
+ENV PATH=/opt/venv/bin:$PATH
 WORKDIR /app
 RUN python -m pip install --index-url ${TORCH_INDEX} torch==2.13.0
 COPY pyproject.toml README.md ./
