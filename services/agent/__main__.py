@@ -10,7 +10,7 @@ import time
 import numpy as np
 import torch
 
-from maopose.bus import Bus, env, stop_event
+from maopose.bus import Bus, env, run_service, stop_event
 from maopose.node import dome_of, parser
 from maopose.policy.camera_agent import CameraAgent
 from maopose.policy.planner import load_planner
@@ -107,4 +107,4 @@ def warm_up(agent, feature_shape):
 
 
 if __name__ == "__main__":
-    main()
+    run_service(main)

@@ -4,7 +4,7 @@ feature map (to the camera's agent)."""
 import time
 
 from maopose.backbones import make_backend
-from maopose.bus import Bus, env, service_parser, stop_event
+from maopose.bus import Bus, env, run_service, service_parser, stop_event
 from maopose.schema import joints_to_wire
 
 
@@ -40,4 +40,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    run_service(main)

@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from maopose import schema
-from maopose.bus import Bus, env, now_ns, stop_event
+from maopose.bus import Bus, env, now_ns, run_service, stop_event
 from maopose.cli import make_planner
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
 from maopose.fusion.triangulation import Cameras
@@ -183,6 +183,9 @@ def log_fallback(log, tick, agent, why):
         _fallback_log[(agent, why)] = time.monotonic()
 
 
+MIN_QUERY_TIMEOUT_S = 0.001
+
+
 def consensus(bus, tick, current, live_agents, dome_size, features_due_ns, plan_deadline_ms, plan_s, encode_s,
               fallbacks):
     """Algorithm 1 over the bus: agent i is asked with the plans of agents 0..i-1. An agent may wait
@@ -197,7 +200,9 @@ def consensus(bus, tick, current, live_agents, dome_size, features_due_ns, plan_
             deadline_ns = max(features_due_ns, now_ns()) + int(plan_deadline_ms * 1e6)
             request = schema.encode("plan_request", tick=tick, earlier=targets, deadline_ns=deadline_ns)
             asked_ns = now_ns()
-            for reply in bus.session.get(bus.keys.plan(i), payload=request, timeout=(deadline_ns - now_ns()) / 1e9):
+            # a coordinator descheduled past the deadline still gives the agent a millisecond
+            timeout_s = max((deadline_ns - now_ns()) / 1e9, MIN_QUERY_TIMEOUT_S)
+            for reply in bus.session.get(bus.keys.plan(i), payload=request, timeout=timeout_s):
                 if reply.ok is None:
                     why = (f"error reply: {reply.err.payload.to_string() if reply.err else '?'} after "
                            f"{(now_ns() - asked_ns) / 1e6:.1f} ms")
@@ -221,4 +226,4 @@ def consensus(bus, tick, current, live_agents, dome_size, features_due_ns, plan_
 
 
 if __name__ == "__main__":
-    main()
+    run_service(main)

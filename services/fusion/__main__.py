@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from maopose.bus import Bus, env, now_ns, stop_event
+from maopose.bus import Bus, env, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
 from maopose.fusion.views import fuse_views, people_of
 from maopose.metrics import MISSING_ERROR_MM, mpjpe_mm, visibility_per_person, visibility_reward
@@ -109,4 +109,4 @@ def fuse(bus, recon, dome, tick, views):
 
 
 if __name__ == "__main__":
-    main()
+    run_service(main)

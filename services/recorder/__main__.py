@@ -14,7 +14,7 @@ from pathlib import Path
 
 from prometheus_client import Counter, Gauge
 
-from maopose.bus import Bus, env, now_ns, stop_event
+from maopose.bus import Bus, env, now_ns, run_service, stop_event
 from maopose.node import add_fusion_args, dome_of, parser
 from maopose.record.live import LiveView
 from maopose.record.scene import TOPIC_STATS, SceneDrawer
@@ -169,4 +169,4 @@ class Recording:
 
 
 if __name__ == "__main__":
-    main()
+    run_service(main)

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from maopose.bus import Bus, now_ns, stop_event
+from maopose.bus import Bus, now_ns, run_service, stop_event
 from maopose.node import parser, scene_frame, world_of
 
 
@@ -57,4 +57,4 @@ def capture(bus, world, tick, viewpoints, frames):
 
 
 if __name__ == "__main__":
-    main()
+    run_service(main)

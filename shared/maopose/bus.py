@@ -10,6 +10,7 @@ import json
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 
@@ -175,6 +176,18 @@ def stop_event():
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     return stop
+
+
+def run_service(main):
+    """A service's entry point: main(), and on an uncaught error a logged traceback and an immediate
+    exit with code 1 (zenoh's threads would otherwise keep a broken service half alive)."""
+    try:
+        main()
+    except Exception:
+        logging.getLogger("maopose").exception("the service failed")
+        logging.shutdown()
+        sys.stderr.flush()
+        os._exit(1)
 
 
 def service_parser(description):

@@ -25,6 +25,7 @@ import numpy as np
 from .errors import InputError
 
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
+STALL_S = 10.0  # no commit for this long: a run is stuck, not slow
 STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "consensus", "fusion")
 
 
@@ -133,6 +134,10 @@ class Monitor:
     def ticks(self):
         with self.lock:
             return sum(1 for t in self.commits if t >= 0)
+
+    def last_commit_at(self):
+        with self.lock:
+            return max((c["received_at"] for c in self.commits.values()), default=None)
 
     def paths(self):
         """(T, N) viewpoints of frames 0..T-1 (frame t at the targets of commit t-1)."""
@@ -338,6 +343,11 @@ def run(options, status=None, stop=None, on_start=None):
                 raise InputError(f"service {name} exited with code {code}: {line} (logs in {stack.log_dir})")
             if monitor.first_tick_at is None and time.monotonic() - started > 120:
                 raise InputError(f"no tick within 120 s of starting (logs in {stack.log_dir})")
+            last_commit = monitor.last_commit_at()
+            if last_commit and time.monotonic() - last_commit > STALL_S and not \
+                    (options.frames and monitor.ticks() >= options.frames):
+                raise InputError(f"no commit for {STALL_S:.0f} s after tick {monitor.ticks() - 1}: the stack is stuck "
+                                 f"(logs in {stack.log_dir})")
             if options.frames and monitor.ticks() >= options.frames:
                 committed_at = committed_at or time.monotonic()
                 # every 3D pose is in, or some never came (a fusion fault): do not wait for ever
