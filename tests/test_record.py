@@ -78,6 +78,36 @@ def test_the_file_holds_every_message_of_every_tick(recorded):
     assert s["metadata"]["scene"] == "mafia" and s["metadata"]["cameras"] == "5"
 
 
+def foxglove_decoder(schema):
+    """The message class a Foxglove viewer builds from a channel's protobuf schema (a FileDescriptorSet)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    pool = descriptor_pool.DescriptorPool()
+    for f in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+
+
+def test_the_drawn_channels_decode_with_their_schemas_into_skeletons_cameras_and_the_dome(recorded):
+    path, _, _ = recorded
+    session = Session(path)
+    last = {m.topic: m for m in session.messages()}  # the last message of each channel
+    decode = {name: foxglove_decoder(s) for name, s in session.schemas.items() if s.encoding == "protobuf"}
+    pose3d = decode["foxglove.SceneUpdate"].FromString(last["/pose3d"].data)
+    assert len(pose3d.entities) == 7  # mafia's seven people, each a skeleton
+    assert all(len(e.spheres) >= 10 and len(e.lines[0].points) >= 2 and e.frame_id == "dome" for e in pose3d.entities)
+    dome = decode["foxglove.SceneUpdate"].FromString(last["/dome"].data)
+    assert len(dome.entities[0].spheres) == 31  # every HD viewpoint
+    frames = {decode["foxglove.FrameTransform"].FromString(m.data).child_frame_id
+              for m in session.messages() if m.topic == "/tf"}
+    assert frames == {"dome"} | {f"camera_{i}" for i in range(5)}
+    cameras = decode["foxglove.SceneUpdate"].FromString(last["/cameras"].data)
+    assert cameras.entities[0].frame_locked and len(cameras.entities[0].lines[0].points) == 16  # a frustum
+    keypoints = decode["foxglove.ImageAnnotations"].FromString(last["/camera_0/keypoints"].data)
+    calibration = decode["foxglove.CameraCalibration"].FromString(last["/camera_0/calibration"].data)
+    assert calibration.width == 1920 and len(keypoints.points) > 0
+    assert all(0 <= p.x <= 1920 and 0 <= p.y <= 1080 for a in keypoints.points for p in a.points)
+
+
 def test_fusion_on_the_recorded_2d_poses_gives_the_recorded_3d_poses(recorded):
     path, _, _ = recorded
     assert fusion_only(path) == {"ticks": FRAMES, "max_abs_diff_mm": 0.0, "bad_messages": 0}

@@ -40,7 +40,7 @@ def main(argv=None):
     args = add_fusion_args(p).parse_args(argv)
     dome = dome_of(args)
     recon = Reconstructor(FusionConfig(method=args.triangulation), args.fps)
-    bus = Bus("fusion", 0, args)
+    bus = Bus("fusion", 0, args, tx_queue=6)  # each tick: pose3d, quality, eval (and a late eval)
     stop = stop_event()
     pending = TickViews()
     backbones, lock = set(), threading.Lock()

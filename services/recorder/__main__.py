@@ -84,7 +84,7 @@ def main(argv=None):
     drawer = SceneDrawer(dome_of(args))
     bus = Bus("recorder", 0, args)
     registry = bus.telemetry.registry
-    recorded = Counter("maopose_recorded_messages", "bus messages written to the session file", ["kind"],
+    recorded = Counter("maopose_recorded_messages", "good bus messages recorded, by kind", ["kind"],
                        registry=registry)
     dropped = Counter("maopose_recorder_dropped_messages", "messages the recorder could not keep up with",
                       registry=registry)
@@ -98,12 +98,17 @@ def main(argv=None):
         bus.log.info("live Foxglove view on ws://%s:%d", args.live_host, live.port)
     pending = queue.Queue(maxsize=args.queue_limit)
 
+    drops = 0
+
     def on_sample(key, payload, received_ns):
+        nonlocal drops
         try:
             pending.put_nowait((key, payload, received_ns))
         except queue.Full:
             dropped.inc()
-            bus.telemetry.bad_message(key, "recorder queue full: message dropped")
+            drops += 1
+            if drops % 1000 == 1:  # the first drop, then one line per thousand
+                bus.log.error("writing cannot keep up: %d messages dropped so far", drops)
 
     bus.subscribe_raw(f"{args.prefix}/**", on_sample, capacity=4096)
     bus.announce()
@@ -120,6 +125,7 @@ def main(argv=None):
             message = None
         if message is not None:
             recorded.labels(kind=kind).inc()
+        if message is not None and (session.writer or live):
             for topic, drawn in drawings(drawer, kind, message):
                 if isinstance(drawn, dict):
                     session.write(lambda w: w.json(topic, STATS_SCHEMA, drawn, log_ns))

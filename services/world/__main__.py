@@ -13,7 +13,7 @@ from maopose.node import parser, scene_frame, world_of
 def main(argv=None):
     args = parser(__doc__).parse_args(argv)
     world = world_of(args)
-    bus = Bus("world", 0, args)
+    bus = Bus("world", 0, args, tx_queue=min(args.cameras + 4, 16))  # each tick: the truth, a frame per camera
     stop = stop_event()
     commits = queue.Queue()
     bus.subscribe(bus.keys.commit, "commit", lambda key, commit: commits.put(commit))

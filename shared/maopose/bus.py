@@ -42,7 +42,12 @@ def add_bus_args(parser):
     return parser
 
 
-def zenoh_config(mode="peer", connect="", listen="", path=None):
+def zenoh_config(mode="peer", connect="", listen="", path=None, tx_queue=None):
+    """A session's config. `tx_queue`: batches a link may queue before it drops (zenoh's default, 2,
+    unless given): every put is its own batch (express), so a service that puts a burst each tick
+    needs room for it, or a subscriber of the whole burst (the recorder) loses its tail. Raising it
+    for every service made the plan queries' tails worse (more fallbacks), so only those that burst
+    raise it."""
     config = zenoh.Config.from_file(path) if path else zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     connect = [e for e in connect.split(",") if e]
@@ -55,16 +60,15 @@ def zenoh_config(mode="peer", connect="", listen="", path=None):
         config.insert_json5("scouting/multicast/enabled", "false")
     # small payloads: shared memory gave worse tails here
     config.insert_json5("transport/shared_memory/enabled", "false")
-    # Every put is its own batch (express); the default queue of 2 batches per link drops a tick's
-    # burst (truth + one frame per camera) to a subscriber of them all, such as the recorder.
-    config.insert_json5("transport/link/tx/queue/size/data", "16")
+    if tx_queue:
+        config.insert_json5("transport/link/tx/queue/size/data", str(int(tx_queue)))
     return config
 
 
 class Bus:
     """One zenoh session with the project's keys, codec and metrics."""
 
-    def __init__(self, service, ident, args):
+    def __init__(self, service, ident, args, tx_queue=None):
         logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                             format=f"%(asctime)s {service}[{ident}] %(levelname)s %(message)s")
         self.log = logging.getLogger(f"{service}.{ident}")
@@ -72,7 +76,7 @@ class Bus:
         self.keys = Keys(args.prefix)
         port = None if args.metrics_port < 0 else args.metrics_port
         self.telemetry = Telemetry(service, port, self.log)
-        self.session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.zenoh_config))
+        self.session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.zenoh_config, tx_queue))
         self._keep = []     # subscribers, queryables and tokens live as long as the bus
         self._publishers = {}
 

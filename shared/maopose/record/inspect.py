@@ -40,17 +40,21 @@ def inspect_session(path):
             ticks_of.setdefault(m.topic, set()).add(tick)
         if keys.kind_of(m.topic) == "eval":
             mpjpe.append(msgpack.unpackb(m.data)["mpjpe_mm"])
+    committed = ticks_of.get(keys.commit, set()) if keys else set()
     captured = ticks_of.get(keys.truth, set()) if keys else set()
-    # every tick the world captured should be on every per-tick channel of the session
-    missing = {topic: len(captured - ticks) for topic, ticks in sorted(ticks_of.items()) if captured - ticks}
-    complete = sum(all(t in ticks for ticks in ticks_of.values()) for t in captured)
+    # every tick the coordinator committed should be on every per-tick channel of the session; a
+    # capture after the last commit was in flight when the run stopped
+    missing = {topic: len(committed - ticks) for topic, ticks in sorted(ticks_of.items()) if committed - ticks}
+    complete = sum(all(t in ticks for ticks in ticks_of.values()) for t in committed)
+    in_flight = sum(t > max(committed, default=-1) for t in captured)
     return {
         "path": str(path),
         "bytes": session.size,
         "messages": messages,
         "duration_s": (last_ns - first_ns) / 1e9 if messages else 0.0,
-        "ticks": len(captured),
+        "ticks": len(committed),
         "complete_ticks": complete,
+        "in_flight_at_stop": in_flight,
         "missing_messages": missing,
         "mpjpe_mm": float(np.mean(mpjpe)) if mpjpe else None,
         "metadata": session.metadata.get(SESSION_METADATA, {}),
@@ -61,8 +65,9 @@ def inspect_session(path):
 def format_summary(s):
     width = max((len(c["topic"]) for c in s["channels"]), default=5)
     lines = [f"{s['path']}: {s['messages']} messages, {s['bytes'] / 1e6:.1f} MB, {s['duration_s']:.1f} s",
-             f"{s['ticks']} ticks captured, {s['complete_ticks']} with every message"
-             + (f"; missing: {s['missing_messages']}" if s["missing_messages"] else ""),
+             f"{s['ticks']} ticks committed, {s['complete_ticks']} with every message"
+             + (f"; missing: {s['missing_messages']}" if s["missing_messages"] else "")
+             + (f"; {s['in_flight_at_stop']} more captured as the run stopped" if s["in_flight_at_stop"] else ""),
              "MPJPE over the session: " + ("-" if s["mpjpe_mm"] is None else f"{s['mpjpe_mm']:.2f} mm"),
              "session: " + ", ".join(f"{k}={v}" for k, v in s["metadata"].items() if v != ""),
              "", f"{'topic':<{width}}  {'schema':<28} {'encoding':<9} messages"]

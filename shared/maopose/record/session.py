@@ -135,6 +135,7 @@ class Session:
         if self.size == 0:
             raise SessionError(f"{self.path}: empty file (0 bytes), expected an MCAP session")
         self.metadata = {}
+        self.schemas = {}  # name -> mcap Schema record (encoding, data), as read
 
     def messages(self):
         """Every message in file order; SessionError says what is wrong and how much was read."""
@@ -144,7 +145,7 @@ class Session:
             try:
                 for record in StreamReader(f, skip_magic=False).records:
                     if isinstance(record, Schema):
-                        schemas[record.id] = record
+                        schemas[record.id] = self.schemas[record.name] = record
                     elif isinstance(record, Channel):
                         channels[record.id] = record
                     elif isinstance(record, Metadata):
