@@ -68,7 +68,9 @@ def zenoh_config(mode="peer", connect="", listen="", path=None, tx_queue=None):
 class Bus:
     """One zenoh session with the project's keys, codec and metrics."""
 
-    def __init__(self, service, ident, args, tx_queue=None):
+    def __init__(self, service, ident, args, tx_queue=None, block=False):
+        """`block`: a put waits for room instead of dropping (a replay, which must lose nothing,
+        rather than a live service, which must never wait)."""
         logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                             format=f"%(asctime)s {service}[{ident}] %(levelname)s %(message)s")
         self.log = logging.getLogger(f"{service}.{ident}")
@@ -79,6 +81,7 @@ class Bus:
         self.session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.zenoh_config, tx_queue))
         self._keep = []     # subscribers, queryables and tokens live as long as the bus
         self._publishers = {}
+        self._congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
 
     def put(self, key, kind, **fields):
         self.put_raw(key, schema.encode(kind, **fields))
@@ -125,7 +128,8 @@ class Bus:
         """Bytes as they are (a replayed message)."""
         publisher = self._publishers.get(key)
         if publisher is None:
-            publisher = self._publishers[key] = self.session.declare_publisher(key, express=True)  # no batching delay
+            publisher = self._publishers[key] = self.session.declare_publisher(  # express: no batching delay
+                key, express=True, congestion_control=self._congestion)
         publisher.put(payload)
 
     def queryable(self, key, handler):

@@ -219,7 +219,7 @@ def _cmd_replay(args):
     replay.read_whole(args.file)  # a bad file fails before the bus opens
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    bus = Bus("replay", 0, args)
+    bus = Bus("replay", 0, args, tx_queue=16, block=True)  # a replay loses nothing
     try:
         result = replay.publish(args.file, bus, args.speed, args.as_fast_as_possible, stop,
                                 prefix=args.prefix)
