@@ -158,6 +158,7 @@ def test_killed_backbone_costs_its_views_not_the_tick():
     (["--policy", "maopose=models/maopose-5cam.pt", "--cameras", "4"], "trained for 5 cameras"),
     (["--scene", "nowhere"], "--scene 'nowhere'"),
     (["--parity"], "--parity needs --frames"),
+    (["--record", "/nonexistent/session.mcap"], "not a writable directory"),
 ])
 def test_up_refuses_bad_input_before_starting_anything(args, message, capsys):
     from maopose.cli import main

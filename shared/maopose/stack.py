@@ -301,6 +301,10 @@ def validate(options, policy):
     make_people(options.scene, 2, options.fps, options.people, options.seed)
     if options.rate < 0:
         raise InputError(f"--rate {options.rate}: expected ticks per second >= 0 (0: free-running)")
+    if options.record:
+        folder = Path(options.record).resolve().parent
+        if not folder.is_dir() or not os.access(folder, os.W_OK):
+            raise InputError(f"--record {options.record}: {folder} is not a writable directory")
     if options.frames is not None and options.frames < 1:
         raise InputError(f"--frames {options.frames}: expected at least 1")
     planner = make_planner(policy)
