@@ -62,11 +62,12 @@ def send_bad_messages(stack):
     wrong_shape = schema._pack_value(np.zeros((21, 7, 24), np.float16))  # valid message, not the policy's shape
     bad = [b"\x00\xffnot msgpack", msgpack.packb({**good, "v": 42}), msgpack.packb({**good, "feature": wrong_shape}),
            msgpack.packb({**good, "feature": schema._pack_value(nan)})]
+    block = zenoh.CongestionControl.BLOCK  # a burst of puts must not be dropped on the way: each is counted
     for payload in bad:
-        session.put(keys.feature(0), payload)    # agent 0
-        session.put(keys.frame(1), payload)      # backbone 1
-        session.put(keys.pose2d(2), payload)     # fusion and coordinator
-        session.put(keys.commit, payload)        # world
+        session.put(keys.feature(0), payload, congestion_control=block)    # agent 0
+        session.put(keys.frame(1), payload, congestion_control=block)      # backbone 1
+        session.put(keys.pose2d(2), payload, congestion_control=block)     # fusion and coordinator
+        session.put(keys.commit, payload, congestion_control=block)        # world
     replies = list(session.get(keys.plan(3), payload=b"garbage", timeout=2.0))  # agent 3's queryable
     session.close()
     return len(bad), replies

@@ -1,20 +1,10 @@
 """`maopose inspect`: what a session file holds, whether every tick is whole, and its MPJPE."""
 
 import numpy as np
-import msgpack
 
 from ..keys import Keys
+from ..schema import BadMessage, decode
 from .session import SESSION_METADATA, Session
-
-
-def tick_of(payload):
-    """The tick a raw bus message is about, or None (undecodable or without one)."""
-    try:
-        message = msgpack.unpackb(payload, raw=False)
-        tick = message.get("tick")
-    except Exception:
-        return None
-    return tick if isinstance(tick, int) and not isinstance(tick, bool) else None
 
 
 def inspect_session(path):
@@ -22,7 +12,7 @@ def inspect_session(path):
     session = Session(path)
     channels, ticks_of = {}, {}
     first_ns = last_ns = None
-    mpjpe, messages = [], 0
+    mpjpe, messages, bad = [], 0, 0
     keys = None
     for m in session.messages():
         if keys is None:
@@ -35,11 +25,16 @@ def inspect_session(path):
         last_ns = m.log_ns if last_ns is None else max(last_ns, m.log_ns)
         if m.encoding != "msgpack":
             continue
-        tick = tick_of(m.data)
-        if tick is not None and tick >= 0:
-            ticks_of.setdefault(m.topic, set()).add(tick)
-        if keys.kind_of(m.topic) == "eval":
-            mpjpe.append(msgpack.unpackb(m.data)["mpjpe_mm"])
+        kind = keys.kind_of(m.topic)
+        try:
+            fields = decode(kind, m.data) if kind else {}
+        except BadMessage:  # recorded as it came; counted, not used
+            bad += 1
+            continue
+        if fields.get("tick", -1) >= 0:
+            ticks_of.setdefault(m.topic, set()).add(fields["tick"])
+        if kind == "eval":
+            mpjpe.append(fields["mpjpe_mm"])
     committed = ticks_of.get(keys.commit, set()) if keys else set()
     captured = ticks_of.get(keys.truth, set()) if keys else set()
     # every tick the coordinator committed should be on every per-tick channel of the session; a
@@ -57,6 +52,7 @@ def inspect_session(path):
         "in_flight_at_stop": in_flight,
         "missing_messages": missing,
         "mpjpe_mm": float(np.mean(mpjpe)) if mpjpe else None,
+        "bad_messages": bad,
         "metadata": session.metadata.get(SESSION_METADATA, {}),
         "channels": sorted(channels.values(), key=lambda c: c["topic"]),
     }
@@ -68,7 +64,8 @@ def format_summary(s):
              f"{s['ticks']} ticks committed, {s['complete_ticks']} with every message"
              + (f"; missing: {s['missing_messages']}" if s["missing_messages"] else "")
              + (f"; {s['in_flight_at_stop']} more captured as the run stopped" if s["in_flight_at_stop"] else ""),
-             "MPJPE over the session: " + ("-" if s["mpjpe_mm"] is None else f"{s['mpjpe_mm']:.2f} mm"),
+             "MPJPE over the session: " + ("-" if s["mpjpe_mm"] is None else f"{s['mpjpe_mm']:.2f} mm")
+             + (f"; {s['bad_messages']} bad messages recorded as they came" if s["bad_messages"] else ""),
              "session: " + ", ".join(f"{k}={v}" for k, v in s["metadata"].items() if v != ""),
              "", f"{'topic':<{width}}  {'schema':<28} {'encoding':<9} messages"]
     lines += [f"{c['topic']:<{width}}  {c['schema']:<28} {c['encoding']:<9} {c['messages']:8d}" for c in s["channels"]]

@@ -8,7 +8,6 @@ disk) loses only its open chunk: the stream reader reads every complete chunk be
 """
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -183,7 +182,3 @@ class Session:
             return out, exc
         return out, None
 
-
-def disk_free_mb(path):
-    st = os.statvfs(Path(path).parent)
-    return st.f_bavail * st.f_frsize / 1e6
