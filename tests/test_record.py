@@ -2,6 +2,7 @@
 zenoh and fused again; the live Foxglove server; bad files; a recorder killed, and one whose disk fills."""
 
 import json
+import re
 import resource
 import signal
 import subprocess
@@ -213,3 +214,12 @@ def test_a_killed_recorder_leaves_a_readable_file_and_a_full_disk_stops_only_the
     assert full.stat().st_size <= 300_000
     messages, error = Session(full).read_all()
     assert error is not None and len(messages) > 0  # complete chunks before the failure are readable
+
+
+def test_the_shipped_foxglove_layout_is_the_generated_one_and_names_recorded_topics(recorded):
+    from maopose.record.layout import maopose_layout
+    shipped = (ROOT / "deploy/foxglove/maopose-layout.json").read_text()
+    assert json.loads(shipped) == json.loads(maopose_layout().to_json())
+    recorded_topics = {c["topic"] for c in inspect_session(recorded[0])["channels"]}
+    named = set(re.findall(r'"(/[a-z0-9_/]+)', shipped))
+    assert {t.split(".")[0] for t in named} <= recorded_topics

@@ -1,0 +1,32 @@
+"""A Foxglove layout for MAO-Pose sessions (foxglove-sdk's layout API): the 3D panel on the dome
+with skeletons, truth, cameras and viewpoints visible, one camera's keypoints over its image
+frame, and the per-tick figures. Written to deploy/foxglove/maopose-layout.json by
+`python -m maopose.record.layout`; import it in Foxglove (Layouts -> Import from file)."""
+
+import sys
+
+import foxglove.layouts as fl
+
+from .scene import (TOPIC_CAMERAS, TOPIC_DOME, TOPIC_POSE3D, TOPIC_STATS, TOPIC_TRUTH, WORLD, calibration_topic,
+                    keypoints_topic)
+
+
+def maopose_layout(camera=0):
+    scene_topics = {t: fl.BaseRendererSceneUpdateTopicSettings(visible=True)
+                    for t in (TOPIC_POSE3D, TOPIC_TRUTH, TOPIC_CAMERAS, TOPIC_DOME)}
+    three_d = fl.ThreeDeePanel(title="dome, cameras, skeletons",
+                               config=fl.ThreeDeeConfig(topics=scene_topics, follow_tf=WORLD, fixed_frame=WORLD))
+    image = fl.ImagePanel(title=f"camera {camera}: 2D keypoints", config=fl.ImageConfig(image_mode=fl.ImageModeConfig(
+        calibration_topic=calibration_topic(camera),
+        annotations={keypoints_topic(camera): fl.ImageAnnotationSettings(visible=True)})))
+    plot = fl.PlotPanel(title="per tick", config=fl.PlotConfig(paths=[
+        fl.PlotSeries(value=f"{TOPIC_STATS}.mpjpe_mm", label="MPJPE (mm)"),
+        fl.PlotSeries(value=f"{TOPIC_STATS}.capture_to_commit_ms", label="capture->commit (ms)")], show_legend=True))
+    return fl.Layout(content=fl.SplitContainer(direction="row", items=[
+        fl.SplitItem(proportion=2, content=three_d),
+        fl.SplitItem(proportion=1, content=fl.SplitContainer(direction="column", items=[
+            fl.SplitItem(content=image), fl.SplitItem(content=plot)]))]))
+
+
+if __name__ == "__main__":
+    sys.stdout.write(maopose_layout().to_json() + "\n")
