@@ -7,6 +7,7 @@ write that fails (disk full) stops the recording with one clear log line; the se
 view and the rest of the stack go on.
 """
 
+import os
 import queue
 import socket
 import time
@@ -79,8 +80,11 @@ def main(argv=None):
     p.add_argument("--live-port", type=int, default=int(env("LIVE_PORT", "8765")))
     p.add_argument("--chunk-size-kb", type=int, default=int(env("RECORD_CHUNK_KB", "1024")),
                    help="MCAP chunk size: what a killed recorder can lose at most")
+    p.add_argument("--nice", type=int, default=int(env("RECORDER_NICE", "10")),
+                   help="lower this process's CPU priority: the pipeline's deadlines come first, the recorder has a queue")
     p.add_argument("--queue-limit", type=int, default=50000, help="messages waiting to be written before drops")
     args = p.parse_args(argv)
+    os.nice(max(args.nice, 0))
     drawer = SceneDrawer(dome_of(args))
     bus = Bus("recorder", 0, args)
     registry = bus.telemetry.registry

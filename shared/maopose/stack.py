@@ -301,6 +301,8 @@ def validate(options, policy):
     make_people(options.scene, 2, options.fps, options.people, options.seed)
     if options.rate < 0:
         raise InputError(f"--rate {options.rate}: expected ticks per second >= 0 (0: free-running)")
+    if options.log_dir and Path(options.log_dir).exists() and not Path(options.log_dir).is_dir():
+        raise InputError(f"--log-dir {options.log_dir}: exists and is not a directory")
     if options.record:
         folder = Path(options.record).resolve().parent
         if not folder.is_dir() or not os.access(folder, os.W_OK):

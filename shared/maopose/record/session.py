@@ -67,12 +67,14 @@ class SessionWriter:
                                             f"({self.file.tell() / 1e6:.1f} MB): {exc.strerror or exc}") from None
 
     def _channel(self, topic, schema_name, schema_encoding, schema_data, message_encoding):
+        """The channel of `topic`, registered (with its schema) the first time; `schema_data` is a
+        function, called only then."""
         channel = self.channels.get(topic)
         if channel is None:
             schema_id = self.schemas.get(schema_name)
             if schema_id is None:
                 schema_id = self.schemas[schema_name] = self.writer.register_schema(
-                    schema_name, schema_encoding, schema_data)
+                    schema_name, schema_encoding, schema_data())
             channel = self.channels[topic] = self.writer.register_channel(topic, message_encoding, schema_id)
         return channel
 
@@ -84,19 +86,23 @@ class SessionWriter:
     def raw(self, key, kind, payload, log_ns, publish_ns=None):
         """A bus message exactly as it came; `kind` None (a key outside the schema) is kept schemaless."""
         if kind is None:
-            channel = self._channel(key, "", "", b"", "msgpack")
+            channel = self._channel(key, "", "", bytes, "msgpack")
         else:
-            channel = self._channel(key, f"maopose.{kind}", "jsonschema", json.dumps(kind_schema(kind)).encode(),
-                                    "msgpack")
+            channel = self._channel(key, f"maopose.{kind}", "jsonschema",
+                                    lambda: json.dumps(kind_schema(kind)).encode(), "msgpack")
         self._add(channel, bytes(payload), log_ns, publish_ns)
 
     def drawn(self, topic, message, log_ns):
         """A Foxglove message (foxglove.messages.*)."""
-        s = type(message).get_schema()
-        self._add(self._channel(topic, s.name, s.encoding, bytes(s.data), "protobuf"), message.encode(), log_ns, None)
+        channel = self.channels.get(topic)
+        if channel is None:
+            s = type(message).get_schema()
+            channel = self._channel(topic, s.name, s.encoding, lambda: bytes(s.data), "protobuf")
+        self._add(channel, message.encode(), log_ns, None)
 
     def json(self, topic, schema_json, value, log_ns):
-        channel = self._channel(topic, schema_json["title"], "jsonschema", json.dumps(schema_json).encode(), "json")
+        channel = self._channel(topic, schema_json["title"], "jsonschema", lambda: json.dumps(schema_json).encode(),
+                                "json")
         self._add(channel, json.dumps(value).encode(), log_ns, None)
 
     def close(self):
