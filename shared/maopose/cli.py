@@ -221,12 +221,12 @@ def _cmd_replay(args):
 
     from .bus import Bus
 
-    replay.read_whole(args.file)  # a bad file fails before the bus opens
+    _, meta = replay.read_whole(args.file, lambda m: False)  # a bad file fails before the bus opens
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     bus = Bus("replay", 0, args, tx_queue=16, block=True)  # a replay loses nothing
     try:
-        result = replay.publish(args.file, bus, args.speed, args.as_fast_as_possible, stop,
+        result = replay.publish(args.file, meta, bus, args.speed, args.as_fast_as_possible, stop,
                                 prefix=args.prefix)
     finally:
         bus.close()

@@ -17,7 +17,7 @@ def render_session(path, out_png, tick=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    messages, meta = read_whole(path)
+    messages, meta = read_whole(path, lambda m: m.encoding == "msgpack" and "/feature/" not in m.topic)
     keys = Keys(meta.get("prefix", "maopose"))
     dome = from_spec(meta["dome"], meta.get("calibration") or None)
     wanted = {"pose3d": {}, "truth": {}, "frame": {}, "eval": {}}

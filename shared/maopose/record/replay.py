@@ -16,44 +16,45 @@ from .session import SESSION_METADATA, Session, SessionError
 MM_PER_CM = 10.0
 
 
-def read_whole(path):
-    """Every message of a file that reads to its end, and its session metadata."""
+def read_whole(path, wanted=lambda message: True):
+    """The messages `wanted` keeps, from a file that reads to its end, and its session metadata
+    (SessionError otherwise). Only the kept ones stay in memory."""
     session = Session(path)
-    messages, error = session.read_all()
-    if error:
-        raise error
+    kept = [m for m in session.messages() if wanted(m)]
     if SESSION_METADATA not in session.metadata:
         raise SessionError(f"{path}: no {SESSION_METADATA} metadata: not a session written by the maopose recorder")
-    return messages, session.metadata[SESSION_METADATA]
+    return kept, session.metadata[SESSION_METADATA]
 
 
-def publish(path, bus, speed=1.0, as_fast_as_possible=False, stop=None, prefix=None):
-    """Put every recorded bus message back on the bus, spaced as recorded (divided by `speed`).
-    The recorded key prefix is replaced by `prefix` when given. Returns what was published."""
+def publish(path, meta, bus, speed=1.0, as_fast_as_possible=False, stop=None, prefix=None):
+    """Put every recorded bus message of a checked file (`read_whole`) back on the bus, spaced as
+    recorded (divided by `speed`), streaming it; the recorded key prefix is replaced by `prefix`
+    when given. Returns what was published."""
     if speed <= 0:
         raise InputError(f"--speed {speed}: expected a factor > 0")
-    messages, meta = read_whole(path)
-    raw = [m for m in messages if m.encoding == "msgpack"]
     recorded_prefix = meta.get("prefix", "maopose")
-    start, first_ns = time.monotonic(), raw[0].log_ns if raw else 0
-    for count, m in enumerate(raw):
+    start, first_ns, last_ns, count = time.monotonic(), None, None, 0
+    for m in Session(path).messages():
+        if m.encoding != "msgpack":
+            continue
         if stop is not None and stop.is_set():
-            raw = raw[:count]
             break
+        first_ns = m.log_ns if first_ns is None else first_ns
         if not as_fast_as_possible:
             wait_s = start + (m.log_ns - first_ns) / 1e9 / speed - time.monotonic()
             if wait_s > 0:
                 time.sleep(wait_s)
         key = prefix + m.topic[len(recorded_prefix):] if prefix and m.topic.startswith(recorded_prefix) else m.topic
         bus.put_raw(key, m.data)
-    return {"messages": len(raw), "recorded_s": (raw[-1].log_ns - first_ns) / 1e9 if raw else 0.0,
+        last_ns, count = m.log_ns, count + 1
+    return {"messages": count, "recorded_s": (last_ns - first_ns) / 1e9 if count else 0.0,
             "wall_s": time.monotonic() - start}
 
 
 def fusion_only(path):
     """Fuse every recorded tick again, with the views the fusion service used, in order (the filter
     has memory), and compare with the recorded 3D poses: {"ticks", "max_abs_diff_mm"}."""
-    messages, meta = read_whole(path)
+    messages, meta = read_whole(path, lambda m: "/pose2d/" in m.topic or m.topic.endswith("/pose3d"))
     keys = Keys(meta.get("prefix", "maopose"))
     dome = from_spec(meta["dome"], meta.get("calibration") or None)
     recon = Reconstructor(FusionConfig(method=meta.get("triangulation", "dlt")), float(meta["fps"]))
