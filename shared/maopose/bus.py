@@ -120,7 +120,12 @@ class Bus:
                     sample = subscriber.recv()
                 except Exception:  # the subscriber was undeclared: the service is stopping
                     return
-                handler(str(sample.key_expr), sample.payload.to_bytes(), now_ns())
+                k = str(sample.key_expr)
+                try:
+                    handler(k, sample.payload.to_bytes(), now_ns())
+                except Exception:  # as in subscribe(): one message's failure must not end the reading
+                    self.telemetry.bad_message(k, "handler failed")
+                    self.log.exception("handling a message on %s failed", k)
         threading.Thread(target=read, daemon=True).start()
         self._keep.append(subscriber)
 
