@@ -37,6 +37,16 @@ def test_distributed_run_has_the_paths_and_mpjpe_of_maopose_eval(policy, frames)
     assert parity["max_abs_mpjpe_diff_mm"] <= 1e-6
 
 
+def test_parity_holds_with_every_camera_in_one_backbone_and_the_services_as_zenoh_clients():
+    options = parity_options(SHIPPED, 12)
+    options.cameras_per_backbone, options.zenoh_mode = 5, "client"
+    summary, stack = run(options)
+    assert list(stack.procs).count("backbone-0-4") == 1 and not any(n == "backbone-1" for n in stack.procs)
+    assert summary["ticks"] == 12 and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
+    parity = check_parity(options, summary)
+    assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
+
+
 def metric(text, name, **labels):
     from prometheus_client.parser import text_string_to_metric_families
     total = 0.0

@@ -16,7 +16,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     cameras = args.camera or [int(c) for c in env("BACKBONE_CAMERAS", "0").split(",") if c != ""]
     backend = make_backend(args.backend)
-    bus = Bus("backbone", ",".join(map(str, cameras)), args)
+    # each frame: a feature and a pose2d per camera served, put at once
+    bus = Bus("backbone", ",".join(map(str, cameras)), args, tx_queue=min(2 * len(cameras) + 2, 16))
     stop = stop_event()
 
     def on_frame(key, frame):

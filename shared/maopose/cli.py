@@ -102,7 +102,8 @@ def _stack_options(args):
                         rate=args.rate, frames=args.frames, seconds=args.seconds, log_dir=args.log_dir,
                         ready_deadline_ms=args.ready_deadline_ms, plan_deadline_ms=args.plan_deadline_ms,
                         fusion_deadline_ms=args.fusion_deadline_ms, record=args.record, live=args.live,
-                        live_port=args.live_port)
+                        live_port=args.live_port, cameras_per_backbone=args.cameras_per_backbone,
+                        zenoh_mode=args.zenoh_mode)
 
 
 def _cmd_up(args):
@@ -173,6 +174,9 @@ def _add_stack_args(p):
     p.add_argument("--plan-deadline-ms", type=float, default=10.0)
     p.add_argument("--fusion-deadline-ms", type=float, default=80.0)
     p.add_argument("--log-dir", default=None, help="where the services' logs go (default: a new temp dir)")
+    p.add_argument("--cameras-per-backbone", type=int, default=1, help="cameras served by one backbone process")
+    p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"),
+                   help="services join the bus as peers (default) or as clients of this process's router")
     p.add_argument("--record", metavar="FILE.mcap", help="record the session to this MCAP file")
     p.add_argument("--live", action="store_true", help="serve a live Foxglove view (WebSocket, foxglove-sdk)")
     p.add_argument("--live-port", type=int, default=8765)

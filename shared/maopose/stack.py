@@ -50,6 +50,8 @@ class StackOptions:
     record: str = None          # an MCAP file the recorder writes
     live: bool = False          # a live Foxglove WebSocket view
     live_port: int = 8765
+    cameras_per_backbone: int = 1  # several cameras in one backbone process
+    zenoh_mode: str = "peer"       # how the services join the bus: peer or client (of this router)
 
 
 def default_policy(cameras):
@@ -210,7 +212,7 @@ class Stack:
 
     def bus_args(self, name):
         port = self.metrics[name] = free_port(taken={self.router_port, *self.metrics.values()})
-        return ["--mode", "peer", "--connect", self.endpoint, "--prefix", self.o.prefix,
+        return ["--mode", self.o.zenoh_mode, "--connect", self.endpoint, "--prefix", self.o.prefix,
                 "--metrics-port", str(port)]
 
     def spawn(self, name, module, args):
@@ -234,8 +236,10 @@ class Stack:
         o = self.o
         scene = self.scene_args()
         self.spawn("fusion", "fusion", scene + ["--deadline-ms", str(o.fusion_deadline_ms)])
-        for cam in range(o.cameras):
-            self.spawn(f"backbone-{cam}", "backbone", ["--camera", str(cam)])
+        for first in range(0, o.cameras, o.cameras_per_backbone):
+            cams = range(first, min(first + o.cameras_per_backbone, o.cameras))
+            name = f"backbone-{first}" if len(cams) == 1 else f"backbone-{first}-{cams[-1]}"
+            self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))])
         if learned:
             path = self.policy.split("=", 1)[1]
             for i in range(o.cameras):
@@ -307,6 +311,10 @@ def validate(options, policy):
         folder = Path(options.record).resolve().parent
         if not folder.is_dir() or not os.access(folder, os.W_OK):
             raise InputError(f"--record {options.record}: {folder} is not a writable directory")
+    if options.cameras_per_backbone < 1:
+        raise InputError(f"--cameras-per-backbone {options.cameras_per_backbone}: expected at least 1")
+    if options.zenoh_mode not in ("peer", "client"):
+        raise InputError(f"--zenoh-mode {options.zenoh_mode!r}: expected peer or client")
     if options.frames is not None and options.frames < 1:
         raise InputError(f"--frames {options.frames}: expected at least 1")
     planner = make_planner(policy)
@@ -326,7 +334,7 @@ def run(options, status=None, stop=None, on_start=None):
     stack = Stack(options, policy)
     args = SimpleNamespace(log_level="WARNING", prefix=options.prefix, metrics_port=-1, mode="router",
                            connect="", listen=stack.endpoint, zenoh_config=None)
-    bus = Bus("up", 0, args)
+    bus = Bus("up", 0, args, tx_queue=16)  # the router forwards every burst of every service
     monitor = Monitor(bus)
     stop = stop or threading.Event()
     try:
