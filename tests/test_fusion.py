@@ -141,3 +141,17 @@ def test_geometric_association_recovers_people_without_ids(hd_dome, scene):
     est2 = recon.update(cams, [clean[v][rng.permutation(clean.shape[1])] for v in range(len(VIEWS))])
     order = np.argmin(d, axis=1)
     np.testing.assert_allclose(est2, people.joints_cm[1][order], atol=1e-6)
+
+
+def test_two_cameras_on_one_viewpoint_count_as_one_view(hd_dome, scene):
+    """A collision (two cameras at one viewpoint, e.g. one holding its position): the copy adds no
+    geometry; a joint only those two see is unknown, not triangulated from coinciding rays."""
+    people, world = scene
+    noisy = world.observe(0, [0, 0, 9]).detections   # detector noise is seeded by viewpoint: identical copies
+    recon = Reconstructor(FusionConfig(filter=False))
+    both = recon.triangulate_people(Cameras.from_dome(hd_dome, [0, 0, 9]), noisy)
+    alone = recon.triangulate_people(Cameras.from_dome(hd_dome, [0, 9]), noisy[[0, 2]])
+    np.testing.assert_array_equal(both, alone)
+    only_copies = noisy.copy()
+    only_copies[2, ..., :2], only_copies[2, ..., 2] = np.nan, 0.0   # the third camera sees nothing
+    assert np.isnan(recon.triangulate_people(Cameras.from_dome(hd_dome, [0, 0, 9]), only_copies)).all()

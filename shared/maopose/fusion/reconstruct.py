@@ -34,9 +34,18 @@ class FusionConfig:
 def triangulate_normalized(P, xy, w, focal_px, config):
     """The configured triangulation on normalised coords, batched over leading axes (the training
     environment calls this directly with coords it has undistorted once)."""
+    w = np.where(duplicate_views(P)[..., None], 0.0, w)
     if config.method == "dlt":
         return solve_views(P, xy, w, focal_px, outlier_px=config.outlier_px)[0]
     return pairwise_median_views(P, xy, w > 0)
+
+
+def duplicate_views(P):
+    """(..., V) True for a view whose camera is the same as an earlier view's (two cameras on one
+    viewpoint): it adds no geometry, and with only the two of them a joint's rays coincide and its
+    triangulation is arbitrary along the ray. Only the first of them counts."""
+    same = (P[..., :, None, :, :] == P[..., None, :, :, :]).all((-1, -2))   # (..., V, V)
+    return np.tril(same, -1).any(-1)
 
 
 class Reconstructor:
