@@ -83,33 +83,46 @@ def send_bad_messages(stack):
     return len(bad), replies
 
 
+def run_scripted(options, script):
+    """Run the stack with script(stack, monitor) on a thread of its own; the run ends when it returns.
+    Returns (summary, monitor)."""
+    stop, seen = threading.Event(), {}
+
+    def on_start(stack, monitor):
+        def body():
+            try:
+                script(stack, monitor)
+            finally:
+                stop.set()
+        seen["monitor"] = monitor
+        threading.Thread(target=body, daemon=True).start()
+
+    summary, _ = run(options, stop=stop, on_start=on_start)
+    return summary, seen["monitor"]
+
+
 def test_agent_killed_keeps_ticking_and_rejoins_within_a_second_and_bad_messages_are_dropped():
     events = {}
 
-    def faults(stack, monitor):
-        def script():
-            while monitor.ticks() < 15:
-                time.sleep(0.02)
-            events["bad"] = send_bad_messages(stack)
-            stack.kill("agent-2", signal.SIGKILL)
-            events["killed"] = time.monotonic()
-            time.sleep(2.0)
-            events["restarted"] = time.monotonic()
-            stack.start("agent-2")
-            while len(monitor.joined.get(("agent", "2"), [])) < 2:
-                time.sleep(0.02)
-            events["rejoined"] = monitor.joined[("agent", "2")][-1]
-            time.sleep(2.0)
-            events["metrics"] = {n: stack.scrape(n) for n in ("agent-0", "backbone-1", "fusion", "world",
-                                                              "agent-3", "coordinator")}
-            events["alive"] = {n: p.poll() is None for n, p in stack.procs.items()}
-            events["monitor"] = monitor
-            events["stop"].set()
-        threading.Thread(target=script, daemon=True).start()
+    def script(stack, monitor):
+        while monitor.ticks() < 15:
+            time.sleep(0.02)
+        events["bad"] = send_bad_messages(stack)
+        stack.kill("agent-2", signal.SIGKILL)
+        events["killed"] = time.monotonic()
+        time.sleep(2.0)
+        events["restarted"] = time.monotonic()
+        stack.start("agent-2")
+        while len(monitor.joined.get(("agent", "2"), [])) < 2:
+            time.sleep(0.02)
+        events["rejoined"] = monitor.joined[("agent", "2")][-1]
+        time.sleep(2.0)
+        events["metrics"] = {n: stack.scrape(n) for n in ("agent-0", "backbone-1", "fusion", "world",
+                                                          "agent-3", "coordinator")}
+        events["alive"] = {n: p.poll() is None for n, p in stack.procs.items()}
 
-    events["stop"] = threading.Event()
-    summary, _ = run(StackOptions(policy=SHIPPED, seconds=60, rate=10), stop=events["stop"], on_start=faults)
-    commits = [c for _, c in sorted(events["monitor"].commits.items()) if c["tick"] >= 0]
+    summary, monitor = run_scripted(StackOptions(policy=SHIPPED, seconds=60, rate=10), script)
+    commits = [c for _, c in sorted(monitor.commits.items()) if c["tick"] >= 0]
 
     # while agent 2 was dead, ticks kept coming at 10 Hz and agent 2 held its position
     dead = [c for c in commits if events["killed"] + 0.5 < c["received_at"] < events["restarted"]]
@@ -141,22 +154,15 @@ def test_agent_killed_keeps_ticking_and_rejoins_within_a_second_and_bad_messages
 def test_killed_backbone_costs_its_views_not_the_tick():
     events = {}
 
-    def kill_backbone(stack, monitor):
-        def script():
-            while monitor.ticks() < 10:
-                time.sleep(0.02)
-            stack.kill("backbone-1", signal.SIGKILL)
-            events["killed_at_tick"] = max(monitor.commits)
-            while monitor.ticks() < 40:
-                time.sleep(0.02)
-            events["monitor"] = monitor
-            events["stop"].set()
-        threading.Thread(target=script, daemon=True).start()
+    def script(stack, monitor):
+        while monitor.ticks() < 10:
+            time.sleep(0.02)
+        stack.kill("backbone-1", signal.SIGKILL)
+        events["killed_at_tick"] = max(monitor.commits)
+        while monitor.ticks() < 40:
+            time.sleep(0.02)
 
-    events["stop"] = threading.Event()
-    summary, stack = run(StackOptions(policy="random", seconds=60, rate=20), stop=events["stop"],
-                         on_start=kill_backbone)
-    monitor = events["monitor"]
+    summary, monitor = run_scripted(StackOptions(policy="random", seconds=60, rate=20), script)
     after = [t for t in monitor.evals if t > events["killed_at_tick"] + 5]
     assert len(after) >= 20                  # fusion kept producing 3D poses and MPJPE
     assert summary["ticks"] >= 40            # and the clock kept ticking

@@ -78,19 +78,19 @@ class SessionWriter:
             channel = self.channels[topic] = self.writer.register_channel(topic, message_encoding, schema_id)
         return channel
 
-    def _add(self, channel, data, log_ns, publish_ns):
-        self._guard(lambda: self.writer.add_message(channel, log_time=log_ns, data=data,
-                                                    publish_time=publish_ns or log_ns, sequence=self.messages))
+    def _add(self, channel, data, log_ns):
+        self._guard(lambda: self.writer.add_message(channel, log_time=log_ns, data=data, publish_time=log_ns,
+                                                    sequence=self.messages))
         self.messages += 1
 
-    def raw(self, key, kind, payload, log_ns, publish_ns=None):
+    def raw(self, key, kind, payload, log_ns):
         """A bus message exactly as it came; `kind` None (a key outside the schema) is kept schemaless."""
         if kind is None:
             channel = self._channel(key, "", "", bytes, "msgpack")
         else:
             channel = self._channel(key, f"maopose.{kind}", "jsonschema",
                                     lambda: json.dumps(kind_schema(kind)).encode(), "msgpack")
-        self._add(channel, bytes(payload), log_ns, publish_ns)
+        self._add(channel, bytes(payload), log_ns)
 
     def drawn(self, topic, message, log_ns):
         """A Foxglove message (foxglove.messages.*)."""
@@ -98,12 +98,12 @@ class SessionWriter:
         if channel is None:
             s = type(message).get_schema()
             channel = self._channel(topic, s.name, s.encoding, lambda: bytes(s.data), "protobuf")
-        self._add(channel, message.encode(), log_ns, None)
+        self._add(channel, message.encode(), log_ns)
 
     def json(self, topic, schema_json, value, log_ns):
         channel = self._channel(topic, schema_json["title"], "jsonschema", lambda: json.dumps(schema_json).encode(),
                                 "json")
-        self._add(channel, json.dumps(value).encode(), log_ns, None)
+        self._add(channel, json.dumps(value).encode(), log_ns)
 
     def close(self):
         try:
@@ -125,7 +125,6 @@ class RecordedMessage:
     schema: str
     encoding: str
     log_ns: int
-    publish_ns: int
     data: bytes
 
 
@@ -160,7 +159,7 @@ class Session:
                         s = schemas.get(channel.schema_id)
                         count += 1
                         yield RecordedMessage(channel.topic, s.name if s else "", channel.message_encoding,
-                                              record.log_time, record.publish_time, record.data)
+                                              record.log_time, record.data)
                     elif isinstance(record, Footer):
                         complete = True
             except SessionError:
