@@ -4,7 +4,9 @@ Parity with the in-process evaluation, an agent killed and restarted, a backbone
 kind of bad message sent to running services.
 """
 
+import json
 import signal
+import struct
 import threading
 import time
 
@@ -37,11 +39,12 @@ def test_distributed_run_has_the_paths_and_mpjpe_of_maopose_eval(policy, frames)
     assert parity["max_abs_mpjpe_diff_mm"] <= 1e-6
 
 
-def test_parity_holds_with_every_camera_in_one_backbone_and_the_services_as_zenoh_clients():
+def test_parity_holds_with_every_camera_in_one_backbone_and_one_agent_process_as_zenoh_clients():
     options = parity_options(SHIPPED, 12)
-    options.cameras_per_backbone, options.zenoh_mode = 5, "client"
+    options.cameras_per_backbone, options.agents_per_process, options.zenoh_mode = 5, 5, "client"
     summary, stack = run(options)
-    assert list(stack.procs).count("backbone-0-4") == 1 and not any(n == "backbone-1" for n in stack.procs)
+    assert {"backbone-0-4", "agent-0-4"} <= set(stack.procs)
+    assert not any(n in stack.procs for n in ("backbone-1", "agent-1"))
     assert summary["ticks"] == 12 and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
     parity = check_parity(options, summary)
     assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
@@ -176,9 +179,35 @@ def test_killed_backbone_costs_its_views_not_the_tick():
     (["--scene", "nowhere"], "--scene 'nowhere'"),
     (["--parity"], "--parity needs --frames"),
     (["--record", "/nonexistent/session.mcap"], "not a writable directory"),
+    (["--agents-per-process", "0"], "--agents-per-process 0"),
 ])
 def test_up_refuses_bad_input_before_starting_anything(args, message, capsys):
     from maopose.cli import main
     assert main(["up", "--quiet"] + args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
+
+
+def test_low_latency_holds_the_pm_qos_request_for_the_run_and_says_when_it_cannot(tmp_path):
+    from maopose.errors import InputError
+    from maopose.realtime import cpus_awake
+
+    request = tmp_path / "cpu_dma_latency"
+    request.write_bytes(b"")
+    with cpus_awake(True, str(request)):
+        assert request.read_bytes() == struct.pack("i", 0)  # 0 us: no idle state with an exit latency
+    with pytest.raises(InputError, match="--low-latency: cannot open .*missing"):
+        with cpus_awake(True, str(tmp_path / "missing")):
+            pass
+    with cpus_awake(False, str(tmp_path / "missing")):  # off: nothing is touched
+        pass
+
+
+def test_bench_bus_times_rounds_of_five_real_queries(capsys):
+    from maopose.cli import main
+    assert main(["bench", "bus", "--repeats", "5", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["agents"] == 5 and result["rounds"] == 5
+    for mode in ("at_rate", "back_to_back"):
+        round_ms, get_ms = result[mode]["round_ms"], result[mode]["get_ms"]
+        assert 0 < get_ms["p50"] <= round_ms["p50"] and round_ms["p50"] <= round_ms["p99"]

@@ -1,7 +1,8 @@
-"""One camera's MAO-Pose agent: encodes its camera's feature map as soon as it arrives, says it is
-ready, and answers the coordinator's plan query (Consensus) with only the work that depends on the
-earlier agents' plans. A query that comes before this tick's feature is answered when the feature
-is in (the asker's timeout is its deadline), so the coordinator need not wait for every `ready`."""
+"""MAO-Pose agents, one per camera, in one process or several: each encodes its camera's feature
+map as soon as it arrives, says it is ready, and answers the coordinator's plan query (Consensus)
+with only the work that depends on the earlier agents' plans. A query that comes before this
+tick's feature is answered when the feature is in (the asker's timeout is its deadline), so the
+coordinator need not wait for every `ready`."""
 
 import os
 import threading
@@ -18,83 +19,99 @@ from maopose.policy.planner import load_planner
 DEFAULT_POLICY = os.path.join("models", "maopose-5cam.pt")
 
 
+class AgentService:
+    """One agent's state between its feature (read on the bus's reader thread) and its plan query
+    (on zenoh's query thread)."""
+
+    def __init__(self, bus, agent, feature_shape, dome):
+        self.bus, self.agent, self.feature_shape, self.dome = bus, agent, feature_shape, dome
+        self.id = agent.index
+        self.state = threading.Condition()
+        self.encoded = {"tick": None, "capture_ns": 0, "encode_s": 0.0}
+        self.pending = None  # a plan query that came before its tick's feature: request, respond, arrival
+
+    def answer(self, request, respond, arrived):
+        start = time.perf_counter()
+        plan = self.agent.plan(self.agent.heard(request["earlier"]))
+        compute_s = time.perf_counter() - start
+        self.bus.telemetry.observe_stage("agent_plan", compute_s)
+        respond(dict(tick=request["tick"], capture_ns=self.encoded["capture_ns"], agent=self.id,
+                     viewpoint=plan.viewpoint, azimuth=plan.azimuth, elevation=plan.elevation, logp=plan.logp,
+                     compute_s=compute_s, encode_s=self.encoded["encode_s"], waited_s=start - arrived))
+
+    def on_feature(self, key, m):
+        if m["feature"].shape != self.feature_shape or not 0 <= m["viewpoint"] < self.dome.size:
+            self.bus.telemetry.bad_message(key, f"feature {list(m['feature'].shape)} at viewpoint {m['viewpoint']}, "
+                                                f"the policy wants {list(self.feature_shape)} on a "
+                                                f"{self.dome.size}-viewpoint dome")
+            return
+        start = time.perf_counter()
+        with self.state:
+            self.agent.ingest(m["tick"], m["feature"], m["n_people"], m["viewpoint"], first=m["tick"] == 0)
+            stage_s = time.perf_counter() - start
+            self.encoded.update(tick=m["tick"], capture_ns=m["capture_ns"], encode_s=stage_s)
+            waiting, self.pending = self.pending, None
+            if waiting and waiting[0]["tick"] == m["tick"]:
+                self.answer(*waiting)
+            elif waiting and waiting[0]["tick"] > m["tick"]:
+                self.pending = waiting
+            elif waiting:
+                waiting[1](f"agent {self.id}: the feature of tick {waiting[0]['tick']} never came")
+        self.bus.telemetry.observe_stage("agent_encode", stage_s)
+        self.bus.put(self.bus.keys.ready(self.id), "ready", tick=m["tick"], capture_ns=m["capture_ns"], agent=self.id,
+                     viewpoint=m["viewpoint"], stage_s=stage_s)
+
+    def on_plan(self, request, respond):
+        tick, earlier = request["tick"], request["earlier"]
+        if len(earlier) != self.id or not all(0 <= v < self.dome.size for v in earlier):
+            respond(f"agent {self.id} expected {self.id} earlier plans on the dome, got {earlier}")
+            return
+        with self.state:
+            if self.encoded["tick"] == tick:
+                self.answer(request, respond, time.perf_counter())
+            elif self.encoded["tick"] is not None and self.encoded["tick"] > tick:
+                respond(f"agent {self.id} is past tick {tick} (at {self.encoded['tick']})")
+            else:  # answered when the feature comes; a newer query replaces an older one
+                if self.pending:
+                    self.pending[1](f"agent {self.id}: superseded by the query of tick {tick}")
+                self.pending = (request, respond, time.perf_counter())
+
+
 def main(argv=None):
     p = parser(__doc__)
-    p.add_argument("--agent", type=int, default=int(env("AGENT", "0")), help="agent id = its camera (env MAOPOSE_AGENT)")
+    p.add_argument("--agent", type=int, action="append",
+                   help="agent id = its camera (repeatable; env MAOPOSE_AGENT='0' or '0,1,...')")
     p.add_argument("--policy", default=env("POLICY", DEFAULT_POLICY), help="trained checkpoint (any agents variant)")
     args = p.parse_args(argv)
+    ids = args.agent or [int(a) for a in env("AGENT", "0").split(",") if a != ""]
     torch.set_num_threads(1)  # many small processes share the cores; one thread each is fastest
     dome = dome_of(args)
     planner = load_planner(args.policy)
     planner.check(dome, args.cameras)
-    agent = CameraAgent(planner.agents, args.agent, dome, planner.kappa, planner.communicate)
     feature_shape = tuple(planner.meta["feature_shape"])
-    warm_up(agent, feature_shape)
+    agents = {}
+    for i in ids:
+        agent = CameraAgent(planner.agents, i, dome, planner.kappa, planner.communicate)
+        warm_up(agent, feature_shape)
+        agents[i] = agent
 
-    bus = Bus("agent", args.agent, args)
+    # each tick: a `ready` per agent served
+    bus = Bus("agent", ",".join(map(str, ids)), args, tx_queue=min(len(ids) + 1, 16) if len(ids) > 1 else None)
     stop = stop_event()
-    state = threading.Condition()   # guards the agent between the feature thread and the query callback
-    encoded = {"tick": None, "capture_ns": 0, "encode_s": 0.0}
-
-    pending = {}  # a plan query that came before its tick's feature: request, respond, arrival
-
-    def answer(request, respond, arrived):
-        start = time.perf_counter()
-        plan = agent.plan(agent.heard(request["earlier"]))
-        compute_s = time.perf_counter() - start
-        bus.telemetry.observe_stage("agent_plan", compute_s)
-        respond(dict(tick=request["tick"], capture_ns=encoded["capture_ns"], agent=args.agent,
-                     viewpoint=plan.viewpoint, azimuth=plan.azimuth, elevation=plan.elevation, logp=plan.logp,
-                     compute_s=compute_s, encode_s=encoded["encode_s"], waited_s=start - arrived))
-
-    def on_feature(key, m):
-        if m["feature"].shape != feature_shape or not 0 <= m["viewpoint"] < dome.size:
-            bus.telemetry.bad_message(key, f"feature {list(m['feature'].shape)} at viewpoint {m['viewpoint']}, "
-                                           f"the policy wants {list(feature_shape)} on a {dome.size}-viewpoint dome")
-            return
-        start = time.perf_counter()
-        with state:
-            agent.ingest(m["tick"], m["feature"], m["n_people"], m["viewpoint"], first=m["tick"] == 0)
-            stage_s = time.perf_counter() - start
-            encoded.update(tick=m["tick"], capture_ns=m["capture_ns"], encode_s=stage_s)
-            waiting = pending.pop("query", None)
-            if waiting and waiting[0]["tick"] == m["tick"]:
-                answer(*waiting)
-            elif waiting and waiting[0]["tick"] > m["tick"]:
-                pending["query"] = waiting
-            elif waiting:
-                waiting[1](f"agent {args.agent}: the feature of tick {waiting[0]['tick']} never came")
-        bus.telemetry.observe_stage("agent_encode", stage_s)
-        bus.put(bus.keys.ready(args.agent), "ready", tick=m["tick"], capture_ns=m["capture_ns"], agent=args.agent,
-                viewpoint=m["viewpoint"], stage_s=stage_s)
-
-    def on_plan(request, respond):
-        tick, earlier = request["tick"], request["earlier"]
-        if len(earlier) != args.agent or not all(0 <= v < dome.size for v in earlier):
-            respond(f"agent {args.agent} expected {args.agent} earlier plans on the dome, got {earlier}")
-            return
-        with state:
-            if encoded["tick"] == tick:
-                answer(request, respond, time.perf_counter())
-            elif encoded["tick"] is not None and encoded["tick"] > tick:
-                respond(f"agent {args.agent} is past tick {tick} (at {encoded['tick']})")
-            else:  # answered when the feature comes; a newer query replaces an older one
-                older = pending.pop("query", None)
-                if older:
-                    older[1](f"agent {args.agent}: superseded by the query of tick {tick}")
-                pending["query"] = (request, respond, time.perf_counter())
+    services = {bus.keys.feature(i): AgentService(bus, agents[i], feature_shape, dome) for i in ids}
 
     # Features come through a channel read by a thread of our own, so that encoding never holds up
     # the session's callbacks (zenoh runs them one after another).
     def on_feature_bytes(key, payload, received_ns):
         message = bus.decode(key, "feature", payload)
         if message is not None:
-            on_feature(key, message)
+            services[key].on_feature(key, message)
 
-    bus.subscribe_raw(bus.keys.feature(args.agent), on_feature_bytes)
-    bus.queryable(bus.keys.plan(args.agent), on_plan)
-    bus.announce()
-    bus.log.info("policy %s (%s) ready on camera %d", args.policy, planner.name, args.agent)
+    bus.subscribe_raw(list(services), on_feature_bytes)
+    for service in services.values():
+        bus.queryable(bus.keys.plan(service.id), service.on_plan)
+        bus.announce(ident=service.id)
+    bus.log.info("policy %s (%s) ready on cameras %s", args.policy, planner.name, ids)
     stop.wait()
     bus.close()  # ends the feature thread's recv() too
 

@@ -20,7 +20,10 @@ def main(argv=None):
     bus = Bus("backbone", ",".join(map(str, cameras)), args, tx_queue=min(2 * len(cameras) + 2, 16))
     stop = stop_event()
 
-    def on_frame(key, frame):
+    def on_frame(key, payload, received_ns):
+        frame = bus.decode(key, "frame", payload)
+        if frame is None:
+            return
         start = time.perf_counter()
         out = backend.infer(frame)
         stage_s = time.perf_counter() - start
@@ -32,8 +35,8 @@ def main(argv=None):
         bus.put(bus.keys.pose2d(cam), "pose2d", **header, people=joints_to_wire(out.people), ids=out.ids,
                 id_space=out.id_space)
 
+    bus.subscribe_raw([bus.keys.frame(cam) for cam in cameras], on_frame)
     for cam in cameras:
-        bus.subscribe(bus.keys.frame(cam), "frame", on_frame)
         bus.announce(ident=cam)
     bus.log.info("backend %s serving cameras %s", backend.name, cameras)
     stop.wait()

@@ -1,5 +1,6 @@
 """Benchmarks (`maopose bench ...`): fusion against OpenCV, the training environment, the policy and
-Consensus in process, and the whole distributed pipeline on loopback zenoh."""
+Consensus in process, the bare zenoh round trips under a Consensus round, and the whole distributed
+pipeline on loopback zenoh."""
 
 import os
 import time
@@ -148,13 +149,87 @@ def bench_pipeline(args):
     for bulky in ("paths", "mpjpe_mm_per_tick", "metrics", "logs"):
         summary.pop(bulky)
     summary.update(cameras=options.cameras, people=options.people, requested_rate_hz=options.rate,
-                   seconds=options.seconds, cpus=os.cpu_count())
+                   seconds=options.seconds, cpus=os.cpu_count(), low_latency=options.low_latency,
+                   cameras_per_backbone=options.cameras_per_backbone, agents_per_process=options.agents_per_process)
     return summary
+
+
+def _echo_agent(key, ready, stop):
+    """A process that answers plan-sized queries on `key` at once: an agent with no work."""
+    import zenoh
+
+    from .bus import zenoh_config
+
+    session = zenoh.open(zenoh_config())
+    reply = b"x" * 120  # a plan reply's size
+
+    def on_query(query):
+        query.reply(query.key_expr, reply, express=True)
+        query.drop()
+
+    queryable = session.declare_queryable(key, on_query)
+    ready.set()
+    stop.wait()
+    queryable.undeclare()
+    session.close()
+
+
+def bench_bus(args):
+    """The floor under a Consensus round on this machine: five processes that answer at once, asked
+    in turn by zenoh queries as the coordinator asks its agents, once per tick at --rate (idle in
+    between, as in the pipeline) and back to back."""
+    import multiprocessing
+
+    import zenoh
+
+    from .bus import zenoh_config
+    from .realtime import cpus_awake
+
+    agents_n = 5
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    keys = [f"maopose-bench-{os.getpid()}/agent/{i}/plan" for i in range(agents_n)]
+    readies = [ctx.Event() for _ in keys]
+    procs = [ctx.Process(target=_echo_agent, args=(k, r, stop), daemon=True) for k, r in zip(keys, readies)]
+    for proc in procs:
+        proc.start()
+    session = zenoh.open(zenoh_config())
+    with cpus_awake(args.low_latency):
+        try:
+            if not all(r.wait(60) for r in readies):
+                raise RuntimeError("an echo agent did not start within 60 s")
+            time.sleep(2.0)  # let the peers find each other
+            result = {"agents": agents_n, "rounds": args.repeats, "rate_hz": args.rate,
+                      "low_latency": args.low_latency}
+            for name, gap_s in (("at_rate", 1.0 / args.rate if args.rate > 0 else 0.0), ("back_to_back", 0.0)):
+                result[name] = _ask_in_turn(session, keys, args.repeats, gap_s)
+            return result
+        finally:
+            stop.set()
+            session.close()
+            for proc in procs:
+                proc.join(5)
+
+
+def _ask_in_turn(session, keys, rounds, gap_s):
+    """`rounds` rounds of one query to each key in turn, `gap_s` apart: their times."""
+    request = b"y" * 60  # a plan request's size
+    gets, whole = [], []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for key in keys:
+            t1 = time.perf_counter()
+            if not [r for r in session.get(key, payload=request, timeout=1.0) if r.ok is not None]:
+                raise RuntimeError(f"no reply from {key}")
+            gets.append(time.perf_counter() - t1)
+        whole.append(time.perf_counter() - t0)
+        time.sleep(gap_s)
+    return {"round_ms": _percentiles_ms(whole), "get_ms": _percentiles_ms(gets)}
 
 
 def run(what, args):
     return {"fusion": bench_fusion, "env": bench_env, "consensus": bench_consensus,
-            "pipeline": bench_pipeline}[what](args)
+            "pipeline": bench_pipeline, "bus": bench_bus}[what](args)
 
 
 def describe(what, result):
@@ -166,6 +241,10 @@ def describe(what, result):
         return (f"policy forward p50 {result['policy_forward_ms']['p50']:.3f} ms, p99 "
                 f"{result['policy_forward_ms']['p99']:.3f} ms; Consensus round of {result['agents']} agents p50 "
                 f"{result['round_ms']['p50']:.3f} ms, p99 {result['round_ms']['p99']:.3f} ms")
+    if what == "bus":
+        return "\n".join(f"{name}: round of {result['agents']} queries p50 {result[name]['round_ms']['p50']:.2f} ms "
+                         f"p99 {result[name]['round_ms']['p99']:.2f} ms; one query p50 "
+                         f"{result[name]['get_ms']['p50']:.2f} ms" for name in ("at_rate", "back_to_back"))
     if what == "pipeline":
         lat = result["latency_ms"]["capture_to_commit"]
         return (f"{result['ticks']} ticks at {result['rate_hz']:.2f} Hz; capture->commit p50 {lat['p50']:.2f} ms "

@@ -9,6 +9,7 @@ import argparse
 import json
 import logging
 import os
+import queue
 import signal
 import sys
 import threading
@@ -108,17 +109,31 @@ class Bus:
                     self.log.exception("handling a message on %s failed", k)
         self._keep.append(self.session.declare_subscriber(key, on_sample))
 
-    def subscribe_raw(self, key, handler, capacity=16):
-        """handler(key, payload bytes, received_ns) for every sample on `key`, undecoded, on a thread
-        of its own: samples wait in zenoh's channel, so slow handling never holds up the session's
-        receiving (a held-up session makes the router drop what it sends us)."""
-        subscriber = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+    def subscribe_raw(self, keys, handler, capacity=16):
+        """handler(key, payload bytes, received_ns) for every sample on `keys` (one or a list),
+        undecoded, one at a time on a thread of its own: samples wait in a channel, so slow handling
+        never holds up the session's receiving (a held-up session makes the router drop what it
+        sends us), and several keys (a backbone's cameras) are handled in turn, not by threads
+        fighting over the GIL."""
+        keys = [keys] if isinstance(keys, str) else list(keys)
+        if len(keys) == 1:
+            subscriber = self.session.declare_subscriber(keys[0], zenoh.handlers.FifoChannel(capacity))
+            self._keep.append(subscriber)
+            receive = subscriber.recv
+        else:  # zenoh reads no set of channels: each key's callback feeds one queue
+            samples = queue.Queue(capacity * len(keys))
+            for key in keys:
+                self._keep.append(self.session.declare_subscriber(key, samples.put))
+            self._keep.append(_Closer(samples))
+            receive = samples.get
 
         def read():
             while True:
                 try:
-                    sample = subscriber.recv()
+                    sample = receive()
                 except Exception:  # the subscriber was undeclared: the service is stopping
+                    return
+                if sample is None:  # the queue was closed
                     return
                 k = str(sample.key_expr)
                 try:
@@ -127,7 +142,6 @@ class Bus:
                     self.telemetry.bad_message(k, "handler failed")
                     self.log.exception("handling a message on %s failed", k)
         threading.Thread(target=read, daemon=True).start()
-        self._keep.append(subscriber)
 
     def put_raw(self, key, payload):
         """Bytes as they are (a replayed message)."""
@@ -181,6 +195,16 @@ class Bus:
                 pass
         self._keep.clear()
         self.session.close()
+
+
+class _Closer:
+    """Ends the reader of a queue of samples when the bus closes."""
+
+    def __init__(self, samples):
+        self.samples = samples
+
+    def undeclare(self):
+        self.samples.put(None)
 
 
 def stop_event():

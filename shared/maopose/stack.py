@@ -23,6 +23,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from .errors import InputError
+from .realtime import cpus_awake
 
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
 STALL_S = 10.0  # no commit for this long: a run is stuck, not slow
@@ -51,6 +52,8 @@ class StackOptions:
     live: bool = False          # a live Foxglove WebSocket view
     live_port: int = 8765
     cameras_per_backbone: int = 1  # several cameras in one backbone process
+    agents_per_process: int = 1    # several agents in one agent process
+    low_latency: bool = False      # keep the CPUs out of idle states during the run (realtime.py)
     zenoh_mode: str = "peer"       # how the services join the bus: peer or client (of this router)
 
 
@@ -187,6 +190,13 @@ class Monitor:
                 f"p99 {e2e['p99']:5.1f} ms  MPJPE {m}  fallbacks {fallbacks}  misses {misses}")
 
 
+def groups(service, cameras, per_process):
+    """(process name, camera ids) for `cameras` served `per_process` at a time: agent-0, agent-0-4."""
+    for first in range(0, cameras, per_process):
+        ids = range(first, min(first + per_process, cameras))
+        yield (f"{service}-{first}" if len(ids) == 1 else f"{service}-{first}-{ids[-1]}"), ids
+
+
 class Stack:
     """The child processes of one run."""
 
@@ -236,14 +246,12 @@ class Stack:
         o = self.o
         scene = self.scene_args()
         self.spawn("fusion", "fusion", scene + ["--deadline-ms", str(o.fusion_deadline_ms)])
-        for first in range(0, o.cameras, o.cameras_per_backbone):
-            cams = range(first, min(first + o.cameras_per_backbone, o.cameras))
-            name = f"backbone-{first}" if len(cams) == 1 else f"backbone-{first}-{cams[-1]}"
+        for name, cams in groups("backbone", o.cameras, o.cameras_per_backbone):
             self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))])
         if learned:
             path = self.policy.split("=", 1)[1]
-            for i in range(o.cameras):
-                self.spawn(f"agent-{i}", "agent", scene + ["--agent", str(i), "--policy", path])
+            for name, ids in groups("agent", o.cameras, o.agents_per_process):
+                self.spawn(name, "agent", scene + [a for i in ids for a in ("--agent", str(i))] + ["--policy", path])
         self.spawn("world", "world", scene)
         ticks = ["--ticks", str(o.frames)] if o.frames else []
         self.spawn("coordinator", "coordinator", scene + ticks + [
@@ -313,6 +321,8 @@ def validate(options, policy):
             raise InputError(f"--record {options.record}: {folder} is not a writable directory")
     if options.cameras_per_backbone < 1:
         raise InputError(f"--cameras-per-backbone {options.cameras_per_backbone}: expected at least 1")
+    if options.agents_per_process < 1:
+        raise InputError(f"--agents-per-process {options.agents_per_process}: expected at least 1")
     if options.zenoh_mode not in ("peer", "client"):
         raise InputError(f"--zenoh-mode {options.zenoh_mode!r}: expected peer or client")
     if options.frames is not None and options.frames < 1:
@@ -327,10 +337,15 @@ def validate(options, policy):
 def run(options, status=None, stop=None, on_start=None):
     """Run the stack until --frames ticks, --seconds after the first tick, or `stop` is set.
     Returns (summary, stack); `on_start(stack, monitor)` is called once the processes are up."""
-    from .bus import Bus
-
     policy = options.policy or default_policy(options.cameras)
     dome, learned = validate(options, policy)
+    with cpus_awake(options.low_latency):
+        return _run(options, policy, dome, learned, status, stop, on_start)
+
+
+def _run(options, policy, dome, learned, status, stop, on_start):
+    from .bus import Bus
+
     stack = Stack(options, policy)
     args = SimpleNamespace(log_level="WARNING", prefix=options.prefix, metrics_port=-1, mode="router",
                            connect="", listen=stack.endpoint, zenoh_config=None)

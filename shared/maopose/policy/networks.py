@@ -42,6 +42,12 @@ class PolicyNet(nn.Module):
             nn.Linear(self.state_size, hidden), nn.ReLU(),
             nn.Linear(hidden, hidden // 2), nn.ReLU(),
             nn.Linear(hidden // 2, 3))  # azimuth as (cos, sin), elevation offset
+        # Start by staying put: with random weights the mean azimuth offset is an arbitrary angle for
+        # every state, and the cameras learned to jump across the dome each tick (CamDist ~380 cm).
+        # A mean offset near 0 makes movement something exploration finds worth it.
+        with torch.no_grad():
+            self.head[-1].weight.mul_(0.1)
+            self.head[-1].bias.copy_(torch.tensor([1.0, 0.0, 0.0]))
 
     def encode(self, feature):
         return self.encoder(feature)
