@@ -10,9 +10,34 @@ from maopose.bus import Bus, now_ns, run_service, stop_event
 from maopose.node import parser, scene_frame, world_of
 
 
+PRECOMPUTE_MAX_BYTES = 256 * 2**20
+
+
+class Exposures:
+    """What every viewpoint images in every frame of the scene, computed before the first tick when
+    it fits in PRECOMPUTE_MAX_BYTES (the scene is scripted, as the in-process World computes all
+    viewpoints of a tick at once; the arrays are the same): a tick's capture is then a lookup and
+    the simulation stops costing the free-running rate. Otherwise computed per tick."""
+
+    def __init__(self, world):
+        self.world = world
+        bytes_per_view = world.people.joints_cm[0].size // 3 * (2 * 8 + 8 + 1 + 1)  # uv, depth, two masks
+        self.table = None
+        if bytes_per_view * world.dome.size * world.frames <= PRECOMPUTE_MAX_BYTES:
+            everyone = np.arange(world.dome.size)
+            per_frame = [world.capture(f, everyone) for f in range(world.frames)]
+            self.table = [np.stack(arrays) for arrays in zip(*per_frame)]
+
+    def __call__(self, frame, viewpoints):
+        if self.table is None:
+            return self.world.capture(frame, viewpoints)
+        return tuple(a[frame, viewpoints] for a in self.table)
+
+
 def main(argv=None):
     args = parser(__doc__).parse_args(argv)
     world = world_of(args)
+    exposures = Exposures(world)
     bus = Bus("world", 0, args, tx_queue=min(args.cameras + 4, 16))  # each tick: the truth, a frame per camera
     stop = stop_event()
     commits = queue.Queue()
@@ -32,17 +57,17 @@ def main(argv=None):
         wait_s = (commit["next_capture_ns"] - now_ns()) / 1e9
         if wait_s > 0 and stop.wait(wait_s):
             break
-        capture(bus, world, tick, np.asarray(commit["targets"]), args.frames)
+        capture(bus, world, exposures, tick, np.asarray(commit["targets"]), args.frames)
         captured = tick
     bus.close()
 
 
-def capture(bus, world, tick, viewpoints, frames):
+def capture(bus, world, exposures, tick, viewpoints, frames):
     """Simulate the exposure, then stamp it: capture_ns is when the frames exist, as a camera
     stamps an image (the simulation's own cost is the `capture` stage, reported beside it)."""
     start = time.perf_counter()
     frame = scene_frame(tick, frames)
-    uv, depth, in_view, seen = world.capture(frame, viewpoints)
+    uv, depth, in_view, seen = exposures(frame, viewpoints)
     joints, valid = world.truth(frame)
     stage_s = time.perf_counter() - start
     capture_ns = now_ns()
