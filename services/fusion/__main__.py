@@ -43,12 +43,15 @@ def main(argv=None):
     bus = Bus("fusion", 0, args, tx_queue=6)  # each tick: pose3d, quality, eval (and a late eval)
     stop = stop_event()
     pending = TickViews()
-    backbones, lock = set(), threading.Lock()
+    # cameras whose backbone left (its token went): fusion stops waiting for them. Every other
+    # camera is waited for, up to the deadline: a backbone fusion has not heard of yet may be one
+    # whose token is still on its way (waiting only for announced ones fused a first tick short)
+    gone, lock = set(), threading.Lock()
 
     def on_backbone(ident, present):
         cams = {int(c) for c in ident.split(",") if c.isdigit()}
         with lock:
-            (backbones.update if present else backbones.difference_update)(cams)
+            (gone.difference_update if present else gone.update)(cams)
 
     bus.watch_alive("backbone", on_backbone)
     bus.subscribe(bus.keys.pose2d(), "pose2d", lambda k, m: pending.add_view(m))
@@ -62,8 +65,8 @@ def main(argv=None):
             ticks = sorted(t for t in pending.views if t > last_fused)
             due = []
             for t in ticks:
-                with lock:  # until backbones announce themselves, wait for every camera
-                    expected = {c for c in backbones if c < args.cameras} or set(range(args.cameras))
+                with lock:
+                    expected = set(range(args.cameras)) - gone
                 complete = expected <= set(pending.views[t]) and pending.views[t]
                 late = now_ns() > pending.capture_ns[t] + args.deadline_ms * 1e6
                 if complete or late or t < ticks[-1]:
