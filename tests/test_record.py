@@ -39,7 +39,10 @@ def watch_live(port, seen):
     with ws:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and "data" not in seen:
-            message = ws.recv(timeout=10)
+            try:  # channels are advertised at the first tick, which may be many seconds away
+                message = ws.recv(timeout=1)
+            except TimeoutError:
+                continue
             if isinstance(message, bytes):
                 seen["data"] = message[0]  # opcode 1: message data
                 continue
