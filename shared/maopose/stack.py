@@ -1,8 +1,9 @@
 """`maopose up`: the whole stack as local processes on loopback zenoh.
 
 This process opens a zenoh router on a free loopback port (no zenohd needed) and watches the bus;
-world, backbones (one per camera), agents (one per camera, for a learned policy), coordinator and
-fusion run as `python -m services.<name>` children, connected to it as peers. Each serves its
+world, backbones and agents (for a learned policy; one process per camera unless
+--cameras-per-backbone / --agents-per-process say more), coordinator and fusion run as
+`python -m services.<name>` children, connected to it as peers (or clients). Each serves its
 Prometheus metrics on its own port.
 """
 
