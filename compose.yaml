@@ -3,7 +3,8 @@
 #   docker compose --profile recording up                      + the recorder (sessions/, live Foxglove :8765)
 #   docker compose --profile monitoring up                     + Prometheus :9090 and Grafana :3000
 # Configuration by environment (or a .env file beside this one): MAOPOSE_SCENE, MAOPOSE_SEED,
-# MAOPOSE_PEOPLE, MAOPOSE_RATE, MAOPOSE_POLICY_CHECKPOINT, MAOPOSE_ROUTER, MAOPOSE_ROUTER_CONFIG.
+# MAOPOSE_PEOPLE, MAOPOSE_RATE, MAOPOSE_POLICY_CHECKPOINT, MAOPOSE_ROUTER, MAOPOSE_ROUTER_CONFIG,
+# MAOPOSE_RT_PRIORITY (SCHED_FIFO for world, coordinator, backbones and agents; 0: off).
 # Several hosts: docs/DEPLOY.md. The file is checked by tests/test_compose.py, which also starts
 # every service's command below, with its environment, on this machine.
 name: maopose
@@ -12,6 +13,7 @@ x-service: &service
   image: ${MAOPOSE_IMAGE:-maopose:latest}
   build: .
   restart: unless-stopped
+  cap_add: [SYS_NICE]  # SCHED_FIFO, where MAOPOSE_RT_PRIORITY asks for it
   depends_on:
     router:
       condition: service_started
@@ -33,6 +35,10 @@ x-environment: &environment
   MAOPOSE_DOME: ${MAOPOSE_DOME:-hd}
   MAOPOSE_CAMERAS: "5"
 
+x-realtime-environment: &realtime_environment  # the services a tick's commit waits for
+  <<: *environment
+  MAOPOSE_RT_PRIORITY: ${MAOPOSE_RT_PRIORITY:-0}
+
 services:
   router:
     image: eclipse/zenoh:1.10.2
@@ -47,14 +53,14 @@ services:
     <<: *service
     command: ["python", "-m", "services.world"]
     environment:
-      <<: *environment
+      <<: *realtime_environment
     ports: ["9100:9100"]
 
   coordinator:
     <<: *service
     command: ["python", "-m", "services.coordinator"]
     environment:
-      <<: *environment
+      <<: *realtime_environment
       MAOPOSE_POLICY: maopose=${MAOPOSE_POLICY_CHECKPOINT:-models/maopose-5cam.pt}
       MAOPOSE_RATE: ${MAOPOSE_RATE:-10}
     ports: ["9101:9100"]
@@ -70,35 +76,35 @@ services:
     <<: *service
     command: ["python", "-m", "services.backbone"]
     environment:
-      <<: *environment
+      <<: *realtime_environment
       MAOPOSE_BACKBONE_CAMERAS: "0"
       MAOPOSE_BACKEND: ${MAOPOSE_BACKEND:-sim}
     ports: ["9110:9100"]
   backbone-1:
     <<: *backbone
     environment:
-      <<: *environment
+      <<: *realtime_environment
       MAOPOSE_BACKBONE_CAMERAS: "1"
       MAOPOSE_BACKEND: ${MAOPOSE_BACKEND:-sim}
     ports: ["9111:9100"]
   backbone-2:
     <<: *backbone
     environment:
-      <<: *environment
+      <<: *realtime_environment
       MAOPOSE_BACKBONE_CAMERAS: "2"
       MAOPOSE_BACKEND: ${MAOPOSE_BACKEND:-sim}
     ports: ["9112:9100"]
   backbone-3:
     <<: *backbone
     environment:
-      <<: *environment
+      <<: *realtime_environment
       MAOPOSE_BACKBONE_CAMERAS: "3"
       MAOPOSE_BACKEND: ${MAOPOSE_BACKEND:-sim}
     ports: ["9113:9100"]
   backbone-4:
     <<: *backbone
     environment:
-      <<: *environment
+      <<: *realtime_environment
       MAOPOSE_BACKBONE_CAMERAS: "4"
       MAOPOSE_BACKEND: ${MAOPOSE_BACKEND:-sim}
     ports: ["9114:9100"]
@@ -107,35 +113,35 @@ services:
     <<: *service
     command: ["python", "-m", "services.agent"]
     environment:
-      <<: *environment
+      <<: *realtime_environment
       MAOPOSE_AGENT: "0"
       MAOPOSE_POLICY: ${MAOPOSE_POLICY_CHECKPOINT:-models/maopose-5cam.pt}
     ports: ["9120:9100"]
   agent-1:
     <<: *agent
     environment:
-      <<: *environment
+      <<: *realtime_environment
       MAOPOSE_AGENT: "1"
       MAOPOSE_POLICY: ${MAOPOSE_POLICY_CHECKPOINT:-models/maopose-5cam.pt}
     ports: ["9121:9100"]
   agent-2:
     <<: *agent
     environment:
-      <<: *environment
+      <<: *realtime_environment
       MAOPOSE_AGENT: "2"
       MAOPOSE_POLICY: ${MAOPOSE_POLICY_CHECKPOINT:-models/maopose-5cam.pt}
     ports: ["9122:9100"]
   agent-3:
     <<: *agent
     environment:
-      <<: *environment
+      <<: *realtime_environment
       MAOPOSE_AGENT: "3"
       MAOPOSE_POLICY: ${MAOPOSE_POLICY_CHECKPOINT:-models/maopose-5cam.pt}
     ports: ["9123:9100"]
   agent-4:
     <<: *agent
     environment:
-      <<: *environment
+      <<: *realtime_environment
       MAOPOSE_AGENT: "4"
       MAOPOSE_POLICY: ${MAOPOSE_POLICY_CHECKPOINT:-models/maopose-5cam.pt}
     ports: ["9124:9100"]

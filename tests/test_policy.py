@@ -118,6 +118,35 @@ def test_training_writes_a_checkpoint_and_a_log_and_resumes(tmp_path):
     assert len(log) == 6 and log[-1].startswith("4,")
 
 
+def test_returns_are_discounted_and_several_rollouts_of_a_scene_lose_what_the_scene_gives():
+    from maopose.train.reinforce import normalised_returns
+
+    rng = np.random.default_rng(0)
+    actions_effect = rng.normal(size=(4, 4, 3)).astype(np.float32)  # 4 steps, 2 scenes x 2 rollouts, 3 agents
+    one = normalised_returns(np.ones((2, 1, 1), np.float32), 0.9)
+    assert one.shape == (2, 1, 1)  # a single env: normalised to 0
+    raw = np.zeros((3, 1, 3), np.float32)
+    raw[2, 0, 0] = raw[0, 0, 1] = 1.0  # agent 0 is rewarded at the last step, agent 1 at the first
+    discounted = np.array([[0.81, 1.0, 0.0], [0.9, 0.0, 0.0], [1.0, 0.0, 0.0]])[:, None]
+    expected = (discounted - discounted.mean(2, keepdims=True)) / discounted.std(2, keepdims=True)
+    np.testing.assert_allclose(normalised_returns(raw, 0.9), expected, atol=1e-5)
+    easy_scene = actions_effect + np.array([0, 0, 10, 10], np.float32)[None, :, None]  # scene 1 gives +10
+    np.testing.assert_allclose(normalised_returns(easy_scene, 0.9, 2), normalised_returns(actions_effect, 0.9, 2),
+                               atol=1e-5)
+    assert not np.allclose(normalised_returns(easy_scene, 0.9), normalised_returns(actions_effect, 0.9), atol=1e-2)
+
+
+def test_training_with_several_rollouts_per_scene_starts_them_alike(tmp_path):
+    from maopose.train.reinforce import make_env
+    args = _tiny(tmp_path, rollouts_per_scene=2)
+    from maopose import dome as dome_mod
+    env = make_env(args, [1000, 1001], dome_mod.from_spec("hd"), 6, rollouts_per_scene=2)
+    env.reset()
+    assert env.B == 4 and env.caches[0] is env.caches[1] and env.caches[1] is not env.caches[2]
+    np.testing.assert_array_equal(env.viewpoints[0], env.viewpoints[1])
+    assert math.isfinite(train(args))
+
+
 def test_training_that_goes_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     train(_tiny(tmp_path, iterations=2))
     good = (tmp_path / "m.pt").read_bytes()

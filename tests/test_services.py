@@ -180,6 +180,7 @@ def test_killed_backbone_costs_its_views_not_the_tick():
     (["--parity"], "--parity needs --frames"),
     (["--record", "/nonexistent/session.mcap"], "not a writable directory"),
     (["--agents-per-process", "0"], "--agents-per-process 0"),
+    (["--rt-priority", "100"], "--rt-priority 100: expected 1-99"),
 ])
 def test_up_refuses_bad_input_before_starting_anything(args, message, capsys):
     from maopose.cli import main
@@ -201,6 +202,50 @@ def test_low_latency_holds_the_pm_qos_request_for_the_run_and_says_when_it_canno
             pass
     with cpus_awake(False, str(tmp_path / "missing")):  # off: nothing is touched
         pass
+
+
+def test_a_service_runs_every_thread_under_sched_fifo_at_its_rt_priority_and_refuses_a_bad_one(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from maopose.errors import InputError
+    from maopose.realtime import check_realtime
+
+    bad = subprocess.run([sys.executable, "-m", "services.world", "--rt-priority", "120"], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.strip().splitlines() == \
+        ["world: error: --rt-priority 120: expected 1-99 (or 0: the normal scheduler)"]
+    try:
+        check_realtime(10)
+    except InputError as exc:
+        pytest.skip(f"this machine refuses SCHED_FIFO: {exc}")
+    log = tmp_path / "world.log"
+    with open(log, "w") as out:
+        world = subprocess.Popen([sys.executable, "-m", "services.world", "--rt-priority", "10", "--frames", "3"],
+                                 stdout=out, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        while "waiting for commits" not in log.read_text() and time.monotonic() < deadline:
+            assert world.poll() is None, log.read_text()
+            time.sleep(0.1)
+        threads = [int(t) for t in os.listdir(f"/proc/{world.pid}/task")]
+        assert len(threads) > 3  # Python's, numpy's and zenoh's
+        assert {os.sched_getscheduler(t) for t in threads} == {os.SCHED_FIFO}
+        assert {os.sched_getparam(t).sched_priority for t in threads} == {10}
+    finally:
+        world.send_signal(signal.SIGTERM)
+        assert world.wait(30) == 0
+
+
+def test_bench_host_measures_how_late_a_thread_wakes(capsys):
+    from maopose.cli import main
+    assert main(["bench", "host", "--seconds", "1", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    late = result["late_ms"]
+    assert result["wakeups"] > 100 and 0 <= late["p50"] <= late["p99"] <= late["p999"] <= late["max"]
+    assert result["stalls_over_20ms"] <= result["stalls_over_5ms"] <= result["wakeups"]
+    assert result["steal_s"] >= 0
 
 
 def test_bench_bus_times_rounds_of_five_real_queries(capsys):

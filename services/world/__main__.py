@@ -73,12 +73,12 @@ def capture(bus, world, exposures, tick, viewpoints, frames):
     capture_ns = now_ns()
     bus.telemetry.observe_stage("capture", stage_s)
     header = dict(tick=tick, capture_ns=capture_ns, stage_s=stage_s)
-    bus.put(bus.keys.truth, "truth", **header, joints_cm=np.where(valid[..., None], joints, 0.0), valid=valid)
-    for camera, vp in enumerate(viewpoints):
+    for camera, vp in enumerate(viewpoints):  # the frames first: the commit waits for them, not for the truth
         bus.put(bus.keys.frame(camera), "frame", **header, camera=camera, viewpoint=int(vp), seed=world.seed,
                 resolution_px=[int(x) for x in world.dome.resolution[vp]],
                 uv_px=np.where(in_view[camera, ..., None], uv[camera], 0.0), depth_cm=depth[camera],
                 in_view=in_view[camera], seen=seen[camera], valid=valid)
+    bus.put(bus.keys.truth, "truth", **header, joints_cm=np.where(valid[..., None], joints, 0.0), valid=valid)
 
 
 if __name__ == "__main__":

@@ -141,7 +141,7 @@ def bench_consensus(args):
 def bench_pipeline(args):
     """The whole stack (`maopose up`) for --seconds at --rate: the run's summary plus consensus_ms."""
     from .cli import _stack_options
-    from .stack import run
+    from .stack import rt_priority, run
 
     options = _stack_options(args)
     options.seconds = args.seconds or 30.0
@@ -150,6 +150,7 @@ def bench_pipeline(args):
         summary.pop(bulky)
     summary.update(cameras=options.cameras, people=options.people, requested_rate_hz=options.rate,
                    seconds=options.seconds, cpus=os.cpu_count(), low_latency=options.low_latency,
+                   rt_priority=rt_priority(options),
                    cameras_per_backbone=options.cameras_per_backbone, agents_per_process=options.agents_per_process)
     return summary
 
@@ -227,9 +228,41 @@ def _ask_in_turn(session, keys, rounds, gap_s):
     return {"round_ms": _percentiles_ms(whole), "get_ms": _percentiles_ms(gets)}
 
 
+def _steal_s():
+    """Time the hypervisor ran something else on this machine's CPUs (/proc/stat), in seconds."""
+    fields = open("/proc/stat").readline().split()
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
+def bench_host(args):
+    """The floor this machine sets under any tick: a thread that asks to wake every millisecond
+    (cyclictest's measurement) reports how late it woke, and /proc/stat how long the hypervisor
+    kept the CPUs. With --low-latency it runs as the tick's services then do (PM QoS, SCHED_FIFO)."""
+    from .realtime import cpus_awake, realtime_thread
+    from .stack import RT_PRIORITY
+
+    seconds = args.seconds or 30.0
+    period_s = 0.001
+    late = []
+    with cpus_awake(args.low_latency), realtime_thread(RT_PRIORITY if args.low_latency else 0):
+        steal_before, end = _steal_s(), time.monotonic() + seconds
+        while time.monotonic() < end:  # a loop of sleeps is the measurement itself
+            asked = time.monotonic()
+            time.sleep(period_s)
+            late.append(time.monotonic() - asked - period_s)
+        steal_s = _steal_s() - steal_before
+    late_ms = np.asarray(late) * 1e3
+    return {"seconds": seconds, "wakeups": len(late), "low_latency": args.low_latency, "cpus": os.cpu_count(),
+            "late_ms": {"p50": float(np.percentile(late_ms, 50)), "p99": float(np.percentile(late_ms, 99)),
+                        "p999": float(np.percentile(late_ms, 99.9)), "max": float(late_ms.max())},
+            "stalls_over_5ms": int((late_ms > 5).sum()), "stalls_over_20ms": int((late_ms > 20).sum()),
+            "steal_s": steal_s}
+
+
 def run(what, args):
     return {"fusion": bench_fusion, "env": bench_env, "consensus": bench_consensus,
-            "pipeline": bench_pipeline, "bus": bench_bus}[what](args)
+            "pipeline": bench_pipeline, "bus": bench_bus,
+            "host": bench_host}[what](args)
 
 
 def describe(what, result):
@@ -245,6 +278,12 @@ def describe(what, result):
         return "\n".join(f"{name}: round of {result['agents']} queries p50 {result[name]['round_ms']['p50']:.2f} ms "
                          f"p99 {result[name]['round_ms']['p99']:.2f} ms; one query p50 "
                          f"{result[name]['get_ms']['p50']:.2f} ms" for name in ("at_rate", "back_to_back"))
+    if what == "host":
+        late = result["late_ms"]
+        return (f"{result['wakeups']} wake-ups in {result['seconds']:.0f} s: late p50 {late['p50']:.3f} ms, p99 "
+                f"{late['p99']:.2f}, p99.9 {late['p999']:.2f}, max {late['max']:.1f} ms; {result['stalls_over_5ms']} "
+                f"stalls over 5 ms, {result['stalls_over_20ms']} over 20 ms; stolen by the hypervisor "
+                f"{result['steal_s']:.2f} s")
     if what == "pipeline":
         lat = result["latency_ms"]["capture_to_commit"]
         return (f"{result['ticks']} ticks at {result['rate_hz']:.2f} Hz; capture->commit p50 {lat['p50']:.2f} ms "

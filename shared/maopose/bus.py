@@ -14,11 +14,14 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
 import zenoh
 
 from . import schema
+from .errors import InputError
 from .keys import DEFAULT_PREFIX, Keys
+from .realtime import run_realtime
 from .telemetry import Telemetry
 
 
@@ -40,6 +43,9 @@ def add_bus_args(parser):
     g.add_argument("--metrics-port", type=int, default=int(env("METRICS_PORT", "-1")),
                    help="serve Prometheus metrics on this port; 0 picks one, -1 none (env MAOPOSE_METRICS_PORT)")
     g.add_argument("--log-level", default=env("LOG_LEVEL", "INFO"))
+    g.add_argument("--rt-priority", type=int, default=int(env("RT_PRIORITY", "0")),
+                   help="run under SCHED_FIFO at this priority, 1-99 (needs CAP_SYS_NICE); 0: the normal "
+                        "scheduler (env MAOPOSE_RT_PRIORITY)")
     return parser
 
 
@@ -72,6 +78,7 @@ class Bus:
     def __init__(self, service, ident, args, tx_queue=None, block=False):
         """`block`: a put waits for room instead of dropping (a replay, which must lose nothing,
         rather than a live service, which must never wait)."""
+        run_realtime(getattr(args, "rt_priority", 0))  # first: the threads started below inherit it
         logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                             format=f"%(asctime)s {service}[{ident}] %(levelname)s %(message)s")
         self.log = logging.getLogger(f"{service}.{ident}")
@@ -220,6 +227,10 @@ def run_service(main):
     exit with code 1 (zenoh's threads would otherwise keep a broken service half alive)."""
     try:
         main()
+    except InputError as exc:  # bad flags or environment: one line, as the CLI says it
+        sys.stderr.write(f"{Path(sys.argv[0]).parent.name}: error: {exc}\n")
+        sys.stderr.flush()
+        os._exit(2)
     except Exception:
         logging.getLogger("maopose").exception("the service failed")
         logging.shutdown()

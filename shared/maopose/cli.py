@@ -104,6 +104,7 @@ def _stack_options(args):
                         fusion_deadline_ms=args.fusion_deadline_ms, record=args.record, live=args.live,
                         live_port=args.live_port, cameras_per_backbone=args.cameras_per_backbone,
                         agents_per_process=args.agents_per_process, low_latency=args.low_latency,
+                        rt_priority=args.rt_priority,
                         zenoh_mode=args.zenoh_mode)
 
 
@@ -178,7 +179,11 @@ def _add_stack_args(p):
     p.add_argument("--cameras-per-backbone", type=int, default=1, help="cameras served by one backbone process")
     p.add_argument("--agents-per-process", type=int, default=1, help="agents served by one agent process")
     p.add_argument("--low-latency", action="store_true",
-                   help="keep the CPUs out of idle states during the run (Linux PM QoS; needs root)")
+                   help="keep the CPUs out of idle states during the run (Linux PM QoS) and run world, "
+                        "backbones, agents and coordinator under SCHED_FIFO (needs root)")
+    p.add_argument("--rt-priority", type=int, default=None,
+                   help="SCHED_FIFO priority of world, backbones, agents and coordinator, 1-99; 0: the normal "
+                        "scheduler (default: 10 with --low-latency, else 0)")
     p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"),
                    help="services join the bus as peers (default) or as clients of this process's router")
     p.add_argument("--record", metavar="FILE.mcap", help="record the session to this MCAP file")
@@ -314,8 +319,8 @@ def build_parser():
     add_bus_args(p)  # --prefix: the prefix published under (the recorded one is replaced)
     p.set_defaults(func=_cmd_replay)
 
-    p = sub.add_parser("bench", help="benchmarks: fusion | env | consensus | bus | pipeline")
-    p.add_argument("what", choices=("fusion", "env", "consensus", "bus", "pipeline"))
+    p = sub.add_parser("bench", help="benchmarks: fusion | env | consensus | bus | pipeline | host")
+    p.add_argument("what", choices=("fusion", "env", "consensus", "bus", "pipeline", "host"))
     p.add_argument("--json", action="store_true", help="print the JSON result")
     p.add_argument("--out", help="also write the JSON here")
     p.add_argument("--repeats", type=int, default=300)

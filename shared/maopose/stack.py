@@ -24,10 +24,21 @@ from types import SimpleNamespace
 import numpy as np
 
 from .errors import InputError
-from .realtime import cpus_awake
+from .realtime import check_realtime, cpus_awake
 
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
 STALL_S = 10.0  # no commit for this long: a run is stuck, not slow
+# --low-latency: the services a tick's commit waits for run under SCHED_FIFO (realtime.py); fusion
+# and the recorder, which the commit does not wait for, stay under the normal scheduler (making
+# fusion real-time too measured worse: it then competes with the agents)
+REALTIME_SERVICES = ("world", "backbone", "agent", "coordinator")
+RT_PRIORITY = 10
+
+
+def rt_priority(options):
+    if options.rt_priority is not None:
+        return options.rt_priority
+    return RT_PRIORITY if options.low_latency else 0
 STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "consensus", "fusion")
 
 
@@ -55,6 +66,7 @@ class StackOptions:
     cameras_per_backbone: int = 1  # several cameras in one backbone process
     agents_per_process: int = 1    # several agents in one agent process
     low_latency: bool = False      # keep the CPUs out of idle states during the run (realtime.py)
+    rt_priority: int = None        # SCHED_FIFO priority of REALTIME_SERVICES; None: RT_PRIORITY with low_latency
     zenoh_mode: str = "peer"       # how the services join the bus: peer or client (of this router)
 
 
@@ -228,6 +240,8 @@ class Stack:
 
     def spawn(self, name, module, args):
         argv = [sys.executable, "-m", f"services.{module}"] + self.bus_args(name) + args
+        if rt_priority(self.o) and module in REALTIME_SERVICES:
+            argv += ["--rt-priority", str(rt_priority(self.o))]
         self.commands[name] = argv
         self.start(name)
 
@@ -328,6 +342,7 @@ def validate(options, policy):
         raise InputError(f"--zenoh-mode {options.zenoh_mode!r}: expected peer or client")
     if options.frames is not None and options.frames < 1:
         raise InputError(f"--frames {options.frames}: expected at least 1")
+    check_realtime(rt_priority(options))
     planner = make_planner(policy)
     if hasattr(planner, "check"):
         planner.check(dome, options.cameras)

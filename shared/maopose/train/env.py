@@ -44,18 +44,21 @@ class _SceneCache:
 
 class BatchedEnv:
     def __init__(self, worlds, n_cameras, fusion=FusionConfig(), seed=0, reward="visibility",
-                 movement=False, episode_steps=None):
-        """worlds: one World per environment, all on the same dome with the same number of people.
+                 movement=False, episode_steps=None, rollouts_per_scene=1):
+        """worlds: one World per scene, all on the same dome with the same number of people.
         reward: visibility (self-supervised Q) or supervised (1 - MPJPE / 200 mm); movement: add the
-        movement penalty; episode_steps: episodes of this many steps from a random start frame."""
+        movement penalty; episode_steps: episodes of this many steps from a random start frame;
+        rollouts_per_scene: K environments per scene (env b plays scene b // K) that start an
+        episode alike, so that a trainer can compare their returns with each other."""
         self.worlds, self.n = worlds, n_cameras
         self.dome = worlds[0].dome
         self.dome.check_cameras(n_cameras)
-        self.B = len(worlds)
+        self.K = rollouts_per_scene
+        self.B = len(worlds) * self.K
         self.fusion = fusion
         self.reward_kind, self.movement, self.episode_steps = reward, movement, episode_steps
         self.rng = np.random.default_rng(seed)
-        self.caches = [_SceneCache(w, fusion.min_confidence) for w in worlds]
+        self.caches = [cache for w in worlds for cache in [_SceneCache(w, fusion.min_confidence)] * self.K]
         self.cams = Cameras.from_dome(self.dome, np.arange(self.dome.size))
         self.feature_shape = features.feature_shape(tuple(self.dome.resolution[0]))
         self.frames = min(w.frames for w in worlds)
@@ -63,14 +66,16 @@ class BatchedEnv:
     # --- the episode -------------------------------------------------------------------------------
     def reset(self, viewpoints=None, start=None):
         """Start an episode at frame `start` (0, or random when episodes are shorter than the scenes)
-        with the cameras at `viewpoints` (B, N), or at random distinct ones."""
+        with the cameras at `viewpoints` (B, N), or at random distinct ones (the same in the K
+        rollouts of a scene)."""
         if start is None:
             last = self.frames - 1 - (self.episode_steps or self.frames)
             start = int(self.rng.integers(0, last + 1)) if last > 0 else 0
         self.t = self.start = start
         self.recon = Reconstructor(self.fusion, self.worlds[0].people.fps)
         if viewpoints is None:
-            viewpoints = np.stack([self.rng.choice(self.dome.size, self.n, replace=False) for _ in range(self.B)])
+            viewpoints = np.stack([self.rng.choice(self.dome.size, self.n, replace=False)
+                                   for _ in range(self.B // self.K)]).repeat(self.K, axis=0)
         self.viewpoints = np.asarray(viewpoints)
         self._capture()
         return self._observation(first=True)

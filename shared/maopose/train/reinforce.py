@@ -46,6 +46,9 @@ class Args:
     """hd | vga | WxH"""
     train_scenes: int = 12
     """training scenes (seeds 1000, 1001, ...)"""
+    rollouts_per_scene: int = 1
+    """episodes per training scene and update, from the same start; with 2 or more, a return is
+    compared with the other rollouts of its scene (a per-scene baseline) before normalising"""
     val_scenes: int = 4
     """validation scenes for early stopping (seeds 2000, ...)"""
     frames: int = 200
@@ -90,16 +93,32 @@ class Args:
     """continue from <out>.last"""
 
 
+def normalised_returns(rewards, gamma, rollouts_per_scene=1):
+    """(T, B, N) rewards -> discounted returns normalised per step over envs and agents. With K > 1
+    rollouts per scene (env b plays scene b // K), each return first loses its scene's mean at that
+    step: what the scene gives whatever the agents do is no signal about their actions."""
+    returns = np.zeros_like(rewards, dtype=np.float32)
+    running = np.zeros(rewards.shape[1:], np.float32)
+    for t in reversed(range(len(rewards))):
+        running = rewards[t] + gamma * running
+        returns[t] = running
+    if rollouts_per_scene > 1:
+        T, B, N = returns.shape
+        per_scene = returns.reshape(T, B // rollouts_per_scene, rollouts_per_scene, N)
+        returns = (per_scene - per_scene.mean(2, keepdims=True)).reshape(T, B, N)
+    return (returns - returns.mean((1, 2), keepdims=True)) / (returns.std((1, 2), keepdims=True) + 1e-6)
+
+
 def kappa_at(args, iteration):
     return (min(args.kappa_az + args.kappa_az_rate * iteration, args.kappa_max),
             min(args.kappa_el + args.kappa_el_rate * iteration, args.kappa_max))
 
 
-def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=False):
+def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=False, rollouts_per_scene=1):
     worlds = [make_world(EvalSettings(scene=args.scene, frames=args.frames, fps=args.fps), seed=s, dome=dome)
               for s in seeds]
     return BatchedEnv(worlds, args.cameras, seed=seeds[0], reward=reward, movement=movement,
-                      episode_steps=episode_steps)
+                      episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene)
 
 
 def policy_meta(args, dome, variant, shared, prophet, command):
@@ -139,7 +158,10 @@ def train(args, command=None):
     last_path = out.with_suffix(out.suffix + ".last")
 
     t_build = time.perf_counter()
-    env = make_env(args, list(range(1000, 1000 + args.train_scenes)), dome, args.episode_steps, reward, movement)
+    if args.rollouts_per_scene < 1:
+        raise InputError(f"--rollouts-per-scene {args.rollouts_per_scene}: expected at least 1")
+    env = make_env(args, list(range(1000, 1000 + args.train_scenes)), dome, args.episode_steps, reward, movement,
+                   args.rollouts_per_scene)
     val_env = make_env(args, list(range(2000, 2000 + args.val_scenes)), dome, None, reward, movement)
     print(f"scenes built in {time.perf_counter() - t_build:.0f} s", file=sys.stderr)
 
@@ -187,13 +209,8 @@ def train(args, command=None):
         env_steps += steps * env.B
         sps = steps * env.B / (time.perf_counter() - t_collect)
 
-        # 2. Discounted returns, normalised per step over scenes and agents.
-        returns = np.zeros((steps, env.B, args.cameras), np.float32)
-        running = np.zeros((env.B, args.cameras), np.float32)
-        for t in reversed(range(steps)):
-            running = rewards[t] + args.gamma * running
-            returns[t] = running
-        returns = (returns - returns.mean((1, 2), keepdims=True)) / (returns.std((1, 2), keepdims=True) + 1e-6)
+        # 2. Discounted returns, compared within each scene's rollouts, normalised per step.
+        returns = normalised_returns(np.stack(rewards), args.gamma, env.K)
 
         # 3. Policy gradient step (with Prophet: its value is the baseline, and it learns the next
         #    reward and the next state).
