@@ -179,11 +179,11 @@ def _add_stack_args(p):
     p.add_argument("--cameras-per-backbone", type=int, default=1, help="cameras served by one backbone process")
     p.add_argument("--agents-per-process", type=int, default=1, help="agents served by one agent process")
     p.add_argument("--low-latency", action="store_true",
-                   help="keep the CPUs out of idle states during the run (Linux PM QoS) and run world, "
-                        "backbones, agents and coordinator under SCHED_FIFO (needs root)")
+                   help="keep the CPUs out of idle states during the run (Linux PM QoS) and, at a clocked "
+                        "rate, run world, backbones, agents and coordinator under SCHED_FIFO (needs root)")
     p.add_argument("--rt-priority", type=int, default=None,
                    help="SCHED_FIFO priority of world, backbones, agents and coordinator, 1-99; 0: the normal "
-                        "scheduler (default: 10 with --low-latency, else 0)")
+                        "scheduler (default: 10 with --low-latency at a --rate above 0, else 0)")
     p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"),
                    help="services join the bus as peers (default) or as clients of this process's router")
     p.add_argument("--record", metavar="FILE.mcap", help="record the session to this MCAP file")

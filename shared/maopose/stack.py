@@ -36,9 +36,12 @@ RT_PRIORITY = 10
 
 
 def rt_priority(options):
+    """The SCHED_FIFO priority of REALTIME_SERVICES: as asked, else RT_PRIORITY with --low-latency at
+    a clocked rate. Free-running, the tick's services never sleep and under SCHED_FIFO leave fusion
+    nothing (measured: 61 ticks/s with 3D poses 4 s behind), so --rate 0 keeps the normal scheduler."""
     if options.rt_priority is not None:
         return options.rt_priority
-    return RT_PRIORITY if options.low_latency else 0
+    return RT_PRIORITY if options.low_latency and options.rate > 0 else 0
 STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "consensus", "fusion")
 
 
@@ -66,7 +69,7 @@ class StackOptions:
     cameras_per_backbone: int = 1  # several cameras in one backbone process
     agents_per_process: int = 1    # several agents in one agent process
     low_latency: bool = False      # keep the CPUs out of idle states during the run (realtime.py)
-    rt_priority: int = None        # SCHED_FIFO priority of REALTIME_SERVICES; None: RT_PRIORITY with low_latency
+    rt_priority: int = None        # SCHED_FIFO priority of REALTIME_SERVICES; None: see rt_priority()
     zenoh_mode: str = "peer"       # how the services join the bus: peer or client (of this router)
 
 
