@@ -5,6 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
 PROMETHEUS := $(VENV)/opt/prometheus/usr/bin/prometheus
+FOXGLOVE_DECODE := $(VENV)/opt/foxglove-decode/node_modules/.package-lock.json
 
 .PHONY: up demo test bench clean
 
@@ -30,7 +31,15 @@ $(PROMETHEUS): | $(STAMP)
 	  { apt-get download prometheus 2>/dev/null || { apt-get update -qq && apt-get download prometheus; }; } && \
 	  dpkg -x prometheus_*.deb prometheus && rm -f prometheus_*.deb; fi
 
-test: $(STAMP) $(PROMETHEUS)
+# A recorded session is also read by the JavaScript libraries the Foxglove app reads MCAP with
+# (deploy/foxglove/decode), installed here where npm is; without npm that test is skipped.
+$(FOXGLOVE_DECODE): deploy/foxglove/decode/package-lock.json | $(STAMP)
+	@if command -v npm >/dev/null; then mkdir -p $(VENV)/opt/foxglove-decode && \
+	  cp deploy/foxglove/decode/package.json deploy/foxglove/decode/package-lock.json $(VENV)/opt/foxglove-decode/ && \
+	  npm ci --prefix $(VENV)/opt/foxglove-decode --ignore-scripts --no-audit --no-fund --loglevel=error; \
+	else echo "npm not found: the test that reads a session with Foxglove's libraries will be skipped"; fi
+
+test: $(STAMP) $(PROMETHEUS) $(FOXGLOVE_DECODE)
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)

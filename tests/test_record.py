@@ -2,8 +2,10 @@
 zenoh and fused again; the live Foxglove server; bad files; a recorder killed, and one whose disk fills."""
 
 import json
+import os
 import re
 import resource
+import shutil
 import signal
 import subprocess
 import sys
@@ -111,6 +113,28 @@ def test_the_drawn_channels_decode_with_their_schemas_into_skeletons_cameras_and
     assert calibration.width == 1920 and len(keypoints.points) > 0
     inside = [0 <= p.x <= 1920 and 0 <= p.y <= 1080 for a in keypoints.points for p in a.points]
     assert sum(inside) >= 0.9 * len(inside)  # pixels of the image (detector noise may step over its edge)
+
+
+FOXGLOVE_DECODE = Path(__file__).resolve().parents[1] / "deploy" / "foxglove" / "decode"
+FOXGLOVE_MODULES = Path(__file__).resolve().parents[1] / ".venv" / "opt" / "foxglove-decode" / "node_modules"
+
+
+def test_the_session_reads_with_the_javascript_libraries_of_the_foxglove_app(recorded):
+    path, _, _ = recorded
+    node = shutil.which("node")
+    if node is None or not FOXGLOVE_MODULES.is_dir():
+        pytest.skip("needs node and the npm packages `make test` installs from deploy/foxglove/decode")
+    out = subprocess.run([node, str(FOXGLOVE_DECODE / "decode.js"), str(path)], capture_output=True, text=True,
+                         timeout=120, env={**os.environ, "NODE_PATH": str(FOXGLOVE_MODULES)})
+    assert out.returncode == 0, out.stderr
+    topics = json.loads(out.stdout)
+    python_view = {c["topic"]: (c["schema"], c["encoding"], c["messages"]) for c in inspect_session(path)["channels"]}
+    assert {t: (v["schema"], v["encoding"], v["messages"]) for t, v in topics.items()} == python_view
+    assert topics["/pose3d"]["lines"] >= 7 * (FRAMES - 1) and topics["/pose3d"]["spheres"] >= 10 * 7 * (FRAMES - 1)
+    assert topics["/cameras"]["lines"] >= 5 * FRAMES            # a frustum per camera per tick
+    assert topics["/dome"]["spheres"] >= 31                     # every HD viewpoint
+    assert topics["/tf"]["child_frames"] == [f"camera_{i}" for i in range(5)] + ["dome"]
+    assert all(topics[f"/camera_{i}/keypoints"]["points"] > 0 for i in range(5))
 
 
 def test_fusion_on_the_recorded_2d_poses_gives_the_recorded_3d_poses(recorded):
