@@ -28,6 +28,7 @@ from .realtime import check_realtime, cpus_awake
 
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
 STALL_S = 10.0  # no commit for this long: a run is stuck, not slow
+STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "consensus", "fusion")
 # --low-latency: the services a tick's commit waits for run under SCHED_FIFO (realtime.py); fusion
 # and the recorder, which the commit does not wait for, stay under the normal scheduler (making
 # fusion real-time too measured worse: it then competes with the agents)
@@ -42,7 +43,6 @@ def rt_priority(options):
     if options.rt_priority is not None:
         return options.rt_priority
     return RT_PRIORITY if options.low_latency and options.rate > 0 else 0
-STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "consensus", "fusion")
 
 
 @dataclass
