@@ -36,7 +36,8 @@ $(PROMETHEUS): | $(STAMP)
 $(FOXGLOVE_DECODE): deploy/foxglove/decode/package-lock.json | $(STAMP)
 	@if command -v npm >/dev/null; then mkdir -p $(VENV)/opt/foxglove-decode && \
 	  cp deploy/foxglove/decode/package.json deploy/foxglove/decode/package-lock.json $(VENV)/opt/foxglove-decode/ && \
-	  npm ci --prefix $(VENV)/opt/foxglove-decode --ignore-scripts --no-audit --no-fund --loglevel=error; \
+	  { npm ci --prefix $(VENV)/opt/foxglove-decode --ignore-scripts --no-audit --no-fund --loglevel=error || \
+	    { rm -rf $(VENV)/opt/foxglove-decode/node_modules; echo "npm ci failed: that test will be skipped"; }; }; \
 	else echo "npm not found: the test that reads a session with Foxglove's libraries will be skipped"; fi
 
 test: $(STAMP) $(PROMETHEUS) $(FOXGLOVE_DECODE)
