@@ -110,3 +110,24 @@ def test_feature_maps_have_the_declared_shape_and_peaks(hd_dome):
     x, y = o.detections[0, p, 0, :2] / (1920 / features.INPUT_WIDTH_PX * features.STRIDE) - 0.5
     assert f[0, 0, int(round(y)), int(round(x))] > 0.5
     assert f[:, -2].max() > 0 and f[:, -1].max() > 0  # skeleton and occlusion cue drawn
+
+
+def test_sim_backbone_sees_what_the_world_sees(hd_dome):
+    from maopose.backbones import make_backend
+    people = make_people("mafia", 30, people=5, seed=3)
+    world = World(people, hd_dome, seed=4, cache=False)
+    backend = make_backend("sim")
+    viewpoints = [3, 11, 20]
+    uv, depth, in_view, seen = world.capture(5, viewpoints)
+    for c, vp in enumerate(viewpoints):
+        frame = dict(tick=5, camera=c, viewpoint=vp, seed=4, resolution_px=list(hd_dome.resolution[vp]),
+                     uv_px=uv[c], depth_cm=depth[c], in_view=in_view[c], seen=seen[c], valid=people.valid[5])
+        out = backend.infer(frame)
+        observed = world.observe(5, [vp])
+        detected = np.isfinite(observed.detections[0, ..., 0]).any(-1)
+        np.testing.assert_array_equal(out.people, observed.detections[0][detected])
+        np.testing.assert_array_equal(out.ids, np.flatnonzero(detected))
+        assert out.id_space == 5 and out.n_people == detected.sum() > 0
+        rendered = features.render(observed.detections, observed.depth_cm, tuple(hd_dome.resolution[vp]))[0]
+        np.testing.assert_array_equal(out.feature, rendered.astype(np.float16))
+        assert out.feature.shape == backend.feature_shape(hd_dome.resolution[vp]) and out.feature.max() > 0
