@@ -50,6 +50,18 @@ def test_parity_holds_with_every_camera_in_one_backbone_and_one_agent_process_as
     assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
 
 
+def test_fusion_waits_for_a_ticks_views_until_its_deadline_even_when_the_next_tick_has_begun():
+    from services.fusion.__main__ import due_ticks
+    views = {3: {0: "v", 1: "v"}, 4: {0: "v"}, 5: {0: "v", 1: "v", 2: "v"}}  # tick 3 lacks camera 2
+    capture_ns = {3: 300, 4: 400, 5: 500}
+    everyone = {0, 1, 2}
+    assert due_ticks(views, capture_ns, 2, everyone, captured_before_ns=0) == []
+    assert due_ticks(views, capture_ns, 2, {0, 1}, captured_before_ns=0) == [3]      # camera 2's backbone left
+    assert due_ticks(views, capture_ns, 2, everyone, captured_before_ns=301) == [3]  # tick 3's deadline passed
+    assert due_ticks(views, capture_ns, 2, everyone, captured_before_ns=401) == [3, 4, 5]  # 5 is whole
+    assert due_ticks(views, capture_ns, 3, everyone, captured_before_ns=401) == [4, 5]
+
+
 def metric(text, name, **labels):
     from prometheus_client.parser import text_string_to_metric_families
     total = 0.0

@@ -62,18 +62,12 @@ def main(argv=None):
     while not stop.is_set():
         with pending.cond:
             pending.cond.wait(0.005)
-            ticks = sorted(t for t in pending.views if t > last_fused)
-            due = []
-            for t in ticks:
-                with lock:
-                    expected = set(range(args.cameras)) - gone
-                complete = expected <= set(pending.views[t]) and pending.views[t]
-                late = now_ns() > pending.capture_ns[t] + args.deadline_ms * 1e6
-                if complete or late or t < ticks[-1]:
-                    due.append((t, pending.views.pop(t)))
-                    pending.capture_ns.pop(t, None)
-                else:
-                    break
+            with lock:
+                expected = set(range(args.cameras)) - gone
+            due = [(t, pending.views.pop(t)) for t in due_ticks(pending.views, pending.capture_ns, last_fused,
+                                                                  expected, now_ns() - args.deadline_ms * 1e6)]
+            for t, _ in due:
+                pending.capture_ns.pop(t, None)
             for old in [t for t in pending.views if t <= last_fused]:  # views that came after their tick was fused
                 bus.telemetry.late_messages.labels(key=bus.keys.pose2d()).inc(len(pending.views.pop(old)))
                 pending.capture_ns.pop(old, None)
@@ -91,6 +85,20 @@ def main(argv=None):
             estimates[t] = fuse(bus, recon, dome, t, views)
             last_fused = t
     bus.close()
+
+
+def due_ticks(views, capture_ns, last_fused, expected, captured_before_ns):
+    """The ticks after `last_fused` to fuse now, in order: each has a view from every `expected`
+    camera or was captured before `captured_before_ns` (its deadline passed); the first tick that
+    is neither holds back the later ones. A later tick's views do not make a tick due: views from
+    different backbones may arrive out of order (free-running, the next tick's first view can come
+    before this tick's last)."""
+    due = []
+    for t in sorted(t for t in views if t > last_fused):
+        if not (views[t] and expected <= set(views[t])) and capture_ns[t] >= captured_before_ns:
+            break
+        due.append(t)
+    return due
 
 
 def fuse(bus, recon, dome, tick, views):
