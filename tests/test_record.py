@@ -41,7 +41,7 @@ def watch_live(port, seen):
     with ws:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and "data" not in seen:
-            try:  # channels are advertised at the first tick, which may be many seconds away
+            try:  # channels are advertised at once, data comes from the first tick (seconds away)
                 message = ws.recv(timeout=1)
             except TimeoutError:
                 continue

@@ -18,7 +18,7 @@ from prometheus_client import Counter, Gauge
 from maopose.bus import Bus, env, now_ns, run_service, stop_event
 from maopose.node import add_fusion_args, dome_of, parser
 from maopose.record.live import LiveView
-from maopose.record.scene import TOPIC_STATS, SceneDrawer
+from maopose.record.scene import TOPIC_STATS, SceneDrawer, drawn_topics
 from maopose.record.session import RecordingError, SessionWriter
 from maopose.schema import SCHEMA_VERSION, BadMessage, decode
 
@@ -97,7 +97,7 @@ def main(argv=None):
     stop = stop_event()
     session = Recording(session_path(args.out), session_metadata(args), args.chunk_size_kb * 1024, bus.log,
                         recording, written)
-    live = LiveView(args.live_host, args.live_port) if args.live else None
+    live = LiveView(args.live_host, args.live_port, drawn_topics(args.cameras)) if args.live else None
     if live:
         bus.log.info("live Foxglove view on ws://%s:%d", args.live_host, live.port)
     pending = queue.Queue(maxsize=args.queue_limit)

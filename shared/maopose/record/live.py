@@ -4,19 +4,26 @@ import foxglove
 
 
 class LiveView:
-    def __init__(self, host="127.0.0.1", port=8765):
+    def __init__(self, host="127.0.0.1", port=8765, topics=()):
+        """`topics`: (topic, message type) pairs advertised from the start; others when first logged."""
         self.context = foxglove.Context()  # our own: nothing else logs to this server
         self.server = foxglove.start_server(name="maopose", host=host, port=port, context=self.context)
         self.port = self.server.port
         self.channels = {}
+        for topic, kind in topics:
+            self._channel(topic, kind)
 
-    def log(self, topic, message, log_ns):
+    def _channel(self, topic, kind):
         channel = self.channels.get(topic)
         if channel is None:
-            s = type(message).get_schema()
+            s = kind.get_schema()
             channel = self.channels[topic] = foxglove.Channel(
                 topic, schema=foxglove.Schema(name=s.name, encoding=s.encoding, data=bytes(s.data)),
                 message_encoding="protobuf", context=self.context)
+        return channel
+
+    def log(self, topic, message, log_ns):
+        channel = self._channel(topic, type(message))
         if channel.has_sinks():  # encode only while someone watches
             channel.log(message.encode(), log_time=log_ns)
 

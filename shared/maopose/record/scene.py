@@ -25,6 +25,15 @@ TOPIC_DOME, TOPIC_TF, TOPIC_CAMERAS = "/dome", "/tf", "/cameras"
 TOPIC_POSE3D, TOPIC_TRUTH, TOPIC_STATS = "/pose3d", "/truth", "/stats"
 
 
+def drawn_topics(cameras):
+    """Every drawn topic of a run with `cameras` cameras and its message type (not /stats, JSON):
+    a live view declares them all before the first tick, so a viewer can subscribe at once."""
+    per_camera = [(topic(c), kind) for c in range(cameras)
+                  for topic, kind in ((keypoints_topic, fg.ImageAnnotations), (calibration_topic, fg.CameraCalibration))]
+    return [(TOPIC_TF, fg.FrameTransform), (TOPIC_DOME, fg.SceneUpdate), (TOPIC_CAMERAS, fg.SceneUpdate),
+            (TOPIC_POSE3D, fg.SceneUpdate), (TOPIC_TRUTH, fg.SceneUpdate)] + per_camera
+
+
 def camera_frame(camera):
     return f"camera_{camera}"
 
