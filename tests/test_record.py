@@ -20,6 +20,7 @@ from websockets.sync.client import connect
 from maopose.bus import zenoh_config
 from maopose.record.inspect import inspect_session
 from maopose.record.replay import fusion_only
+from maopose.record.scene import drawn_topics
 from maopose.record.session import Session
 from maopose.stack import StackOptions, free_port, run
 
@@ -170,10 +171,14 @@ def test_replay_puts_every_message_back_on_the_bus_in_order_and_on_time(recorded
 
 
 def test_the_live_view_serves_the_drawn_channels(recorded):
-    _, _, live = recorded
+    path, _, live = recorded
     assert live.get("data") == 1, live
     for topic, schema_name in DRAWN.items():
         assert live["topics"].get(topic) == schema_name
+    # advertised from the start: every channel the recording draws, with the same schema
+    drawn = {m.topic: m.schema for m in Session(path).messages() if m.encoding == "protobuf"}
+    assert {t: kind.get_schema().name for t, kind in drawn_topics(5)} == drawn == {
+        t: live["topics"][t] for t in drawn}
 
 
 @pytest.mark.parametrize("damage", ["empty", "not-mcap", "truncated"])
