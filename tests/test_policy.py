@@ -147,6 +147,19 @@ def test_training_with_several_rollouts_per_scene_starts_them_alike(tmp_path):
     assert math.isfinite(train(args))
 
 
+def test_training_on_a_list_of_scenes_alternates_them_with_one_people_count(tmp_path):
+    from maopose import dome as dome_mod
+    from maopose.train.reinforce import make_env
+    from maopose.world.scenes import make_people
+
+    hd = dome_mod.from_spec("hd")
+    with pytest.raises(InputError, match="needs --people"):
+        make_env(_tiny(tmp_path, scene="mafia,walk"), [1000, 1001], hd, 6)
+    env = make_env(_tiny(tmp_path, scene="mafia,walk", people=4), [1000, 1001, 1002], hd, 6)
+    for cache, scene, seed in zip(env.caches, ["mafia", "walk", "mafia"], [1000, 1001, 1002]):
+        np.testing.assert_array_equal(cache.truth, make_people(scene, 16, people=4, seed=seed).joints_cm)
+
+
 def test_training_that_goes_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     train(_tiny(tmp_path, iterations=2))
     good = (tmp_path / "m.pt").read_bytes()
@@ -173,11 +186,15 @@ def test_trained_agents_and_actor_evaluate_from_the_command_line(tmp_path):
 def test_report_writes_results_and_model_cards(tmp_path):
     models = tmp_path / "models"
     train(_tiny(tmp_path, out=str(models / "maopose-5cam.pt"), cameras=5))
+    train(_tiny(tmp_path, out=str(models / "maopose-3cam.pt"), cameras=3))
     from maopose.cli import make_planner
     from maopose.report import build
     build(make_planner, models, tmp_path / "RESULTS.md", tmp_path / "plots", cameras=5, frames=4, seeds=1, jobs=1)
     text = (tmp_path / "RESULTS.md").read_text()
     assert "Table 3 analogue" in text and "| maopose |" in text and "| greedy |" in text
+    by_count = text.split("by camera count")[1].split("##")[0]
+    assert "| 3 cameras | 5 cameras |" in by_count and by_count.count("|") > 5 * 3
+    assert "| mafia |" in (models / "maopose-3cam.md").read_text()
     card = (models / "maopose-5cam.md").read_text()
     assert "training on this project" in card and "the run stopped after" in card and "| mafia |" in card
     assert (tmp_path / "plots" / "haggling-5cam.png").exists()

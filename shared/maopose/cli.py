@@ -89,7 +89,7 @@ def _cmd_report(args):
 
     with tqdm(desc="episodes", file=sys.stderr, disable=args.quiet or None) as bar:
         report.build(make_planner, args.models, args.out, args.plots, args.cameras, args.frames, args.seeds,
-                     args.jobs, bar, command_line())
+                     args.jobs, bar, command_line(), args.sweep)
     print(open(args.out).read())
     return 0
 
@@ -287,6 +287,8 @@ def build_parser():
     p.add_argument("--out", default="RESULTS.md")
     p.add_argument("--plots", default="docs/results")
     p.add_argument("--cameras", type=int, default=5)
+    p.add_argument("--sweep", type=int, nargs="*", default=None,
+                   help="camera counts for the by-count table (default: every count with a maopose-<N>cam.pt)")
     p.add_argument("--frames", type=int, default=200)
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)

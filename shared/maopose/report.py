@@ -5,6 +5,7 @@ ultimatum and haggling are never trained on at all, as in the paper.
 """
 
 import json
+import re
 from pathlib import Path
 
 from .evaluate import EvalSettings, evaluate, plot
@@ -30,18 +31,38 @@ def _fmt(cell):
     return f"{cell['mean']:.2f} ({cell['std']:.2f})"
 
 
+def sweep_counts(models_dir, cameras):
+    """Camera counts other than `cameras` with a shipped `maopose-<N>cam.pt`, for the sweep table."""
+    found = (re.fullmatch(r"maopose-(\d+)cam", p.stem) for p in Path(models_dir).glob("maopose-*cam.pt"))
+    return sorted(n for n in (int(m[1]) for m in found if m) if n != cameras)
+
+
+def evaluate_scenes(make_planner, policies, cameras, frames, seeds, jobs, progress):
+    """Rows of every policy on held-out seeds of each scene, and the episodes, by scene."""
+    rows, episodes = {}, {}
+    for scene in SCENES:
+        settings = EvalSettings(scene=scene, cameras=(cameras,), frames=frames, seeds=seeds, seed_base=0, policies=policies)
+        episodes[scene], rows[scene] = evaluate(settings, make_planner, jobs=jobs, progress=progress)
+    return rows, episodes
+
+
+def scene_mean(rows, policy, metric="mpjpe_mm"):
+    return sum(next(r for r in rows[s] if r["policy"] == policy)[metric]["mean"] for s in SCENES) / len(SCENES)
+
+
 def build(make_planner, models_dir="models", out="RESULTS.md", plots_dir="docs/results", cameras=5, frames=200,
-          seeds=5, jobs=2, progress=None, command=None):
+          seeds=5, jobs=2, progress=None, command=None, sweep=None):
+    """RESULTS.md for `cameras`, and a table of MAO-Pose against the baselines for each count in `sweep`
+    (default: every other count with a shipped maopose-<N>cam.pt)."""
     learned, prophet = checkpoints(models_dir, cameras)
     policies = tuple(learned.values()) + BASELINES
     plots_dir = Path(plots_dir)
     plots_dir.mkdir(parents=True, exist_ok=True)
-    results, lines = {}, []
+    results, episodes = evaluate_scenes(make_planner, policies, cameras, frames, seeds, jobs, progress)
+    lines = []
     for scene in SCENES:
-        settings = EvalSettings(scene=scene, cameras=(cameras,), frames=frames, seeds=seeds, seed_base=0, policies=policies)
-        episodes, rows = evaluate(settings, make_planner, jobs=jobs, progress=progress)
-        results[scene] = rows
-        plot(plots_dir / f"{scene}-{cameras}cam.png", episodes, settings)
+        plot(plots_dir / f"{scene}-{cameras}cam.png", episodes[scene],
+             EvalSettings(scene=scene, cameras=(cameras,), frames=frames, seeds=seeds, policies=policies))
     names = [r["policy"] for r in results[SCENES[0]]]
     label = {Path(spec.split("=", 1)[1]).stem: name for name, spec in learned.items()}
 
@@ -59,8 +80,7 @@ def build(make_planner, models_dir="models", out="RESULTS.md", plots_dir="docs/r
         lines.append("")
 
     lines += ["## Ratios (mean over the three scenes)", ""]
-    mean = {label.get(n, n): {m: sum(next(r for r in results[s] if r["policy"] == n)[m]["mean"] for s in SCENES) / len(SCENES)
-                              for m in ("mpjpe_mm", "camdist_cm")} for n in names}
+    mean = {label.get(n, n): {m: scene_mean(results, n, m) for m in ("mpjpe_mm", "camdist_cm")} for n in names}
     def ratio(a, b, m="mpjpe_mm"):
         return f"{mean[a][m] / mean[b][m]:.3f}" if a in mean and b in mean and mean[b][m] else "n/a"
     lines += [f"- MAO-Pose / Random MPJPE: {ratio('maopose', 'random')} (paper 0.68)",
@@ -86,12 +106,37 @@ def build(make_planner, models_dir="models", out="RESULTS.md", plots_dir="docs/r
         results["table5"] = {str(f): rows for f, rows in table5.items()}
         lines += ["", "Both were trained at 10 fps only.", ""]
 
+    sweep = sweep_counts(models_dir, cameras) if sweep is None else [n for n in sweep if n != cameras]
+    by_count = {cameras: (results, learned.get("maopose"))}
+    for n in sweep:
+        spec = checkpoints(models_dir, n)[0].get("maopose")
+        by_count[n] = (evaluate_scenes(make_planner, ((spec,) if spec else ()) + BASELINES, n, frames, seeds, jobs,
+                                       progress)[0], spec)
+        results[f"{n}cam"] = by_count[n][0]
+    if sweep:
+        counts = sorted(by_count)
+        lines += ["## Table 3 analogue by camera count: MPJPE (mm), mean over the three scenes", "",
+                  "| policy | " + " | ".join(f"{n} cameras" for n in counts) + " |", "|---|" + "---|" * len(counts)]
+        def cell(name, n):
+            rows, spec = by_count[n]
+            if name == "maopose":
+                return f"{scene_mean(rows, Path(spec.split('=', 1)[1]).stem):.2f}" if spec else ""
+            return f"{scene_mean(rows, name):.2f}"
+        for name in ("maopose",) + BASELINES:
+            lines.append(f"| {name} | " + " | ".join(cell(name, n) for n in counts) + " |")
+        lines += ["", "Each count has its own MAO-Pose checkpoint (`models/maopose-<N>cam.pt`, trained alike); "
+                  "the per-scene figures are in RESULTS.json and each model card.", ""]
+
     lines += ["## Per-frame MPJPE and CamDist (seed 0; the paper's Figure 6)", ""]
     lines += [f"![{s}]({plots_dir / f'{s}-{cameras}cam.png'})" for s in SCENES] + [""]
     Path(out).write_text("\n".join(lines))
     Path(out).with_suffix(".json").write_text(json.dumps(results, indent=2))
     for spec in list(learned.values()) + ([prophet] if prophet else []):
         write_model_card(spec.split("=", 1)[1], results, out)
+    for n in sweep:
+        rows, spec = by_count[n]
+        if spec:
+            write_model_card(spec.split("=", 1)[1], rows, out)
     return results
 
 

@@ -41,7 +41,9 @@ class Args:
     cameras: int = 5
     """number of camera agents"""
     scene: str = "mafia"
-    """scene to train on"""
+    """scene to train on, or a comma-separated list (scene k of the list plays seeds k, k+L, ...)"""
+    people: int = 0
+    """people in every training scene (0: each scene's default; a list of scenes needs one count)"""
     dome: str = "hd"
     """hd | vga | WxH"""
     train_scenes: int = 12
@@ -115,8 +117,13 @@ def kappa_at(args, iteration):
 
 
 def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=False, rollouts_per_scene=1):
-    worlds = [make_world(EvalSettings(scene=args.scene, frames=args.frames, fps=args.fps), seed=s, dome=dome)
-              for s in seeds]
+    scenes = args.scene.split(",")
+    people = args.people or None
+    if len(set(scenes)) > 1 and people is None:
+        raise InputError(f"--scene {args.scene}: a list of scenes needs --people N (one count for all)")
+    worlds = [make_world(EvalSettings(scene=scenes[k % len(scenes)], frames=args.frames, fps=args.fps,
+                                      people=people), seed=s, dome=dome)
+              for k, s in enumerate(seeds)]
     return BatchedEnv(worlds, args.cameras, seed=seeds[0], reward=reward, movement=movement,
                       episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene)
 
