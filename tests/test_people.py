@@ -6,7 +6,7 @@ import pytest
 from maopose.errors import InputError
 from maopose.skeleton import BONES
 from maopose.world.people import body_sizes_cm, load_panoptic_poses
-from maopose.world.scenes import SCENES, make_people
+from maopose.world.scenes import SCENES, make_people, shift_floor
 
 
 def test_real_panoptic_frames_load_and_downsample(poses_dir):
@@ -60,3 +60,16 @@ def test_people_override_and_bad_scene():
     assert make_people("mafia", 5, people=11).count == 11
     with pytest.raises(InputError, match="mafia, ultimatum"):
         make_people("disco", 5)
+
+
+def test_shift_floor_moves_everyone_together_on_the_floor():
+    people = make_people("mafia", frames=5, seed=3)
+    offsets = []
+    for seed in range(20):
+        moved = shift_floor(people, 80.0, seed)
+        d = (moved.joints_cm - people.joints_cm).reshape(-1, 3)
+        assert np.allclose(d, d[0]) and d[0, 1] == 0.0  # one offset for all, along the floor
+        assert np.hypot(d[0, 0], d[0, 2]) <= 80.0
+        offsets.append(d[0])
+    assert np.allclose(shift_floor(people, 80.0, 7).joints_cm, shift_floor(people, 80.0, 7).joints_cm)
+    assert np.ptp(np.array(offsets)[:, [0, 2]], axis=0).min() > 40.0  # the seeds spread over the disk

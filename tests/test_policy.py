@@ -187,14 +187,20 @@ def test_report_writes_results_and_model_cards(tmp_path):
     models = tmp_path / "models"
     train(_tiny(tmp_path, out=str(models / "maopose-5cam.pt"), cameras=5))
     train(_tiny(tmp_path, out=str(models / "maopose-3cam.pt"), cameras=3))
+    from maopose.train import actor
+    actor.train(_tiny(tmp_path, out=str(models / "actor-3cam.pt"), cameras=3, variant="actor"))
     from maopose.cli import make_planner
     from maopose.report import build
     build(make_planner, models, tmp_path / "RESULTS.md", tmp_path / "plots", cameras=5, frames=4, seeds=1, jobs=1)
     text = (tmp_path / "RESULTS.md").read_text()
     assert "Table 3 analogue" in text and "| maopose |" in text and "| greedy |" in text
     by_count = text.split("by camera count")[1].split("##")[0]
-    assert "| 3 cameras | 5 cameras |" in by_count and by_count.count("|") > 5 * 3
+    assert "| 3 cameras | 5 cameras |" in by_count
+    rows = {line.split("|")[1].strip(): line.split("|")[2:-1] for line in by_count.splitlines() if line.startswith("| ")}
+    assert all(float(c) > 0 for c in rows["maopose"] + rows["greedy"] + rows["maopose / random"])
+    assert float(rows["actor"][0]) > 0 and rows["actor"][1].strip() == ""  # no 5-camera ACTOR here
     assert "| mafia |" in (models / "maopose-3cam.md").read_text()
+    assert "| mafia |" in (models / "actor-3cam.md").read_text()
     card = (models / "maopose-5cam.md").read_text()
     assert "training on this project" in card and "the run stopped after" in card and "| mafia |" in card
     assert (tmp_path / "plots" / "haggling-5cam.png").exists()

@@ -11,7 +11,7 @@ from .fusion.reconstruct import FusionConfig, Reconstructor
 from .fusion.triangulation import Cameras
 from .metrics import camdist_cm, collisions, mpjpe_mm, visibility_reward
 from .world.detector import DetectorConfig
-from .world.scenes import make_people
+from .world.scenes import make_people, shift_floor
 from .world.simulation import World
 
 
@@ -82,9 +82,11 @@ def policy_name(spec):
     return Path(spec.split("=", 1)[1]).stem if "=" in spec else spec
 
 
-def make_world(settings, seed, dome=None, cache=True):
+def make_world(settings, seed, dome=None, cache=True, shift_cm=0.0):
     dome = dome or dome_mod.from_spec(settings.dome, settings.calibration)
     people = make_people(settings.scene, settings.frames, settings.fps, settings.people, seed)
+    if shift_cm:
+        people = shift_floor(people, shift_cm, seed)
     return World(people, dome, seed, settings.detector, cache)
 
 

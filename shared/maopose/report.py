@@ -11,6 +11,7 @@ from pathlib import Path
 from .evaluate import EvalSettings, evaluate, plot
 
 BASELINES = ("random", "anglespread", "fixed", "greedy")
+LEARNED = ("maopose", "cons", "nocomm", "supervised", "cons-supervised", "actor")
 SCENES = ("mafia", "ultimatum", "haggling")
 PAPER_5CAM = {"maopose": (94.21, 55.92), "cons": (96.09, 38.36), "nocomm": (118.02, 84.73), "actor": (100.55, 134.96),
               "random": (138.05, 220.27), "anglespread": (112.45, 101.94), "greedy": (89.65, 175.83)}
@@ -19,7 +20,7 @@ PAPER_5CAM = {"maopose": (94.21, 55.92), "cons": (96.09, 38.36), "nocomm": (118.
 def checkpoints(models_dir, cameras):
     """Shipped checkpoints for `cameras`, as eval policy specs, by name."""
     found = {}
-    for name in ("maopose", "cons", "nocomm", "supervised", "cons-supervised", "actor"):
+    for name in LEARNED:
         path = Path(models_dir) / f"{name}-{cameras}cam.pt"
         if path.exists():
             found[name] = f"{'actor' if name == 'actor' else 'maopose'}={path}"
@@ -112,25 +113,14 @@ def build(make_planner, models_dir="models", out="RESULTS.md", plots_dir="docs/r
         lines += ["", "Both were trained at 10 fps only.", ""]
 
     sweep = sweep_counts(models_dir, cameras) if sweep is None else [n for n in sweep if n != cameras]
-    by_count = {cameras: (results, learned.get("maopose"))}
+    by_count = {cameras: (results, learned)}
     for n in sweep:
-        spec = checkpoints(models_dir, n)[0].get("maopose")
-        by_count[n] = (evaluate_scenes(make_planner, ((spec,) if spec else ()) + BASELINES, n, frames, seeds, jobs,
-                                       progress), spec)
+        learned_n = checkpoints(models_dir, n)[0]
+        by_count[n] = (evaluate_scenes(make_planner, tuple(learned_n.values()) + BASELINES, n, frames, seeds, jobs,
+                                       progress), learned_n)
         results[f"{n}cam"] = by_count[n][0]
     if sweep:
-        counts = sorted(by_count)
-        lines += ["## Table 3 analogue by camera count: MPJPE (mm), mean over the three scenes", "",
-                  "| policy | " + " | ".join(f"{n} cameras" for n in counts) + " |", "|---|" + "---|" * len(counts)]
-        def cell(name, n):
-            rows, spec = by_count[n]
-            if name == "maopose":
-                return f"{scene_mean(rows, _path(spec).stem):.2f}" if spec else ""
-            return f"{scene_mean(rows, name):.2f}"
-        for name in ("maopose",) + BASELINES:
-            lines.append(f"| {name} | " + " | ".join(cell(name, n) for n in counts) + " |")
-        lines += ["", "Each count has its own MAO-Pose checkpoint (`models/maopose-<N>cam.pt`, trained alike); "
-                  "the per-scene figures are in RESULTS.json and each model card.", ""]
+        lines += sweep_table(by_count)
 
     lines += ["## Per-frame MPJPE and CamDist (seed 0; the paper's Figure 6)", ""]
     lines += [f"![{s}]({plots_dir / f'{s}-{cameras}cam.png'})" for s in SCENES] + [""]
@@ -139,10 +129,35 @@ def build(make_planner, models_dir="models", out="RESULTS.md", plots_dir="docs/r
     for spec in list(learned.values()) + ([prophet] if prophet else []):
         write_model_card(_path(spec), results, out)
     for n in sweep:
-        rows, spec = by_count[n]
-        if spec:
+        rows, learned_n = by_count[n]
+        for spec in learned_n.values():
             write_model_card(_path(spec), rows, out)
     return results
+
+
+def sweep_table(by_count):
+    """The Table 3 analogue by camera count: every policy's mean MPJPE over the scenes, and the
+    ratios the bars are set on. `by_count`: camera count -> (rows by scene, learned specs by name)."""
+    counts = sorted(by_count)
+    names = [name for name in LEARNED if any(name in by_count[n][1] for n in counts)] + list(BASELINES)
+
+    def mean(name, n):
+        rows, learned_n = by_count[n]
+        if name in BASELINES:
+            return scene_mean(rows, name)
+        return scene_mean(rows, _path(learned_n[name]).stem) if name in learned_n else None
+
+    lines = ["## Table 3 analogue by camera count: MPJPE (mm), mean over the three scenes", "",
+             "| policy | " + " | ".join(f"{n} cameras" for n in counts) + " |", "|---|" + "---|" * len(counts)]
+    for name in names:
+        cells = (mean(name, n) for n in counts)
+        lines.append(f"| {name} | " + " | ".join("" if c is None else f"{c:.2f}" for c in cells) + " |")
+    for other in ("random", "anglespread"):
+        cells = (mean("maopose", n) / mean(other, n) if mean("maopose", n) else None for n in counts)
+        lines.append(f"| maopose / {other} | " + " | ".join("" if c is None else f"{c:.3f}" for c in cells) + " |")
+    return lines + ["", "Each learned policy has its own checkpoint for each count (`models/<variant>-<N>cam.pt`, "
+                    "trained alike; an empty cell: none shipped); the per-scene figures are in RESULTS.json and "
+                    "each model card.", ""]
 
 
 def write_model_card(path, results, results_file):

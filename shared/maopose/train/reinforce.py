@@ -46,6 +46,9 @@ class Args:
     """people in every training scene (0: each scene's default; a list of scenes needs one count)"""
     dome: str = "hd"
     """hd | vga | WxH"""
+    shift_cm: float = 0.0
+    """move each training and validation scene's people together by a seeded floor offset up to this
+    far (cm), so that no one rig fits every scene (0: scenes as generated)"""
     train_scenes: int = 12
     """training scenes (seeds 1000, 1001, ...)"""
     rollouts_per_scene: int = 1
@@ -122,7 +125,7 @@ def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=Fal
     if len(set(scenes)) > 1 and people is None:
         raise InputError(f"--scene {args.scene}: a list of scenes needs --people N (one count for all)")
     worlds = [make_world(EvalSettings(scene=scenes[k % len(scenes)], frames=args.frames, fps=args.fps,
-                                      people=people), seed=s, dome=dome)
+                                      people=people), seed=s, dome=dome, shift_cm=args.shift_cm)
               for k, s in enumerate(seeds)]
     return BatchedEnv(worlds, args.cameras, seed=seeds[0], reward=reward, movement=movement,
                       episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene)

@@ -36,6 +36,15 @@ def make_people(scene, frames, fps=10.0, people=None, seed=0):
     return People(_bodies(rng, t, root, heading, activity), np.ones((frames, n, J), bool), np.arange(n), fps)
 
 
+def shift_floor(people, max_cm, seed):
+    """The same people moved together by one seeded floor offset, uniform in a disk of `max_cm`:
+    a training scene placed anywhere on the floor, so that no one rig fits every scene."""
+    rng = np.random.default_rng([seed, zlib.crc32(b"shift")])
+    radius, angle = max_cm * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi)
+    offset = np.array([radius * np.cos(angle), 0.0, radius * np.sin(angle)])
+    return People(people.joints_cm + offset, people.valid, people.ids, people.fps)
+
+
 # --- root trajectories: (T, P, 2) floor position (x, z) cm, (T, P) heading rad, gesture activity -----
 def _smooth(rng, t, shape, amplitude, freq_hz=(0.05, 0.4), terms=3):
     """A smooth random signal of `shape` + time, sum of sinusoids; zero mean, about `amplitude` peak."""
