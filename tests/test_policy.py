@@ -201,6 +201,8 @@ def test_report_writes_results_and_model_cards(tmp_path):
     assert float(rows["actor"][0]) > 0 and rows["actor"][1].strip() == ""  # no 5-camera ACTOR here
     assert "| mafia |" in (models / "maopose-3cam.md").read_text()
     assert "| mafia |" in (models / "actor-3cam.md").read_text()
+    camdist = text.split("CamDist (cm), mean over")[1].split("##")[0]
+    assert "| actor |" in camdist and "| random |" in camdist
     card = (models / "maopose-5cam.md").read_text()
     assert "training on this project" in card and "the run stopped after" in card and "| mafia |" in card
     assert (tmp_path / "plots" / "haggling-5cam.png").exists()

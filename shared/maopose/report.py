@@ -136,28 +136,29 @@ def build(make_planner, models_dir="models", out="RESULTS.md", plots_dir="docs/r
 
 
 def sweep_table(by_count):
-    """The Table 3 analogue by camera count: every policy's mean MPJPE over the scenes, and the
-    ratios the bars are set on. `by_count`: camera count -> (rows by scene, learned specs by name)."""
+    """The Table 3 and 4 analogues by camera count: every policy's mean MPJPE and CamDist over the
+    scenes, and the ratios the bars are set on. `by_count`: count -> (rows by scene, learned specs by name)."""
     counts = sorted(by_count)
     names = [name for name in LEARNED if any(name in by_count[n][1] for n in counts)] + list(BASELINES)
 
-    def mean(name, n):
+    def mean(name, n, metric="mpjpe_mm"):
         rows, learned_n = by_count[n]
         if name in BASELINES:
-            return scene_mean(rows, name)
-        return scene_mean(rows, _path(learned_n[name]).stem) if name in learned_n else None
+            return scene_mean(rows, name, metric)
+        return scene_mean(rows, _path(learned_n[name]).stem, metric) if name in learned_n else None
 
-    lines = ["## Table 3 analogue by camera count: MPJPE (mm), mean over the three scenes", "",
-             "| policy | " + " | ".join(f"{n} cameras" for n in counts) + " |", "|---|" + "---|" * len(counts)]
-    for name in names:
-        cells = (mean(name, n) for n in counts)
-        lines.append(f"| {name} | " + " | ".join("" if c is None else f"{c:.2f}" for c in cells) + " |")
-    for other in ("random", "anglespread"):
-        cells = (mean("maopose", n) / mean(other, n) if mean("maopose", n) else None for n in counts)
-        lines.append(f"| maopose / {other} | " + " | ".join("" if c is None else f"{c:.3f}" for c in cells) + " |")
-    return lines + ["", "Each learned policy has its own checkpoint for each count (`models/<variant>-<N>cam.pt`, "
-                    "trained alike; an empty cell: none shipped); the per-scene figures are in RESULTS.json and "
-                    "each model card.", ""]
+    def row(label, cells, digits=2):
+        return f"| {label} | " + " | ".join("" if c is None else f"{c:.{digits}f}" for c in cells) + " |"
+
+    header = ["| policy | " + " | ".join(f"{n} cameras" for n in counts) + " |", "|---|" + "---|" * len(counts)]
+    lines = ["## Table 3 analogue by camera count: MPJPE (mm), mean over the three scenes", ""] + header
+    lines += [row(name, (mean(name, n) for n in counts)) for name in names]
+    lines += [row(f"maopose / {other}", (mean("maopose", n) / mean(other, n) if mean("maopose", n) else None
+                                         for n in counts), 3) for other in ("random", "anglespread")]
+    lines += ["", "## Table 4 analogue by camera count: CamDist (cm), mean over the three scenes", ""] + header
+    lines += [row(name, (mean(name, n, "camdist_cm") for n in counts)) for name in names]
+    return lines + ["", "Each learned policy has its own checkpoint for each count (`models/<variant>-<N>cam.pt`; "
+                    "an empty cell: none shipped); the per-scene figures are in RESULTS.json and each model card.", ""]
 
 
 def write_model_card(path, results, results_file):
