@@ -118,6 +118,22 @@ def test_training_writes_a_checkpoint_and_a_log_and_resumes(tmp_path):
     assert len(log) == 6 and log[-1].startswith("4,")
 
 
+def test_training_can_start_from_another_checkpoint_and_its_concentrations(tmp_path):
+    train(_tiny(tmp_path, kappa_az=7.0, kappa_el=9.0))
+    first = torch.load(tmp_path / "m.pt", weights_only=False)
+    # With a zero learning rate nothing moves: the new checkpoint is the initial one, as cons.
+    train(_tiny(tmp_path, variant="cons", iterations=1, learning_rate=0.0, init=str(tmp_path / "m.pt"),
+                out=str(tmp_path / "c.pt")))
+    tuned = torch.load(tmp_path / "c.pt", weights_only=False)
+    assert tuned["meta"]["variant"] == "cons" and tuned["meta"]["kappa"] == first["meta"]["kappa"]
+    for name, w in first["state_dict"].items():
+        assert torch.equal(w, tuned["state_dict"][name]), name
+    with pytest.raises(InputError, match="--shared"):
+        train(_tiny(tmp_path, shared=True, init=str(tmp_path / "m.pt"), out=str(tmp_path / "s.pt")))
+    with pytest.raises(InputError, match="trained for 3 cameras"):
+        train(_tiny(tmp_path, cameras=4, init=str(tmp_path / "m.pt"), out=str(tmp_path / "s.pt")))
+
+
 def test_returns_are_discounted_and_several_rollouts_of_a_scene_lose_what_the_scene_gives():
     from maopose.train.reinforce import normalised_returns
 

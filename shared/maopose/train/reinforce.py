@@ -96,6 +96,9 @@ class Args:
     """CSV log path (default: <out stem>.csv beside the checkpoint)"""
     resume: bool = False
     """continue from <out>.last"""
+    init: str = ""
+    """start from this checkpoint's networks and concentrations (same cameras, features and network
+    shape), e.g. a `maopose` checkpoint fine-tuned as `cons`"""
 
 
 def normalised_returns(rewards, gamma, rollouts_per_scene=1):
@@ -167,6 +170,21 @@ def train(args, command=None):
     log_path = Path(args.log) if args.log else out.with_suffix(".csv")
     last_path = out.with_suffix(out.suffix + ".last")
 
+    initial = None
+    if args.init:  # its concentrations too, so that fine-tuning starts from its behaviour
+        shape = features.feature_shape(tuple(dome.resolution[0])).as_tuple()
+        initial, doc = checkpoint.load(args.init, shape, args.cameras)
+        args.kappa_az, args.kappa_el = doc["meta"]["kappa"]
+    meta = policy_meta(args, dome, args.variant, args.shared, args.prophet, command)
+    agents = Agents(args.cameras, meta["feature_shape"], meta["grid_hw"], meta["elevation_span_rad"],
+                    shared=args.shared, hidden=args.hidden, prophet=args.prophet)
+    if initial is not None:
+        try:
+            agents.load_state_dict(initial.state_dict())
+        except RuntimeError:
+            raise InputError(f"--init {args.init}: its networks (shared={initial.shared}, hidden="
+                             f"{doc['meta']['hidden']}, prophet={doc['meta'].get('prophet', False)}) differ from "
+                             f"this run's; give the same --shared, --hidden and --prophet") from None
     t_build = time.perf_counter()
     if args.rollouts_per_scene < 1:
         raise InputError(f"--rollouts-per-scene {args.rollouts_per_scene}: expected at least 1")
@@ -175,9 +193,6 @@ def train(args, command=None):
     val_env = make_env(args, list(range(2000, 2000 + args.val_scenes)), dome, None, reward, movement)
     print(f"scenes built in {time.perf_counter() - t_build:.0f} s", file=sys.stderr)
 
-    meta = policy_meta(args, dome, args.variant, args.shared, args.prophet, command)
-    agents = Agents(args.cameras, meta["feature_shape"], meta["grid_hw"], meta["elevation_span_rad"],
-                    shared=args.shared, hidden=args.hidden, prophet=args.prophet)
     optimizer = torch.optim.Adam(agents.parameters(), lr=args.learning_rate)
     start, best, elapsed_before = 0, math.inf, 0.0
     if args.resume and last_path.exists():
