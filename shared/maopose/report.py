@@ -178,7 +178,8 @@ def write_model_card(path, results, results_file):
     lines = [f"# {stem}", "",
              f"- variant: `{meta['variant']}`{' + Prophet' if meta.get('prophet') else ''}; {meta['cameras']} cameras; "
              f"{'one shared network' if meta.get('shared') else 'one network per agent'}",
-             f"- trained with: `{train.get('command')}` at commit `{train.get('commit')}`",
+             f"- trained with: `{train.get('command')}` at commit `{train.get('commit')}`"
+             + (f", starting from `{args['init']}` (its own training not counted below)" if args.get("init") else ""),
              f"- training on this project's 2-core CPU machine (one core per run): this checkpoint, the best on "
              f"validation, came after {meta.get('train_seconds', 0) / 60:.1f} min and {meta.get('iterations')} updates"
              + (f"; the run stopped after {last['train_seconds'] / 60:.1f} min and {last['iterations']} updates" if last else "")
