@@ -73,8 +73,6 @@ def _cmd_train(args):
     if args.out is None:
         values["out"] = f"models/{args.variant}-{args.cameras}cam.pt"
     if args.variant == "actor":
-        if args.init:
-            raise InputError(f"--init {args.init}: ACTOR trains from scratch; --init is for the camera-agent variants")
         best = actor.train(reinforce.Args(**values), command=reinforce.command_line())
         print(f"best validation return {best:.3f}; checkpoint {values['out']}")
         return 0

@@ -17,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from .. import dome as dome_mod
+from ..errors import InputError
 from ..metrics import visibility_reward
 from ..policy.agents import Agents
 from ..policy.observation import observe
@@ -57,6 +58,8 @@ def choose_views(agents, dome, look, start, n_views, kappa, sample):
 
 def train(args, command=None):
     """Train ACTOR for `args.cameras` views on `args.scene` (Args of reinforce.py; variant 'actor')."""
+    if args.init:
+        raise InputError(f"--init {args.init}: ACTOR trains from scratch; --init is for the camera-agent variants")
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)

@@ -182,9 +182,10 @@ def train(args, command=None):
         try:
             agents.load_state_dict(initial.state_dict())
         except RuntimeError:
-            raise InputError(f"--init {args.init}: its networks (shared={initial.shared}, hidden="
-                             f"{doc['meta']['hidden']}, prophet={doc['meta'].get('prophet', False)}) differ from "
-                             f"this run's; give the same --shared, --hidden and --prophet") from None
+            m = doc["meta"]
+            raise InputError(f"--init {args.init}: its networks (shared={m['shared']}, hidden={m['hidden']}, "
+                             f"prophet={m.get('prophet', False)}) differ from this run's; give the same --shared, "
+                             f"--hidden and --prophet") from None
     t_build = time.perf_counter()
     if args.rollouts_per_scene < 1:
         raise InputError(f"--rollouts-per-scene {args.rollouts_per_scene}: expected at least 1")
