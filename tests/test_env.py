@@ -42,3 +42,16 @@ def test_environment_and_evaluation_agree(env, hd_dome):
         _, _, done, info = env.step(np.stack([ep.viewpoints[t]] * 3))
         assert info["mpjpe_mm"][1] == pytest.approx(ep.mpjpe_mm[t], abs=1e-6)
     assert done
+
+
+def test_the_imitation_teacher_is_greedy(env, hd_dome):
+    """DAgger's labels are Greedy's own choices: on Greedy's camera path they are its next views."""
+    from maopose.train.imitate import teacher_targets
+
+    world = env.worlds[1]
+    ep = run_episode(world, make_baseline("greedy"), 5, seed=0)
+    env.reset(np.stack([ep.viewpoints[0]] * 3))
+    rng = np.random.default_rng(0)
+    for t in range(1, world.frames):
+        np.testing.assert_array_equal(teacher_targets(env, rng)[1], ep.viewpoints[t])
+        env.step(np.stack([ep.viewpoints[t]] * 3))

@@ -134,6 +134,30 @@ def test_training_can_start_from_another_checkpoint_and_its_concentrations(tmp_p
         train(_tiny(tmp_path, cameras=4, init=str(tmp_path / "m.pt"), out=str(tmp_path / "s.pt")))
 
 
+def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path):
+    from maopose import dome as dome_mod
+    from maopose.train.imitate import IMITATION_KAPPA, collect, imitate, imitation_loss
+    from maopose.train.reinforce import make_env, validate
+
+    args = _tiny(tmp_path, imitate_rounds=2)
+    env = make_env(args, [1000, 1001], dome_mod.from_spec("hd"), 6)
+    torch.manual_seed(0)
+    agents = Agents(3, env.feature_shape.as_tuple(), (env.dome.grid_h, env.dome.grid_w), 1.0, shared=True)
+    data = collect(agents, env, 1.0, IMITATION_KAPPA, True, np.random.default_rng(1))
+    loss = lambda: float(imitation_loss(agents, env.dome, env.local_bin, data, IMITATION_KAPPA, True).detach())  # noqa: E731
+    before = loss()
+    saved = []
+    imitate(agents, env, lambda a: validate(a, env, args, (2.0, 2.0), True), 3, True,
+            lambda best, seconds: saved.append(best))
+    assert saved and loss() < before
+    assert math.isfinite(train(args))  # imitation, then REINFORCE from its best
+    doc = torch.load(tmp_path / "m.pt", weights_only=False)
+    assert doc["meta"]["training"]["args"]["imitate_rounds"] == 2
+    from maopose.train import actor
+    with pytest.raises(InputError, match="--imitate-rounds"):
+        actor.train(_tiny(tmp_path, variant="actor", imitate_rounds=1, out=str(tmp_path / "a.pt")))
+
+
 def test_returns_are_discounted_and_several_rollouts_of_a_scene_lose_what_the_scene_gives():
     from maopose.train.reinforce import normalised_returns
 

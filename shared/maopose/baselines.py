@@ -100,27 +100,36 @@ class GreedyPlanner(Planner):
         xy = undistort(points[..., :2], self.cams.K, self.cams.dist)
         w, _ = _weights(points, reconstructor.config.min_confidence)
         memory = reconstructor.memory if reconstructor.memory is not None else np.full((P, J, 3), np.nan)
-        c = self.cams
-        normal = normal_matrices(c.P, xy, w)  # each view's share, summed per candidate set
+        chosen = greedy_views(self.cams, xy, w, truth, valid, memory, self.n, reconstructor.config.outlier_px,
+                              self.rng)
+        return match_identities(self.dome, previous, chosen)
 
-        def errors(sets):
-            Xn, _ = solve_views(c.P[sets], xy[sets], w[sets], c.focal_px[sets],
-                                outlier_px=reconstructor.config.outlier_px, normal=normal[sets])
-            X = (Xn * c.scale_cm + c.center_cm).reshape(len(sets), P, J, 3)
-            X = np.where(np.isfinite(X), X, memory)
-            return np.nanmean(joint_errors_mm(X, truth, valid).reshape(len(sets), -1), axis=1)
 
-        i, j = np.triu_indices(V, 1)
-        if len(i) > GREEDY_MAX_PAIRS:
-            pick = self.rng.choice(len(i), GREEDY_MAX_PAIRS, replace=False)
-            i, j = i[pick], j[pick]
-        pairs = np.stack([i, j], 1)
-        chosen = list(pairs[np.argmin(errors(pairs))])
-        while len(chosen) < self.n:
-            rest = np.setdiff1d(np.arange(V), chosen)
-            sets = np.concatenate([np.tile(chosen, (len(rest), 1)), rest[:, None]], 1)
-            chosen.append(int(rest[np.argmin(errors(sets))]))
-        return match_identities(self.dome, previous, np.array(chosen))
+def greedy_views(cams, xy, w, truth, valid, memory, n, outlier_px, rng):
+    """Greedy's choice of n views of one frame: cams for every viewpoint, xy (V, P*J, 2) undistorted
+    and w (V, P*J) weights of what each sees, truth/valid/memory (P, J, ...) as the pipeline has them."""
+    V = len(xy)
+    P, J = truth.shape[:2]
+    normal = normal_matrices(cams.P, xy, w)  # each view's share, summed per candidate set
+
+    def errors(sets):
+        Xn, _ = solve_views(cams.P[sets], xy[sets], w[sets], cams.focal_px[sets], outlier_px=outlier_px,
+                            normal=normal[sets])
+        X = (Xn * cams.scale_cm + cams.center_cm).reshape(len(sets), P, J, 3)
+        X = np.where(np.isfinite(X), X, memory)
+        return np.nanmean(joint_errors_mm(X, truth, valid).reshape(len(sets), -1), axis=1)
+
+    i, j = np.triu_indices(V, 1)
+    if len(i) > GREEDY_MAX_PAIRS:
+        pick = rng.choice(len(i), GREEDY_MAX_PAIRS, replace=False)
+        i, j = i[pick], j[pick]
+    pairs = np.stack([i, j], 1)
+    chosen = list(pairs[np.argmin(errors(pairs))])
+    while len(chosen) < n:
+        rest = np.setdiff1d(np.arange(V), chosen)
+        sets = np.concatenate([np.tile(chosen, (len(rest), 1)), rest[:, None]], 1)
+        chosen.append(int(rest[np.argmin(errors(sets))]))
+    return np.array(chosen)
 
 
 BASELINES = {p.name: p for p in (RandomPlanner, AngleSpreadPlanner, GreedyPlanner, FixedPlanner)}

@@ -60,6 +60,9 @@ def train(args, command=None):
     """Train ACTOR for `args.cameras` views on `args.scene` (Args of reinforce.py; variant 'actor')."""
     if args.init:
         raise InputError(f"--init {args.init}: ACTOR trains from scratch; --init is for the camera-agent variants")
+    if args.imitate_rounds:
+        raise InputError(f"--imitate-rounds {args.imitate_rounds}: ACTOR trains from scratch; imitation of Greedy "
+                         "is for the camera-agent variants")
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)

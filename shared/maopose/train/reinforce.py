@@ -24,6 +24,7 @@ from ..policy import checkpoint
 from ..policy.agents import Agents
 from ..world import features
 from .env import BatchedEnv
+from .imitate import imitate
 
 VARIANTS = {  # reward kind, Consensus on, movement penalty
     "maopose": ("visibility", True, False),
@@ -99,6 +100,9 @@ class Args:
     init: str = ""
     """start from this checkpoint's networks and concentrations (same cameras, features and network
     shape), e.g. a `maopose` checkpoint fine-tuned as `cons`"""
+    imitate_rounds: int = 0
+    """rounds of DAgger imitation of the Greedy oracle on the training scenes before REINFORCE (a
+    warm start; 0: none)"""
 
 
 def normalised_returns(rewards, gamma, rollouts_per_scene=1):
@@ -204,6 +208,11 @@ def train(args, command=None):
         best = doc["meta"].get("best_val_mpjpe_mm", math.inf)
         elapsed_before = doc["meta"].get("train_seconds", 0.0)
         print(f"resumed from {last_path} at update {start}", file=sys.stderr)
+    elif args.imitate_rounds:
+        meta["kappa"] = list(kappa_at(args, 0))
+        best, elapsed_before = imitate(
+            agents, env, lambda a: validate(a, val_env, args, kappa_at(args, 0), communicate), args.imitate_rounds,
+            communicate, lambda b, seconds: save(out, agents, meta, None, 0, seconds, b), seed=args.seed)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     log_file = open(log_path, "a" if start else "w", newline="")
     log = csv.writer(log_file)
