@@ -153,6 +153,8 @@ def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path):
     assert math.isfinite(train(args))  # imitation, then REINFORCE from its best
     doc = torch.load(tmp_path / "m.pt", weights_only=False)
     assert doc["meta"]["training"]["args"]["imitate_rounds"] == 2
+    with pytest.raises(InputError, match="--imitate-rounds -1: expected 0 or more"):
+        train(_tiny(tmp_path, imitate_rounds=-1))
     from maopose.train import actor
     with pytest.raises(InputError, match="--imitate-rounds"):
         actor.train(_tiny(tmp_path, variant="actor", imitate_rounds=1, out=str(tmp_path / "a.pt")))

@@ -193,6 +193,8 @@ def train(args, command=None):
     t_build = time.perf_counter()
     if args.rollouts_per_scene < 1:
         raise InputError(f"--rollouts-per-scene {args.rollouts_per_scene}: expected at least 1")
+    if args.imitate_rounds < 0:
+        raise InputError(f"--imitate-rounds {args.imitate_rounds}: expected 0 or more")
     env = make_env(args, list(range(1000, 1000 + args.train_scenes)), dome, args.episode_steps, reward, movement,
                    args.rollouts_per_scene)
     val_env = make_env(args, list(range(2000, 2000 + args.val_scenes)), dome, None, reward, movement)
