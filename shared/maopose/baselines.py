@@ -99,17 +99,18 @@ class GreedyPlanner(Planner):
         points = obs.detections.reshape(V, P * J, 3)
         xy = undistort(points[..., :2], self.cams.K, self.cams.dist)
         w, _ = _weights(points, reconstructor.config.min_confidence)
-        memory = reconstructor.memory if reconstructor.memory is not None else np.full((P, J, 3), np.nan)
-        chosen = greedy_views(self.cams, xy, w, truth, valid, memory, self.n, reconstructor.config.outlier_px,
-                              self.rng)
+        chosen = greedy_views(self.cams, xy, w, truth, valid, reconstructor.memory, self.n,
+                              reconstructor.config.outlier_px, self.rng)
         return match_identities(self.dome, previous, chosen)
 
 
 def greedy_views(cams, xy, w, truth, valid, memory, n, outlier_px, rng):
     """Greedy's choice of n views of one frame: cams for every viewpoint, xy (V, P*J, 2) undistorted
-    and w (V, P*J) weights of what each sees, truth/valid/memory (P, J, ...) as the pipeline has them."""
+    and w (V, P*J) weights of what each sees, truth/valid/memory (P, J, ...) as the pipeline has them
+    (memory None: nothing reconstructed yet)."""
     V = len(xy)
     P, J = truth.shape[:2]
+    memory = np.full((P, J, 3), np.nan) if memory is None else memory
     normal = normal_matrices(cams.P, xy, w)  # each view's share, summed per candidate set
 
     def errors(sets):

@@ -28,7 +28,7 @@ def teacher_targets(env, rng):
     t = env.t + 1
     out = np.empty_like(env.viewpoints)
     for b, cache in enumerate(env.caches):  # one Greedy search per scene: it is batched inside
-        memory = env.recon.memory[b] if env.recon.memory is not None else np.full(cache.truth.shape[1:], np.nan)
+        memory = None if env.recon.memory is None else env.recon.memory[b]
         chosen = greedy_views(env.cams, cache.xy[t], cache.w[t], cache.truth[t], cache.valid[t], memory,
                               env.n, env.fusion.outlier_px, rng)
         out[b] = match_identities(env.dome, env.viewpoints[b], chosen)
