@@ -147,12 +147,18 @@ def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path):
     loss = lambda: float(imitation_loss(agents, env.dome, env.local_bin, data, IMITATION_KAPPA, True).detach())  # noqa: E731
     before = loss()
     saved = []
-    imitate(agents, env, lambda a: validate(a, env, args, (2.0, 2.0), True), 3, True,
-            lambda best, seconds: saved.append(best))
-    assert saved and loss() < before
+    best, _ = imitate(agents, env, lambda a: validate(a, env, args, (2.0, 2.0), True), 3, True,
+                      lambda best, seconds: saved.append(best))
+    assert loss() < before
+    # Saved only on improvement, and the agents are left as they were at their best round.
+    assert saved == sorted(saved, reverse=True) and saved[-1] == best
+    assert validate(agents, env, args, (2.0, 2.0), True)[0] == pytest.approx(best)
     assert math.isfinite(train(args))  # imitation, then REINFORCE from its best
     doc = torch.load(tmp_path / "m.pt", weights_only=False)
     assert doc["meta"]["training"]["args"]["imitate_rounds"] == 2
+    from maopose.report import write_model_card
+    write_model_card(tmp_path / "m.pt", {}, "RESULTS.md")
+    assert "the minutes include 2 rounds of imitation of Greedy" in (tmp_path / "m.md").read_text()
     with pytest.raises(InputError, match="--imitate-rounds -1: expected 0 or more"):
         train(_tiny(tmp_path, imitate_rounds=-1))
     from maopose.train import actor

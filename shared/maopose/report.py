@@ -183,6 +183,8 @@ def write_model_card(path, results, results_file):
              f"- training on this project's 2-core CPU machine (one core per run): this checkpoint, the best on "
              f"validation, came after {meta.get('train_seconds', 0) / 60:.1f} min and {meta.get('iterations')} updates"
              + (f"; the run stopped after {last['train_seconds'] / 60:.1f} min and {last['iterations']} updates" if last else "")
+             + (f" (updates of REINFORCE; the minutes include {args['imitate_rounds']} rounds of imitation of Greedy "
+                f"before them)" if args.get("imitate_rounds") else "")
              + f"; concentrations κ = {[round(k, 2) for k in meta.get('kappa', [])]}",
              f"- data: simulated `{args.get('scene')}` scenes (seeds 1000-{999 + args.get('train_scenes', 0)}, "
              f"{args.get('frames')} frames at {args.get('fps', 10)} fps) on the Panoptic 160906 HD dome; early "
