@@ -6,6 +6,7 @@ import os
 import sys
 
 from .errors import InputError
+from .fusion import TRIANGULATION_METHODS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -260,7 +261,7 @@ def build_parser():
     p.add_argument("--seed-base", type=int, default=0, help="seeds used are N, N+1, ...")
     p.add_argument("--policy", action="append",
                    help="random | anglespread | greedy | fixed | maopose=PATH | actor=PATH (repeatable)")
-    p.add_argument("--triangulation", choices=("dlt", "pairwise-median"), default="dlt")
+    p.add_argument("--triangulation", choices=TRIANGULATION_METHODS, default="dlt")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
     p.add_argument("--json"), p.add_argument("--markdown"), p.add_argument("--plot")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -6,6 +6,7 @@ import numpy as np
 from . import dome as dome_mod
 from .bus import env, service_parser
 from .evaluate import EvalSettings, make_world
+from .fusion import TRIANGULATION_METHODS
 
 DEFAULT_SCENE_FRAMES = 200
 
@@ -27,7 +28,7 @@ def add_scene_args(parser):
 def add_fusion_args(parser):
     """How fusion triangulates: the fusion service runs with it, the recorder writes it down so that
     a replay fuses the same way."""
-    parser.add_argument("--triangulation", choices=("dlt", "pairwise-median"), default=env("TRIANGULATION", "dlt"))
+    parser.add_argument("--triangulation", choices=TRIANGULATION_METHODS, default=env("TRIANGULATION", "dlt"))
     return parser
 
 

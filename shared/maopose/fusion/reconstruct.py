@@ -9,12 +9,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..errors import InputError
 from ..skeleton import J
+from . import TRIANGULATION_METHODS
 from .association import Tracker, associate
 from .filters import OneEuroFilter
 from .triangulation import _weights, pairwise_median_views, solve_views, undistort
-
-METHODS = ("dlt", "pairwise-median")
 
 
 @dataclass(frozen=True)
@@ -26,6 +26,10 @@ class FusionConfig:
     min_cutoff_hz: float = 1.5
     beta: float = 0.3
     known_ids: bool = True            # use the detector's identities; else associate geometrically
+
+    def __post_init__(self):
+        if self.method not in TRIANGULATION_METHODS:
+            raise InputError(f"triangulation method {self.method!r}: expected one of {', '.join(TRIANGULATION_METHODS)}")
 
     def as_dict(self):
         return asdict(self)

@@ -97,12 +97,6 @@ def solve_normal(ata, n_views):
                      (m02 * r0 + m12 * r1 + m22 * r2) * inv], -1)
 
 
-def _solve(P, xy, w):
-    """Weighted linear triangulation: P (..., V, 3, 4), xy (..., V, N, 2), w (..., V, N) -> X (..., N, 3)."""
-    ok = (w > 0) & np.isfinite(xy).all(-1)
-    return solve_normal(normal_matrices(P, xy, w).sum(-4), ok.sum(-2))
-
-
 def _weights(points, min_confidence):
     ok = np.isfinite(points).all(-1) & (points[..., 2] > min_confidence)
     return np.where(ok, points[..., 2], 0.0), ok
