@@ -155,3 +155,21 @@ def test_two_cameras_on_one_viewpoint_count_as_one_view(hd_dome, scene):
     only_copies = noisy.copy()
     only_copies[2, ..., :2], only_copies[2, ..., 2] = np.nan, 0.0   # the third camera sees nothing
     assert np.isnan(recon.triangulate_people(Cameras.from_dome(hd_dome, [0, 0, 9]), only_copies)).all()
+
+
+def test_low_confidence_guesses_are_left_out(hd_dome, scene):
+    """A backbone's guess at a hidden joint (low confidence, far off) moves nothing by default: the
+    fusion's confidence cut is the one at which Q counts a joint as seen."""
+    from maopose.metrics import VISIBLE_CONFIDENCE
+
+    people, world = scene
+    cams = Cameras.from_dome(hd_dome, VIEWS)
+    points = _clean(world.observe(0, VIEWS)).reshape(len(VIEWS), -1, 19, 3)
+    guess = points.copy()
+    guess[:2, :, :, :2] += 150.0                         # two views guess every joint 150 px off ...
+    guess[:2, :, :, 2] = 0.9 * VISIBLE_CONFIDENCE       # ... with a confidence just under the cut
+    truth = people.joints_cm[0]
+    cut = Reconstructor(FusionConfig(filter=False)).triangulate_people(cams, guess)
+    np.testing.assert_allclose(cut, truth, atol=1e-6)
+    kept = Reconstructor(FusionConfig(filter=False, min_confidence=0.0)).triangulate_people(cams, guess)
+    assert np.nanmax(np.linalg.norm(kept - truth, axis=-1)) > 1.0

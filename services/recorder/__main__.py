@@ -16,6 +16,7 @@ from pathlib import Path
 from prometheus_client import Counter, Gauge
 
 from maopose.bus import Bus, env, now_ns, run_service, stop_event
+from maopose.fusion.reconstruct import FusionConfig
 from maopose.node import add_fusion_args, dome_of, parser
 from maopose.record.live import LiveView
 from maopose.record.scene import TOPIC_STATS, SceneDrawer, drawn_topics
@@ -32,7 +33,8 @@ STATS_SCHEMA = {"title": "maopose.stats", "type": "object",
 def session_metadata(args):
     return {"scene": args.scene, "people": args.people or "", "frames": args.frames, "seed": args.seed,
             "fps": args.fps, "dome": args.dome, "calibration": args.calibration or "", "cameras": args.cameras,
-            "prefix": args.prefix, "triangulation": args.triangulation, "schema_version": SCHEMA_VERSION,
+            "prefix": args.prefix, "triangulation": args.triangulation,
+            "min_confidence": FusionConfig().min_confidence, "schema_version": SCHEMA_VERSION,
             "started_ns": now_ns(), "host": socket.gethostname()}
 
 

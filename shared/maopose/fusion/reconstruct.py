@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..errors import InputError
+from ..metrics import VISIBLE_CONFIDENCE
 from ..skeleton import J
 from . import TRIANGULATION_METHODS
 from .association import Tracker, associate
@@ -20,7 +21,9 @@ from .triangulation import _weights, pairwise_median_views, solve_views, undisto
 @dataclass(frozen=True)
 class FusionConfig:
     method: str = "dlt"               # dlt (ours) or pairwise-median (the paper's)
-    min_confidence: float = 0.0       # detections at or below this are ignored
+    # Detections below this confidence are left out: mostly a backbone's guesses at hidden joints,
+    # which pull a point off more than they add (Q counts a joint as seen from the same confidence).
+    min_confidence: float = VISIBLE_CONFIDENCE
     outlier_px: float = 60.0          # a view farther than this from the agreed point is an outlier
     filter: bool = True               # One Euro filter on the 3D joints
     min_cutoff_hz: float = 1.5

@@ -98,7 +98,7 @@ def solve_normal(ata, n_views):
 
 
 def _weights(points, min_confidence):
-    ok = np.isfinite(points).all(-1) & (points[..., 2] > min_confidence)
+    ok = np.isfinite(points).all(-1) & (points[..., 2] > 0) & (points[..., 2] >= min_confidence)
     return np.where(ok, points[..., 2], 0.0), ok
 
 
@@ -165,8 +165,8 @@ def solve_views(P, xy, w, focal_px, min_views=2, outlier_px=60.0, normal=None):
 
 def triangulate(cams, points, min_confidence=0.0, min_views=2, outlier_px=60.0):
     """Confidence-weighted multi-view DLT. points (V, N, 3) = (x_px, y_px, confidence), NaN or
-    confidence <= min_confidence where missing. Returns X_cm (N, 3), NaN where fewer than `min_views`
-    views agree, and the views used (V, N)."""
+    confidence 0 where missing; views below `min_confidence` are left out. Returns X_cm (N, 3), NaN
+    where fewer than `min_views` views agree, and the views used (V, N)."""
     xy = undistort(points[..., :2], cams.K, cams.dist)
     w, _ = _weights(points, min_confidence)
     Xn, used = solve_views(cams.P, xy, w, cams.focal_px, min_views, outlier_px)

@@ -57,7 +57,10 @@ def fusion_only(path):
     messages, meta = read_whole(path, lambda m: "/pose2d/" in m.topic or m.topic.endswith("/pose3d"))
     keys = Keys(meta.get("prefix", "maopose"))
     dome = from_spec(meta["dome"], meta.get("calibration") or None)
-    recon = Reconstructor(FusionConfig(method=meta.get("triangulation", "dlt")), float(meta["fps"]))
+    # Sessions recorded before their fusion's confidence cut was written down were fused without one.
+    config = FusionConfig(method=meta.get("triangulation", "dlt"),
+                          min_confidence=float(meta.get("min_confidence", 0.0)))
+    recon = Reconstructor(config, float(meta["fps"]))
     views, recorded, bad = {}, [], 0
     for m in messages:
         kind = keys.kind_of(m.topic)
