@@ -174,7 +174,7 @@ def write_model_card(path, results, results_file):
     last = torch.load(last_path, map_location="cpu", weights_only=False)["meta"] if last_path.exists() else None
     value = meta.get("best_val_mpjpe_mm", float("nan"))
     best = (f"best validation return {-value:.3f}" if meta["variant"] == "actor"
-            else f"best validation MPJPE {value:.2f} mm")
+            else f"best validation MPJPE {value:.2f} mm, with the reconstruction of that commit")
     lines = [f"# {stem}", "",
              f"- variant: `{meta['variant']}`{' + Prophet' if meta.get('prophet') else ''}; {meta['cameras']} cameras; "
              f"{'one shared network' if meta.get('shared') else 'one network per agent'}",

@@ -32,7 +32,8 @@ class FusionConfig:
 
     def __post_init__(self):
         if self.method not in TRIANGULATION_METHODS:
-            raise InputError(f"triangulation method {self.method!r}: expected one of {', '.join(TRIANGULATION_METHODS)}")
+            raise InputError(f"triangulation method {self.method!r}: "
+                             f"expected one of {', '.join(TRIANGULATION_METHODS)}")
 
     def as_dict(self):
         return asdict(self)
