@@ -164,7 +164,7 @@ def test_low_confidence_guesses_are_left_out(hd_dome, scene):
 
     people, world = scene
     cams = Cameras.from_dome(hd_dome, VIEWS)
-    points = _clean(world.observe(0, VIEWS)).reshape(len(VIEWS), -1, 19, 3)
+    points = _clean(world.observe(0, VIEWS)).reshape(len(VIEWS), len(people.ids), -1, 3)
     guess = points.copy()
     guess[:2, :, :, :2] += 150.0                         # two views guess every joint 150 px off ...
     guess[:2, :, :, 2] = 0.9 * VISIBLE_CONFIDENCE       # ... with a confidence just under the cut
@@ -173,3 +173,10 @@ def test_low_confidence_guesses_are_left_out(hd_dome, scene):
     np.testing.assert_allclose(cut, truth, atol=1e-6)
     kept = Reconstructor(FusionConfig(filter=False, min_confidence=0.0)).triangulate_people(cams, guess)
     assert np.nanmax(np.linalg.norm(kept - truth, axis=-1)) > 1.0
+
+
+def test_an_unknown_triangulation_method_is_refused():
+    from maopose.errors import InputError
+
+    with pytest.raises(InputError, match="triangulation method 'median': expected one of dlt, pairwise-median"):
+        FusionConfig(method="median")
