@@ -202,11 +202,11 @@ def consensus(bus, tick, current, live_agents, dome_size, features_due_ns, plan_
             asked_ns = now_ns()
             # a coordinator descheduled past the deadline still gives the agent a millisecond
             timeout_s = max((deadline_ns - now_ns()) / 1e9, MIN_QUERY_TIMEOUT_S)
-            for reply in bus.session.get(bus.keys.plan(i), payload=request, timeout=timeout_s):
-                if reply.ok is None:
-                    why = (f"error reply: {reply.err.payload.to_string() if reply.err else '?'} after "
-                           f"{(now_ns() - asked_ns) / 1e6:.1f} ms")
-                    continue
+            reply = bus.ask(bus.keys.plan(i), request, timeout_s)
+            if reply is not None and reply.ok is None:
+                why = (f"error reply: {reply.err.payload.to_string() if reply.err else '?'} after "
+                       f"{(now_ns() - asked_ns) / 1e6:.1f} ms")
+            elif reply is not None:
                 key = str(reply.ok.key_expr)
                 answer = bus.decode(key, "plan_reply", reply.ok.payload.to_bytes())
                 if answer is not None and answer["tick"] == tick and 0 <= answer["viewpoint"] < dome_size:

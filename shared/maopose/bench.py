@@ -214,13 +214,16 @@ def bench_bus(args):
 
 def _ask_in_turn(session, keys, rounds, gap_s):
     """`rounds` rounds of one query to each key in turn, `gap_s` apart: their times."""
+    from .bus import first_reply
+
     request = b"y" * 60  # a plan request's size
     gets, whole = [], []
     for _ in range(rounds):
         t0 = time.perf_counter()
         for key in keys:
             t1 = time.perf_counter()
-            if not [r for r in session.get(key, payload=request, timeout=1.0) if r.ok is not None]:
+            reply = first_reply(session, key, request, 1.0)
+            if reply is None or reply.ok is None:
                 raise RuntimeError(f"no reply from {key}")
             gets.append(time.perf_counter() - t1)
         whole.append(time.perf_counter() - t0)

@@ -179,6 +179,10 @@ class Bus:
             handler(request, respond)
         self._keep.append(self.session.declare_queryable(key, on_query))
 
+    def ask(self, key, request, timeout_s):
+        """The first reply (ok or error) to a query on `key`, or None by the timeout."""
+        return first_reply(self.session, key, request, timeout_s)
+
     def announce(self, service=None, ident=None):
         """A liveliness token: present while this process lives."""
         token = self.session.liveliness().declare_token(
@@ -240,6 +244,16 @@ def run_service(main):
 
 def service_parser(description):
     return add_bus_args(argparse.ArgumentParser(description=description))
+
+
+def first_reply(session, key, payload, timeout_s):
+    """The first reply to a query (a zenoh Reply), or None by the timeout. Without consolidation:
+    zenoh's default holds every reply back until the queryable's end of replies comes; our
+    queryables answer once, so the first reply is the answer, ~0.1 ms sooner a query here."""
+    for reply in session.get(key, payload=payload, timeout=timeout_s, express=True,
+                             consolidation=zenoh.ConsolidationMode.NONE):
+        return reply
+    return None
 
 
 def now_ns():
