@@ -55,6 +55,13 @@ def test_choosing_views_matters_beyond_spreading_them(scene):
     assert m["greedy"] <= 0.8 * m["random"] and m["greedy"] <= 0.85 * m["anglespread"]
 
 
+def test_a_given_rig_holds_its_viewpoints(short_world):
+    from maopose.cli import make_planner
+
+    episode = run_episode(short_world, make_planner("fixed=2,4,11,13,19"), 5, seed=0)
+    assert (episode.viewpoints == [2, 4, 11, 13, 19]).all() and episode.camdist_cm.max() == 0.0
+
+
 def test_unknown_policy_is_refused_before_any_work():
     with pytest.raises(InputError, match="random, anglespread, greedy, fixed"):
         evaluate(EvalSettings(policies=("random", "smart")), make_baseline)
@@ -93,6 +100,9 @@ def test_eval_on_real_panoptic_frames(poses_dir, tmp_path):
     (["eval", "--scene", "disco"], "mafia, ultimatum, haggling, walk"),
     (["eval", "--policy", "smart", "--frames", "2"], "random, anglespread"),
     (["eval", "--cameras", "40", "--frames", "2"], "only 31 viewpoints"),
+    (["eval", "--policy", "fixed=2,4,x", "--frames", "2"], "expected viewpoint numbers"),
+    (["eval", "--policy", "fixed=2,4,4,13,19", "--frames", "2"], "expected 5 distinct viewpoints of 0-30"),
+    (["eval", "--policy", "fixed=2,4,6", "--frames", "2"], "expected 5 distinct viewpoints"),
     (["eval", "--calibration", "/nonexistent/calib.json", "--frames", "2"], "/nonexistent/calib.json"),
     (["eval", "--scene", "panoptic:/nonexistent/poses", "--frames", "2"], "/nonexistent/poses"),
     (["eval", "--dome", "huge"], "WxH"),

@@ -67,11 +67,27 @@ class AngleSpreadPlanner(Planner):
 
 class FixedPlanner(Planner):
     """A static rig a user would install: azimuths evenly spread, elevations alternating between the
-    lower and upper third of the dome; it never moves."""
+    lower and upper third of the dome; it never moves. `viewpoints`: the user's own rig instead
+    (`--policy fixed=2,4,6,13,19`)."""
     name = "fixed"
+
+    def __init__(self, viewpoints=None):
+        self.viewpoints = None if viewpoints is None else np.asarray(viewpoints, int)
+
+    def check(self, dome, n_cameras):
+        if self.viewpoints is None:
+            return
+        v = self.viewpoints
+        if len(v) != n_cameras or len(set(v.tolist())) != len(v) or v.min() < 0 or v.max() >= dome.size:
+            raise InputError(f"--policy fixed={','.join(map(str, v))}: expected {n_cameras} distinct viewpoints "
+                             f"of 0-{dome.size - 1}, one per camera")
 
     def reset(self, world, n_cameras, rng):
         super().reset(world, n_cameras, rng)
+        if self.viewpoints is not None:
+            self.check(self.dome, n_cameras)
+            self.rig = self.viewpoints.copy()
+            return
         lo, hi = self.dome.elevation_range
         az = 2 * np.pi * np.arange(n_cameras) / n_cameras
         el = np.where(np.arange(n_cameras) % 2 == 0, lo + (hi - lo) / 3, lo + 2 * (hi - lo) / 3)
@@ -138,5 +154,15 @@ BASELINES = {p.name: p for p in (RandomPlanner, AngleSpreadPlanner, GreedyPlanne
 
 def make_baseline(name):
     if name not in BASELINES:
-        raise InputError(f"--policy {name!r}: expected one of {', '.join(BASELINES)} or maopose=PATH, actor=PATH")
+        raise InputError(f"--policy {name!r}: expected one of {', '.join(BASELINES)}, fixed=V,V,..., "
+                         "maopose=PATH or actor=PATH")
     return BASELINES[name]()
+
+
+def fixed_rig(spec):
+    """`fixed=2,4,6,13,19`: a FixedPlanner on those viewpoints."""
+    text = spec.split("=", 1)[1]
+    try:
+        return FixedPlanner([int(v) for v in text.split(",")])
+    except ValueError:
+        raise InputError(f"--policy {spec!r}: expected viewpoint numbers, e.g. fixed=2,4,6,13,19") from None

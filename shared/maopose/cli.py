@@ -53,13 +53,17 @@ def _cmd_eval(args):
 
 
 def make_planner(spec):
-    """A baseline's name, or `maopose=PATH` / `actor=PATH` for a trained checkpoint (any variant)."""
-    from .baselines import make_baseline
+    """A baseline's name, `fixed=V,V,...` for a given static rig, or `maopose=PATH` / `actor=PATH` for a
+    trained checkpoint (any variant)."""
+    from .baselines import fixed_rig, make_baseline
 
+    if spec.startswith("fixed="):
+        return fixed_rig(spec)
     if "=" in spec:
         kind, path = spec.split("=", 1)
         if kind not in ("maopose", "actor"):
-            raise InputError(f"--policy {spec!r}: expected maopose=PATH or actor=PATH for a checkpoint")
+            raise InputError(f"--policy {spec!r}: expected fixed=V,V,..., or maopose=PATH or actor=PATH "
+                             "for a checkpoint")
         from .policy.planner import load_planner
         return load_planner(path)
     return make_baseline(spec)
@@ -168,7 +172,7 @@ def _add_stack_args(p):
     p.add_argument("--cameras", type=int, default=5)
     p.add_argument("--seed", type=int, default=0, help="the scene `maopose eval --seeds 1 --seed-base N` runs")
     p.add_argument("--policy", default=None,
-                   help="maopose=PATH (agents) | random | anglespread | greedy | fixed | actor=PATH; "
+                   help="maopose=PATH (agents) | random | anglespread | greedy | fixed | fixed=V,V,... | actor=PATH; "
                         "default: the shipped models/maopose-<N>cam.pt")
     p.add_argument("--rate", type=float, default=10.0, help="ticks per second; 0 free-running")
     p.add_argument("--seconds", type=float, default=None, help="stop this long after the first tick")
@@ -260,7 +264,8 @@ def build_parser():
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--seed-base", type=int, default=0, help="seeds used are N, N+1, ...")
     p.add_argument("--policy", action="append",
-                   help="random | anglespread | greedy | fixed | maopose=PATH | actor=PATH (repeatable)")
+                   help="random | anglespread | greedy | fixed | fixed=V,V,... (a given rig's viewpoints) | "
+                        "maopose=PATH | actor=PATH (repeatable)")
     p.add_argument("--triangulation", choices=TRIANGULATION_METHODS, default="dlt")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
     p.add_argument("--json"), p.add_argument("--markdown"), p.add_argument("--plot")

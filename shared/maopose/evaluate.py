@@ -78,7 +78,9 @@ class EvalSettings:
 
 
 def policy_name(spec):
-    """A baseline's name, or a checkpoint's file stem for `kind=PATH`."""
+    """A baseline's name (a given rig's with its viewpoints), or a checkpoint's file stem for `kind=PATH`."""
+    if spec.startswith("fixed="):
+        return spec
     return Path(spec.split("=", 1)[1]).stem if "=" in spec else spec
 
 
