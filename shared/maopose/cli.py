@@ -62,8 +62,8 @@ def make_planner(spec):
     if "=" in spec:
         kind, path = spec.split("=", 1)
         if kind not in ("maopose", "actor"):
-            raise InputError(f"--policy {spec!r}: expected fixed=V,V,..., or maopose=PATH or actor=PATH "
-                             "for a checkpoint")
+            raise InputError(f"--policy {spec!r}: expected fixed=V,V,... (a rig), or maopose=PATH or "
+                             "actor=PATH (a checkpoint)")
         from .policy.planner import load_planner
         return load_planner(path)
     return make_baseline(spec)
@@ -172,8 +172,8 @@ def _add_stack_args(p):
     p.add_argument("--cameras", type=int, default=5)
     p.add_argument("--seed", type=int, default=0, help="the scene `maopose eval --seeds 1 --seed-base N` runs")
     p.add_argument("--policy", default=None,
-                   help="maopose=PATH (agents) | random | anglespread | greedy | fixed | fixed=V,V,... | actor=PATH; "
-                        "default: the shipped models/maopose-<N>cam.pt")
+                   help="maopose=PATH (agents) | random | anglespread | greedy | fixed | fixed=V,V,... | "
+                        "actor=PATH; default: the shipped models/maopose-<N>cam.pt")
     p.add_argument("--rate", type=float, default=10.0, help="ticks per second; 0 free-running")
     p.add_argument("--seconds", type=float, default=None, help="stop this long after the first tick")
     p.add_argument("--frames", type=int, default=None, help="stop after this many ticks")
