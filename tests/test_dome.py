@@ -54,6 +54,12 @@ def test_local_global_round_trip_and_snap(hd_dome):
     assert other == np.argmin(g)
 
 
+def test_snap_one_direction_is_snap(hd_dome):
+    rng = np.random.default_rng(0)
+    az, el = rng.uniform(0, 2 * np.pi, 500), rng.uniform(-0.3, 1.2, 500)
+    assert [hd_dome.snap_one(float(a), float(e)) for a, e in zip(az, el)] == hd_dome.snap(az, el).tolist()
+
+
 def test_geodesic_distance(hd_dome):
     g = hd_dome.pairwise_geodesic_cm()
     np.testing.assert_allclose(np.diag(g), 0, atol=1e-4)

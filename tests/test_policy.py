@@ -77,6 +77,40 @@ def test_agents_act_on_valid_viewpoints_and_the_mode_is_deterministic(hd_dome):
     assert states.shape[:2] == (2, 3)
 
 
+@pytest.mark.parametrize("prophet", [False, True])
+def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet):
+    """CameraAgent (the agent service's numpy path) against PolicyNet in torch: the same mode and
+    viewpoints through a Consensus round, for random weights that move the cameras."""
+    from maopose.evaluate import EvalSettings, make_world
+    from maopose.policy.camera_agent import CameraAgent
+    from maopose.train.env import BatchedEnv
+
+    torch.manual_seed(1)
+    env = BatchedEnv([make_world(EvalSettings(frames=4), seed=2, dome=hd_dome)], 3)
+    obs = env.reset()
+    agents = _agents(hd_dome, prophet=prophet)
+    for p in agents.parameters():
+        p.data.normal_(0, 0.3)
+    with torch.no_grad():
+        expected, _, _ = agents.act(obs, env.viewpoints, hd_dome, env.local_bin, (5.0, 5.0), sample=False)
+    cams = [CameraAgent(agents, i, hd_dome, (5.0, 5.0)) for i in range(3)]
+    for i, cam in enumerate(cams):
+        cam.ingest(0, obs.feature[0, i], obs.n1[0, i], env.viewpoints[0, i], first=bool(obs.n2[0, i]))
+    planned = []
+    for i, cam in enumerate(cams):
+        plan = cam.plan(cam.heard(planned))
+        with torch.no_grad():
+            net = agents.net(i)
+            state = (torch.from_numpy(a[:1, i]) for a in (obs.c2, obs.n1, obs.n2))
+            loc_az, loc_el, _ = net.plan(net.encode(torch.from_numpy(obs.feature[:1, i])),
+                                         torch.from_numpy(cam.heard(planned)), *state)
+        az, el = hd_dome.to_global(loc_az.numpy(), loc_el.numpy(), env.viewpoints[:1, i])
+        assert plan.azimuth == pytest.approx(float(az[0]), abs=1e-5)
+        assert plan.elevation == pytest.approx(float(el[0]), abs=1e-5)
+        planned.append(plan.viewpoint)
+    assert planned == expected[0].tolist() and len(set(planned) | set(env.viewpoints[0])) > 3
+
+
 def test_checkpoints_round_trip_and_refuse_what_does_not_fit(hd_dome, tmp_path):
     agents = _agents(hd_dome)
     meta = {"variant": "maopose", "cameras": 3, "feature_shape": list(features.feature_shape().as_tuple()),

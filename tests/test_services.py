@@ -50,6 +50,33 @@ def test_parity_holds_with_every_camera_in_one_backbone_and_one_agent_process_as
     assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
 
 
+def test_an_agent_process_plans_its_next_agent_ahead_and_uses_it_only_for_the_same_earlier_plans(hd_dome):
+    from types import SimpleNamespace
+
+    from maopose.policy.camera_agent import CameraAgent
+    from maopose.policy.planner import load_planner
+    from maopose.telemetry import Telemetry
+    from services.agent.__main__ import AgentService
+
+    planner = load_planner("models/maopose-5cam.pt")
+    shape = tuple(planner.meta["feature_shape"])
+    bus = SimpleNamespace(telemetry=Telemetry("agent"), keys=Keys(), put=lambda *args, **fields: None)
+    first, second = (AgentService(bus, CameraAgent(planner.agents, i, hd_dome, planner.kappa), shape, hd_dome)
+                     for i in (0, 1))
+    first.next = second
+    feature = np.random.default_rng(0).random(shape).astype(np.float16)
+    for service, viewpoint in ((first, 4), (second, 11)):
+        service.on_feature("f", dict(tick=3, capture_ns=1, feature=feature, n_people=7, viewpoint=viewpoint))
+    replies = []
+    first.on_plan(dict(tick=3, earlier=[], deadline_ns=0), replies.append)
+    mine = replies[0]["viewpoint"]
+    assert second.speculated[:2] == (3, (mine,))
+    for earlier in ([mine], [(mine + 1) % hd_dome.size]):
+        second.on_plan(dict(tick=3, earlier=earlier, deadline_ns=0), replies.append)
+        assert replies[-1]["viewpoint"] == second.agent.plan(second.agent.heard(earlier)).viewpoint
+    assert replies[1]["compute_s"] == 0.0 < replies[2]["compute_s"]  # made ahead, then made on asking
+
+
 def test_fusion_waits_for_a_ticks_views_until_its_deadline_even_when_the_next_tick_has_begun():
     from services.fusion.__main__ import due_ticks
     views = {3: {0: "v", 1: "v"}, 4: {0: "v"}, 5: {0: "v", 1: "v", 2: "v"}}  # tick 3 lacks camera 2

@@ -1,8 +1,10 @@
 """MAO-Pose agents, one per camera, in one process or several: each encodes its camera's feature
 map as soon as it arrives, says it is ready, and answers the coordinator's plan query (Consensus)
 with only the work that depends on the earlier agents' plans. A query that comes before this
-tick's feature is answered when the feature is in (the asker's timeout is its deadline), so the
-coordinator need not wait for every `ready`."""
+tick's feature is answered when the feature is in (the asker's timeout is its deadline). Where one
+process serves agents i and i+1, it plans i+1 for the plans so far plus i's as soon as i has
+answered, while the answer travels: the coordinator's next query then finds the plan made (it is
+used only if that query carries exactly those plans)."""
 
 import os
 import threading
@@ -29,15 +31,33 @@ class AgentService:
         self.state = threading.Condition()
         self.encoded = {"tick": None, "capture_ns": 0, "encode_s": 0.0}
         self.pending = None  # a plan query that came before its tick's feature: request, respond, arrival
+        self.next = None     # the next agent in Consensus order, when this process serves it too
+        self.speculated = None  # (tick, earlier plans, plan, compute_s): this tick's plan, made ahead
+
+    def plan(self, tick, earlier):
+        """This tick's plan after the `earlier` ones, and the seconds it took (0 if made ahead)."""
+        if self.speculated is not None and self.speculated[:2] == (tick, tuple(earlier)):
+            return self.speculated[2], 0.0
+        start = time.perf_counter()
+        plan = self.agent.plan(self.agent.heard(earlier))
+        compute_s = time.perf_counter() - start
+        self.bus.telemetry.observe_stage("agent_plan", compute_s)
+        return plan, compute_s
+
+    def speculate(self, tick, earlier):
+        """Plan ahead for the query the coordinator will send next, while our reply is on its way."""
+        with self.state:
+            if self.encoded["tick"] == tick and (self.speculated is None or self.speculated[0] != tick):
+                self.speculated = (tick, tuple(earlier)) + self.plan(tick, earlier)
 
     def answer(self, request, respond, arrived):
         start = time.perf_counter()
-        plan = self.agent.plan(self.agent.heard(request["earlier"]))
-        compute_s = time.perf_counter() - start
-        self.bus.telemetry.observe_stage("agent_plan", compute_s)
+        plan, compute_s = self.plan(request["tick"], request["earlier"])
         respond(dict(tick=request["tick"], capture_ns=self.encoded["capture_ns"], agent=self.id,
                      viewpoint=plan.viewpoint, azimuth=plan.azimuth, elevation=plan.elevation, logp=plan.logp,
                      compute_s=compute_s, encode_s=self.encoded["encode_s"], waited_s=start - arrived))
+        if self.next is not None:
+            self.next.speculate(request["tick"], list(request["earlier"]) + [plan.viewpoint])
 
     def on_feature(self, key, m):
         if m["feature"].shape != self.feature_shape or not 0 <= m["viewpoint"] < self.dome.size:
@@ -99,6 +119,9 @@ def main(argv=None):
     bus = Bus("agent", ",".join(map(str, ids)), args, tx_queue=min(len(ids) + 1, 16) if len(ids) > 1 else None)
     stop = stop_event()
     services = {bus.keys.feature(i): AgentService(bus, agents[i], feature_shape, dome) for i in ids}
+    by_id = {service.id: service for service in services.values()}
+    for service in services.values():
+        service.next = by_id.get(service.id + 1)
 
     # Features come through a channel read by a thread of our own, so that encoding never holds up
     # the session's callbacks (zenoh runs them one after another).

@@ -2,7 +2,9 @@
 
 Learned agents plan in their own services: the coordinator asks each in turn, with the plans so far
 and a deadline; an agent that is late, dead (no liveliness token) or answers garbage holds its
-position, which is counted. Policies that plan jointly (the baselines, ACTOR) run here, through the
+position, which is counted. By default the round starts once every live agent has encoded its
+feature (its `ready` is in): on two cores, a round run beside the last encodings waits for a core
+at every hop. Policies that plan jointly (the baselines, ACTOR) run here, through the
 same Planner the in-process `maopose eval` uses.
 """
 
@@ -63,6 +65,10 @@ def main(argv=None):
                    help="how long after capture to wait for the agents' features")
     p.add_argument("--plan-deadline-ms", type=float, default=float(env("PLAN_DEADLINE_MS", "10")),
                    help="how long one agent may take to answer its plan query")
+    p.add_argument("--round-start", default=env("ROUND_START", "ready"), choices=("ready", "slot"),
+                   help="ready: start Consensus when every live agent's `ready` is in (a shorter round); slot: "
+                        "ask agent 0 at the clock's slot, each agent answering once its feature is in (the "
+                        "round overlaps the encodings: a sooner commit, a longer round)")
     p.add_argument("--startup-timeout-s", type=float, default=float(env("STARTUP_TIMEOUT_S", "60")),
                    help="how long to wait for every service before the first tick")
     args = p.parse_args(argv)
@@ -94,9 +100,12 @@ def main(argv=None):
 
     for service in alive:
         bus.watch_alive(service, watcher(service))
-    # backbones' 2D poses mark a tick as captured: joint planners wait for them, learned agents
-    # are asked at once (each waits for its own feature), and they date a tick nobody answered for
+    # backbones' 2D poses mark a tick as captured: joint planners wait for them, and they date a
+    # tick no agent answered for
     bus.subscribe(bus.keys.pose2d(), "pose2d", lambda k, m: readiness.mark(m["tick"], m["camera"], m["capture_ns"]))
+    agents_ready = Readiness()  # whose feature is encoded for which tick (--round-start ready)
+    if learned and args.round_start == "ready":
+        bus.subscribe(bus.keys.ready(), "ready", lambda k, m: agents_ready.mark(m["tick"], m["agent"], m["capture_ns"]))
 
     def live(service):
         with lock:
@@ -127,6 +136,10 @@ def main(argv=None):
         plan_s, encode_s, fallbacks = np.zeros(N), np.zeros(N), []
         start = time.perf_counter()
         if learned:
+            if args.round_start == "ready":
+                agents_ready.wait(tick, lambda: live("agent") & set(range(N)),
+                                  time.monotonic() + (features_due_ns - now_ns()) / 1e9, stop)
+                start = time.perf_counter()
             targets, capture_ns, waited_s = consensus(bus, tick, current, live("agent"), world.dome.size,
                                                       features_due_ns, args.plan_deadline_ms, plan_s, encode_s,
                                                       fallbacks)

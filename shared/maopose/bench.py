@@ -150,7 +150,7 @@ def bench_pipeline(args):
         summary.pop(bulky)
     summary.update(cameras=options.cameras, people=options.people, requested_rate_hz=options.rate,
                    seconds=options.seconds, cpus=os.cpu_count(), low_latency=options.low_latency,
-                   rt_priority=rt_priority(options),
+                   rt_priority=rt_priority(options), round_start=options.round_start,
                    cameras_per_backbone=options.cameras_per_backbone, agents_per_process=options.agents_per_process)
     return summary
 

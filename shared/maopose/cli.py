@@ -106,11 +106,10 @@ def _stack_options(args):
                         calibration=args.calibration, seed=args.seed, fps=args.fps, policy=args.policy,
                         rate=args.rate, frames=args.frames, seconds=args.seconds, log_dir=args.log_dir,
                         ready_deadline_ms=args.ready_deadline_ms, plan_deadline_ms=args.plan_deadline_ms,
-                        fusion_deadline_ms=args.fusion_deadline_ms, record=args.record, live=args.live,
-                        live_port=args.live_port, cameras_per_backbone=args.cameras_per_backbone,
-                        agents_per_process=args.agents_per_process, low_latency=args.low_latency,
-                        rt_priority=args.rt_priority,
-                        zenoh_mode=args.zenoh_mode)
+                        round_start=args.round_start, fusion_deadline_ms=args.fusion_deadline_ms,
+                        record=args.record, live=args.live, live_port=args.live_port,
+                        cameras_per_backbone=args.cameras_per_backbone, agents_per_process=args.agents_per_process,
+                        low_latency=args.low_latency, rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode)
 
 
 def _cmd_up(args):
@@ -179,6 +178,9 @@ def _add_stack_args(p):
     p.add_argument("--frames", type=int, default=None, help="stop after this many ticks")
     p.add_argument("--ready-deadline-ms", type=float, default=60.0)
     p.add_argument("--plan-deadline-ms", type=float, default=10.0)
+    p.add_argument("--round-start", default="ready", choices=("ready", "slot"),
+                   help="when the coordinator starts Consensus: once every agent's feature is encoded "
+                        "(default), or at the clock's slot with each agent answering when its feature is in")
     p.add_argument("--fusion-deadline-ms", type=float, default=80.0)
     p.add_argument("--log-dir", default=None, help="where the services' logs go (default: a new temp dir)")
     p.add_argument("--cameras-per-backbone", type=int, default=1, help="cameras served by one backbone process")

@@ -5,6 +5,7 @@ sphere's centre. Panoptic's world has y pointing down, so `up` is -y. Positions 
 """
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +38,7 @@ class Dome:
         self._east = _horizontal_axis(self.up)
         self._north = np.cross(self.up, self._east)
         self.azimuth, self.elevation = self.angles_of(self.unit)
+        self._unit_enu = self.unit @ self.axes().T  # (V, 3): each viewpoint in east, north, up
         pad = 1e-6
         self.elevation_range = (self.elevation.min() - pad, self.elevation.max() + pad)
 
@@ -105,6 +107,13 @@ class Dome:
         if available is not None:
             score = np.where(available, score, -np.inf)
         return np.argmax(score, axis=-1)
+
+    def snap_one(self, azimuth, elevation):
+        """snap() for one direction in plain floats: one numpy call, where snap() makes a dozen on
+        arrays of one (a learned agent's plan does this inside Consensus, where each call counts)."""
+        ce = math.cos(elevation)
+        score = self._unit_enu @ (ce * math.cos(azimuth), ce * math.sin(azimuth), math.sin(elevation))
+        return int(score.argmax())
 
     def geodesic_cm(self, a, b):
         """Great-circle distance (cm) between viewpoints a and b on the dome's fitted sphere."""

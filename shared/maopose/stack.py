@@ -60,6 +60,7 @@ class StackOptions:
     seconds: float = None       # stop this long after the first tick
     ready_deadline_ms: float = 60.0
     plan_deadline_ms: float = 10.0
+    round_start: str = "ready"  # when the coordinator starts Consensus: ready | slot
     fusion_deadline_ms: float = 80.0
     log_dir: str = None
     prefix: str = "maopose"
@@ -274,7 +275,7 @@ class Stack:
         ticks = ["--ticks", str(o.frames)] if o.frames else []
         self.spawn("coordinator", "coordinator", scene + ticks + [
             "--policy", self.policy, "--rate", str(o.rate), "--ready-deadline-ms", str(o.ready_deadline_ms),
-            "--plan-deadline-ms", str(o.plan_deadline_ms)])
+            "--plan-deadline-ms", str(o.plan_deadline_ms), "--round-start", o.round_start])
 
     def failed(self):
         """(name, exit code, last log line) of a child that ended on its own, or None."""

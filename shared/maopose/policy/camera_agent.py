@@ -4,8 +4,12 @@ earlier agents planned (only the small heads depend on them).
 
 The plan runs the policy head in numpy: three small matrix products take ~50 us there, against
 ~2 ms of torch dispatch in a process woken from idle, and Consensus waits on every agent in turn.
+All of the first layer but C1's part is computed at the encoding, and from the head's output on
+the plan works in plain floats: in a process whose caches went cold since the last tick, each
+numpy call on an array of one costs 10-30 us.
 """
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +36,9 @@ class CameraAgent:
         self.tick = None
         linears = [m for m in self.net.head if isinstance(m, nn.Linear)]
         self.head = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linears]
+        # the first layer's rows for C1, the only input the earlier agents' plans change
+        hw = dome.grid_h * dome.grid_w
+        self.c1_rows = slice(self.net.state_size - 2 * hw - 2, self.net.state_size - hw - 2)
         self.elevation_span = float(self.net.elevation_span)
         # log-density of a von Mises at its mode: -log(2 pi I0(kappa)), I0(k) = i0e(k) e^k
         self.logp_mode = float(sum(-np.log(2 * np.pi) - np.log(i0e(k)) for k in self.kappa))
@@ -46,6 +53,9 @@ class CameraAgent:
         # the state S_i as PolicyNet.plan assembles it: [z, C1, C2 / 4, N1 / 10, N2]
         self.u = np.concatenate([self.local_c2[viewpoint].reshape(1, -1) / 4.0,
                                  [[float(n_people) / 10.0, float(first)]]], 1).astype(np.float32)
+        if self.net.prophet is None:  # all of the first layer but C1's part, now rather than inside Consensus
+            w, b = self.head[0]
+            self.first_layer_but_c1 = self.z @ w[:self.c1_rows.start] + self.u @ w[self.c1_rows.stop:] + b
         self.tick = tick
 
     def heard(self, earlier):
@@ -59,14 +69,16 @@ class CameraAgent:
     @torch.no_grad()
     def plan(self, c1):
         """The mode of the policy given C1 (1, h, w)."""
-        x = np.concatenate([self.z, c1.reshape(1, -1), self.u], 1)
-        if self.net.prophet is not None:
-            x = self.net.prophet.next_state(torch.from_numpy(x)).numpy()
-        for k, (w, b) in enumerate(self.head):
-            x = x @ w + b
-            if k < len(self.head) - 1:
-                x = np.maximum(x, 0.0)
-        loc_az = np.arctan2(x[:, 1], x[:, 0] + 1e-6)
-        loc_el = np.tanh(x[:, 2]) * self.elevation_span
-        az, el = self.dome.to_global(loc_az, loc_el, np.array([self.viewpoint]))
-        return Plan(int(self.dome.snap(az, el)[0]), float(az[0]), float(el[0]), self.logp_mode)
+        (w, b), layers = self.head[0], self.head[1:]
+        if self.net.prophet is None:
+            x = self.first_layer_but_c1 + c1.reshape(1, -1) @ w[self.c1_rows]
+        else:
+            state = np.concatenate([self.z, c1.reshape(1, -1), self.u], 1)
+            x = self.net.prophet.next_state(torch.from_numpy(state)).numpy() @ w + b
+        for w, b in layers:
+            x = np.maximum(x, 0.0) @ w + b
+        out = x[0].tolist()
+        # plain floats from here: numpy calls on arrays of one cost more than the head
+        az = (float(self.dome.azimuth[self.viewpoint]) + math.atan2(out[1], out[0] + 1e-6)) % (2 * math.pi)
+        el = float(self.dome.elevation[self.viewpoint]) + math.tanh(out[2]) * self.elevation_span
+        return Plan(self.dome.snap_one(az, el), az, el, self.logp_mode)
