@@ -23,7 +23,8 @@ from maopose.policy.planner import ActorPlanner, LearnedPlanner
 
 
 class Readiness:
-    """Which cameras' 2D poses came for which tick, and when the tick was captured."""
+    """Who reported for which tick (cameras their 2D poses, agents their `ready`), and when the
+    tick was captured."""
 
     def __init__(self):
         self.cond = threading.Condition()
