@@ -32,7 +32,7 @@ class AgentService:
         self.encoded = {"tick": None, "capture_ns": 0, "encode_s": 0.0}
         self.pending = None  # a plan query that came before its tick's feature: request, respond, arrival
         self.next = None     # the next agent in Consensus order, when this process serves it too
-        self.speculated = None  # (tick, earlier plans, plan, compute_s): this tick's plan, made ahead
+        self.speculated = None  # (tick, earlier plans, plan): this tick's plan, made ahead
 
     def plan(self, tick, earlier):
         """This tick's plan after the `earlier` ones, and the seconds it took (0 if made ahead)."""
@@ -48,7 +48,7 @@ class AgentService:
         """Plan ahead for the query the coordinator will send next, while our reply is on its way."""
         with self.state:
             if self.encoded["tick"] == tick and (self.speculated is None or self.speculated[0] != tick):
-                self.speculated = (tick, tuple(earlier)) + self.plan(tick, earlier)
+                self.speculated = (tick, tuple(earlier), self.plan(tick, earlier)[0])
 
     def answer(self, request, respond, arrived):
         start = time.perf_counter()
