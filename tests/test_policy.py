@@ -96,6 +96,10 @@ def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet):
     cams = [CameraAgent(agents, i, hd_dome, (5.0, 5.0)) for i in range(3)]
     for i, cam in enumerate(cams):
         cam.ingest(0, obs.feature[0, i], obs.n1[0, i], env.viewpoints[0, i], first=bool(obs.n2[0, i]))
+        with torch.no_grad():
+            z = agents.net(i).encode(torch.from_numpy(obs.feature[:1, i].astype(np.float32))).numpy()
+        assert np.abs(z).max() > 0.1
+        np.testing.assert_allclose(cam.z, z, rtol=1e-5, atol=1e-6)
     planned = []
     for i, cam in enumerate(cams):
         plan = cam.plan(cam.heard(planned))
@@ -109,6 +113,20 @@ def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet):
         assert plan.elevation == pytest.approx(float(el[0]), abs=1e-5)
         planned.append(plan.viewpoint)
     assert planned == expected[0].tolist() and len(set(planned) | set(env.viewpoints[0])) > 3
+
+
+@pytest.mark.parametrize("shape", [(21, 14, 24), (5, 9, 11)])
+def test_the_numpy_encoder_is_the_network_s(shape):
+    from maopose.policy.camera_agent import Encoder
+    from maopose.policy.networks import PolicyNet
+
+    torch.manual_seed(0)
+    net = PolicyNet(shape, (9, 5), 1.0)
+    feature = torch.rand((1, *shape)).half()
+    with torch.no_grad():
+        expected = net.encode(feature.float()).numpy()
+    assert expected.shape == (1, 4 * (shape[1] // 2) * (shape[2] // 2)) and expected.max() > 0
+    np.testing.assert_allclose(Encoder(net.encoder)(feature[0].numpy()), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_checkpoints_round_trip_and_refuse_what_does_not_fit(hd_dome, tmp_path):

@@ -64,15 +64,17 @@ def _pack_value(value):
         return value.item()
     if isinstance(value, np.floating):
         return float(value)
+    if isinstance(value, tuple):  # msgpack writes a tuple as the list a receiver reads
+        return list(value)
     return value
 
 
 def encode(kind, **fields):
-    """bytes of a `kind` message; the fields are checked as a receiver would check them."""
+    """bytes of a `kind` message; the fields are checked as a receiver would check them (on the map
+    msgpack is given: it reads back the same)."""
     message = {"v": SCHEMA_VERSION, "kind": kind, **{k: _pack_value(v) for k, v in fields.items()}}
-    payload = msgpack.packb(message, use_bin_type=True)
-    validate(kind, _unpack(payload))  # a sender never puts a message its receivers would drop
-    return payload
+    validate(kind, message)  # a sender never puts a message its receivers would drop
+    return msgpack.packb(message, use_bin_type=True)
 
 
 def decode(kind, payload):
@@ -103,6 +105,9 @@ def validate(kind, message):
     return out
 
 
+_DTYPES = {np.dtype(d).str: np.dtype(d) for d in ("float64", "float16", "bool", "int32", "int64")}
+
+
 def _check(kind, name, spec, value, dims):
     where = f"{kind}.{name}"
     if spec == INT:
@@ -125,7 +130,7 @@ def _check(kind, name, spec, value, dims):
     if not isinstance(value, dict) or not value.get(ARRAY_TAG):
         raise BadMessage(f"{where}: expected an array")
     try:
-        dtype = np.dtype(value["dtype"])
+        dtype = _DTYPES.get(value["dtype"]) or np.dtype(value["dtype"])
         got = tuple(int(s) for s in value["shape"])
         array = np.frombuffer(value["data"], dtype=dtype).reshape(got)
     except Exception as exc:

@@ -4,6 +4,8 @@ earlier agents planned (only the small heads depend on them).
 
 The plan runs the policy head in numpy: three small matrix products take ~50 us there, against
 ~2 ms of torch dispatch in a process woken from idle, and Consensus waits on every agent in turn.
+The encoding runs in numpy too (`Encoder`): 0.45 ms in a process woken from idle against torch's
+1.1 ms, and the last agent's encoding is what the round waits for.
 All of the first layer but C1's part is computed at the encoding, and from the head's output on
 the plan works in plain floats: in a process whose caches went cold since the last tick, each
 numpy call on an array of one costs 10-30 us.
@@ -18,6 +20,44 @@ from scipy.special import i0e
 from torch import nn
 
 from .consensus import heard_c1
+
+
+class Encoder:
+    """PolicyNet's encoder (Conv 3x3 same, ReLU, max-pool 2x2, Conv 3x3 same, ReLU, flatten) on one
+    feature map, in numpy. Each 3x3 convolution is nine matrix products over one zero-padded copy
+    of the input, flattened so that a tap's shift is an offset into it: BLAS reads every tap in
+    place (an im2col copy of the input, or torch's own, touches ~250 KB more memory, which is what
+    costs in a process whose caches went cold since the last tick)."""
+
+    def __init__(self, encoder):
+        conv1, _, pool, conv2 = encoder[:4]
+        assert all(c.kernel_size == (3, 3) and c.padding == (1, 1) for c in (conv1, conv2)) and pool.kernel_size == 2
+        self.layers = [self._taps(conv1), self._taps(conv2)]
+
+    @staticmethod
+    def _taps(conv):
+        w = conv.weight.detach().numpy()                 # (out, in, 3, 3) -> (9, out, in), tap = 3 dy + dx
+        return np.ascontiguousarray(w.transpose(2, 3, 0, 1).reshape(9, *w.shape[:2])), conv.bias.detach().numpy()
+
+    @staticmethod
+    def _conv_relu(x, taps, bias):
+        c, h, w = x.shape
+        row = w + 2
+        padded = np.zeros((c, (h + 3) * row), np.float32)  # a spare row keeps the last tap's slice in bounds
+        padded.reshape(c, h + 3, row)[:, 1:h + 1, 1:w + 1] = x
+        out = taps[0] @ padded[:, :h * row]
+        for k in range(1, 9):                              # the kernel's taps, not pixels
+            shift = (k // 3) * row + k % 3
+            out += taps[k] @ padded[:, shift:shift + h * row]
+        return np.maximum(out.reshape(-1, h, row)[:, :, :w] + bias[:, None, None], 0.0)
+
+    def __call__(self, feature):
+        """(C, H, W) -> (1, 4 * (H // 2) * (W // 2)) float32, as PolicyNet.encode."""
+        y = self._conv_relu(feature, *self.layers[0])
+        h, w = y.shape[1] // 2 * 2, y.shape[2] // 2 * 2
+        y = np.maximum(np.maximum(y[:, 0:h:2, 0:w:2], y[:, 0:h:2, 1:w:2]),
+                       np.maximum(y[:, 1:h:2, 0:w:2], y[:, 1:h:2, 1:w:2]))
+        return self._conv_relu(y, *self.layers[1]).reshape(1, -1)
 
 
 @dataclass
@@ -35,6 +75,7 @@ class CameraAgent:
         self.local_bins, self.local_c2 = dome.local_bins()
         self.tick = None
         linears = [m for m in self.net.head if isinstance(m, nn.Linear)]
+        self.encode = Encoder(self.net.encoder)
         self.head = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linears]
         # the first layer's rows for C1, the only input the earlier agents' plans change
         hw = dome.grid_h * dome.grid_w
@@ -43,10 +84,9 @@ class CameraAgent:
         # log-density of a von Mises at its mode: -log(2 pi I0(kappa)), I0(k) = i0e(k) e^k
         self.logp_mode = float(sum(-np.log(2 * np.pi) - np.log(i0e(k)) for k in self.kappa))
 
-    @torch.no_grad()
     def ingest(self, tick, feature, n_people, viewpoint, first):
         """Encode this tick's feature (C, H, W) seen from `viewpoint`."""
-        self.z = self.net.encode(torch.from_numpy(np.asarray(feature, np.float32)[None])).numpy()
+        self.z = self.encode(feature)
         self.viewpoint = int(viewpoint)
         self.c1_own = np.zeros((1, self.dome.grid_h, self.dome.grid_w), np.float32)
         self.c1_own.reshape(1, -1)[0, self.local_bins[viewpoint, viewpoint]] = 1.0

@@ -67,31 +67,31 @@ def render(detections, depth_cm, resolution=(1920, 1080)):
     if P == 0:
         return np.zeros((V, C, H, W), np.float32)
     cell = resolution[0] / INPUT_WIDTH_PX * STRIDE  # image px per feature cell
-    xy = (detections[..., :2] / cell - 0.5).astype(np.float32)
+    xy = (detections[..., :2] / cell - 0.5).astype(np.float32).reshape(V, -1, 2)
     conf = np.where(np.isfinite(detections[..., 2]), detections[..., 2], 0.0).astype(np.float32)
-    view = np.arange(V, dtype=np.int32)[:, None, None]
+    view = np.arange(V, dtype=np.int32)[:, None]
 
-    # Joint heat maps (height = confidence); the occlusion cue reuses their cells for the
-    # low-confidence joints, one channel further on.
-    joint_map = np.broadcast_to(view * C + np.arange(J, dtype=np.int32), (V, P, J)).ravel()
-    j_idx, j_w, drawn = _splat(joint_map, xy[..., 0].ravel(), xy[..., 1].ravel(), conf.ravel(), (H, W))
-    low = np.repeat((conf < LOW_CONFIDENCE).ravel()[drawn], 9)
-    channel = (j_idx // (H * W)) % C
-    h_idx = j_idx + (J + 1 - channel) * (H * W)
+    # Joint heat maps (height = confidence), and the occlusion cue: the low-confidence joints
+    # again, one channel further on.
+    joint_map = view * C + np.tile(np.arange(J, dtype=np.int32), P)                    # (V, P * J)
+    low = conf.reshape(V, -1) < LOW_CONFIDENCE
 
     # Skeleton: points along each bone, weighted by nearness (1 near .. 0 far).
     s = ((np.arange(BONE_SAMPLES) + 0.5) / BONE_SAMPLES).astype(np.float32)
     a, b = BONES[:, 0], BONES[:, 1]
     both = (conf[..., a] > 0) & (conf[..., b] > 0)
-    pts = xy[..., a, None, :] * (1 - s[:, None]) + xy[..., b, None, :] * s[:, None]    # (V, P, B, S, 2)
+    pts = (xy.reshape(V, P, J, 2)[..., a, None, :] * (1 - s[:, None])
+           + xy.reshape(V, P, J, 2)[..., b, None, :] * s[:, None]).reshape(V, -1, 2)   # (V, P * B * S, 2)
     depth = depth_cm[..., a, None] * (1 - s) + depth_cm[..., b, None] * s
     near = (np.clip((FAR_CM - depth) / (FAR_CM - NEAR_CM), 0, 1) * both[..., None] / BONE_SAMPLES).astype(np.float32)
-    bone_map = np.broadcast_to(view[..., None] * C + J, near.shape).ravel()
-    b_idx, b_w, _ = _splat(bone_map, pts[..., 0].ravel(), pts[..., 1].ravel(), near.ravel(), (H, W))
 
-    out = np.bincount(np.concatenate([j_idx, h_idx[low], b_idx]), np.concatenate([j_w, j_w[low], b_w]),
-                      minlength=V * C * H * W)
-    return np.minimum(out, 1.0).astype(np.float32).reshape(V, C, H, W)
+    # every point of every view in one splat and one bincount: joints, then occlusion cues, then bones
+    maps = np.concatenate([joint_map.ravel(), np.broadcast_to(view * C + J + 1, low.shape)[low],
+                           np.repeat(view.ravel() * C + J, near[0].size)])
+    x, y = (np.concatenate([xy[..., k].ravel(), xy[..., k][low], pts[..., k].ravel()]) for k in (0, 1))
+    weight = np.concatenate([conf.ravel(), conf.reshape(V, -1)[low], near.ravel()])
+    index, w, _ = _splat(maps, x, y, weight, (H, W))
+    return np.minimum(np.bincount(index, w, minlength=V * C * H * W), 1.0).astype(np.float32).reshape(V, C, H, W)
 
 
 def people_detected(detections):
