@@ -77,6 +77,40 @@ def test_an_agent_process_plans_its_next_agent_ahead_and_uses_it_only_for_the_sa
     assert replies[1]["compute_s"] == 0.0 < replies[2]["compute_s"]  # made ahead, then made on asking
 
 
+def test_an_agent_told_the_previous_answer_by_another_process_plans_ahead(hd_dome):
+    from types import SimpleNamespace
+
+    from maopose.policy.camera_agent import CameraAgent
+    from maopose.policy.planner import load_planner
+    from maopose.telemetry import Telemetry
+    from services.agent.__main__ import AgentService
+
+    planner = load_planner("models/maopose-5cam.pt")
+    shape = tuple(planner.meta["feature_shape"])
+    first, second = (AgentService(SimpleNamespace(telemetry=Telemetry("agent"), keys=Keys(), put=None),
+                                  CameraAgent(planner.agents, i, hd_dome, planner.kappa), shape, hd_dome)
+                     for i in (0, 1))
+    told = []
+    first.tell_next = lambda tick, plans: told.append((tick, plans))
+    feature = np.random.default_rng(0).random(shape).astype(np.float16)
+    for service, viewpoint in ((first, 4), (second, 11)):
+        service.bus.put = lambda *args, **fields: None
+        service.on_feature("f", dict(tick=3, capture_ns=1, feature=feature, n_people=7, viewpoint=viewpoint))
+    replies = []
+    first.on_plan(dict(tick=3, earlier=[], deadline_ns=0), replies.append)
+    assert told == [(3, [replies[0]["viewpoint"]])]
+    second.on_planned("maopose/agent/0/planned", dict(tick=3, earlier=[0, 1]))  # not one plan: dropped, counted
+    assert second.speculated is None
+    assert second.bus.telemetry.bad_messages.labels(key="maopose/agent/0/planned")._value.get() == 1
+    second.on_planned("maopose/agent/0/planned", dict(tick=3, earlier=told[0][1]))
+    second.on_plan(dict(tick=3, earlier=told[0][1], deadline_ns=0), replies.append)
+    assert replies[1]["compute_s"] == 0.0
+    assert replies[1]["viewpoint"] == second.agent.plan(second.agent.heard(told[0][1])).viewpoint
+    second.speculated = None
+    second.on_planned("maopose/agent/0/planned", dict(tick=3, earlier=told[0][1]))  # after the answer: stale
+    assert second.speculated is None
+
+
 def test_fusion_waits_for_a_ticks_views_until_its_deadline_even_when_the_next_tick_has_begun():
     from services.fusion.__main__ import due_ticks
     views = {3: {0: "v", 1: "v"}, 4: {0: "v"}, 5: {0: "v", 1: "v", 2: "v"}}  # tick 3 lacks camera 2

@@ -1,10 +1,10 @@
 """MAO-Pose agents, one per camera, in one process or several: each encodes its camera's feature
 map as soon as it arrives, says it is ready, and answers the coordinator's plan query (Consensus)
 with only the work that depends on the earlier agents' plans. A query that comes before this
-tick's feature is answered when the feature is in (the asker's timeout is its deadline). Where one
-process serves agents i and i+1, it plans i+1 for the plans so far plus i's as soon as i has
-answered, while the answer travels: the coordinator's next query then finds the plan made (it is
-used only if that query carries exactly those plans)."""
+tick's feature is answered when the feature is in (the asker's timeout is its deadline). As soon as
+agent i has answered, agent i+1 plans for the plans so far plus i's, while the answer travels: in
+the same process directly, across processes told by a `planned` message from i. The coordinator's
+next query then finds the plan made (it is used only if that query carries exactly those plans)."""
 
 import os
 import threading
@@ -32,7 +32,9 @@ class AgentService:
         self.encoded = {"tick": None, "capture_ns": 0, "encode_s": 0.0}
         self.pending = None  # a plan query that came before its tick's feature: request, respond, arrival
         self.next = None     # the next agent in Consensus order, when this process serves it too
+        self.tell_next = None   # tell_next(tick, plans): when another process serves it
         self.speculated = None  # (tick, earlier plans, plan): this tick's plan, made ahead
+        self.answered = None    # the last tick answered (a hint that comes later is stale)
 
     def plan(self, tick, earlier):
         """This tick's plan after the `earlier` ones, and the seconds it took (0 if made ahead)."""
@@ -47,17 +49,30 @@ class AgentService:
     def speculate(self, tick, earlier):
         """Plan ahead for the query the coordinator will send next, while our reply is on its way."""
         with self.state:
-            if self.encoded["tick"] == tick and (self.speculated is None or self.speculated[0] != tick):
+            if (self.encoded["tick"] == tick and self.answered != tick
+                    and (self.speculated is None or self.speculated[0] != tick)):
                 self.speculated = (tick, tuple(earlier), self.plan(tick, earlier)[0])
+
+    def on_planned(self, key, m):
+        """The previous agent's answer, told from another process."""
+        if len(m["earlier"]) != self.id or not all(0 <= v < self.dome.size for v in m["earlier"]):
+            self.bus.telemetry.bad_message(key, f"agent {self.id} expected {self.id} plans on the dome, "
+                                                f"got {m['earlier']}")
+            return
+        self.speculate(m["tick"], m["earlier"])
 
     def answer(self, request, respond, arrived):
         start = time.perf_counter()
         plan, compute_s = self.plan(request["tick"], request["earlier"])
+        self.answered = request["tick"]
         respond(dict(tick=request["tick"], capture_ns=self.encoded["capture_ns"], agent=self.id,
                      viewpoint=plan.viewpoint, azimuth=plan.azimuth, elevation=plan.elevation, logp=plan.logp,
                      compute_s=compute_s, encode_s=self.encoded["encode_s"], waited_s=start - arrived))
+        plans = list(request["earlier"]) + [plan.viewpoint]
         if self.next is not None:
-            self.next.speculate(request["tick"], list(request["earlier"]) + [plan.viewpoint])
+            self.next.speculate(request["tick"], plans)
+        elif self.tell_next is not None:
+            self.tell_next(request["tick"], plans)
 
     def on_feature(self, key, m):
         if m["feature"].shape != self.feature_shape or not 0 <= m["viewpoint"] < self.dome.size:
@@ -122,6 +137,11 @@ def main(argv=None):
     by_id = {service.id: service for service in services.values()}
     for service in services.values():
         service.next = by_id.get(service.id + 1)
+        if service.next is None and service.id + 1 < args.cameras:
+            service.tell_next = lambda tick, plans, i=service.id: bus.put(bus.keys.planned(i), "planned",
+                                                                          tick=tick, earlier=plans)
+        if service.id > 0 and service.id - 1 not in by_id:
+            bus.subscribe(bus.keys.planned(service.id - 1), "planned", service.on_planned)
 
     # Features come through a channel read by a thread of our own, so that encoding never holds up
     # the session's callbacks (zenoh runs them one after another).

@@ -28,6 +28,9 @@ class Keys:
     def plan(self, agent="*"):
         return f"{self.prefix}/agent/{agent}/plan"
 
+    def planned(self, agent="*"):
+        return f"{self.prefix}/agent/{agent}/planned"
+
     @property
     def commit(self):
         return f"{self.prefix}/commit"
@@ -57,7 +60,7 @@ class Keys:
         if len(parts) == 2 and parts[0] in ("frame", "pose2d", "feature"):
             return parts[0]
         if len(parts) == 3 and parts[0] == "agent":
-            return {"ready": "ready", "plan": "plan_reply"}.get(parts[2])
+            return {"ready": "ready", "plan": "plan_reply", "planned": "planned"}.get(parts[2])
         if len(parts) == 1 and parts[0] in ("truth", "commit", "pose3d", "quality", "eval"):
             return parts[0]
         return None

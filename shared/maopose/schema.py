@@ -43,6 +43,9 @@ SPECS = {
                 "n_people": INT, "stage_s": FLOAT},
     "ready": {**HEADER, "agent": INT, "viewpoint": INT, "stage_s": FLOAT},
     "plan_request": {"tick": INT, "earlier": INTS, "deadline_ns": INT},
+    # agent i's answer and the plans before it, told to agent i + 1 in another process: a hint to
+    # plan ahead, used only if the coordinator's query then carries the same plans
+    "planned": {"tick": INT, "earlier": INTS},
     "plan_reply": {"tick": INT, "capture_ns": INT, "agent": INT, "viewpoint": INT, "azimuth": FLOAT,
                    "elevation": FLOAT, "logp": FLOAT, "compute_s": FLOAT, "encode_s": FLOAT,
                    "waited_s": FLOAT},
