@@ -74,8 +74,8 @@ class CameraAgent:
         self.kappa, self.communicate = tuple(kappa), communicate
         self.local_bins, self.local_c2 = dome.local_bins()
         self.tick = None
-        linears = [m for m in self.net.head if isinstance(m, nn.Linear)]
         self.encode = Encoder(self.net.encoder)
+        linears = [m for m in self.net.head if isinstance(m, nn.Linear)]
         self.head = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linears]
         # the first layer's rows for C1, the only input the earlier agents' plans change
         hw = dome.grid_h * dome.grid_w

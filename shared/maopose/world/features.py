@@ -41,7 +41,6 @@ def feature_shape(resolution=(1920, 1080)):
 def _splat(maps, cx, cy, weight, shape):
     """Gaussians (sigma 1 cell, cut at the 3x3 cells around each centre) as (flat index, weight)
     pairs for one bincount over all points of all views and channels: no loop over pixels or joints.
-    Also returns which points were drawn (finite, positive weight).
 
     maps: (M,) index of the (view, channel) map of each point; cx, cy, weight: (M,) float32.
     """
@@ -56,7 +55,7 @@ def _splat(maps, cx, cy, weight, shape):
     w = (weight[:, None] * gy)[:, :, None] * gx[:, None, :]                             # (M, 3, 3)
     rows = (maps[:, None] * H + np.clip(gy_i, 0, H - 1)) * W                              # (M, 3)
     flat = rows[:, :, None] + np.clip(gx_i, 0, W - 1)[:, None, :]
-    return flat.ravel(), w.ravel(), ok
+    return flat.ravel(), w.ravel()
 
 
 def render(detections, depth_cm, resolution=(1920, 1080)):
@@ -80,8 +79,9 @@ def render(detections, depth_cm, resolution=(1920, 1080)):
     s = ((np.arange(BONE_SAMPLES) + 0.5) / BONE_SAMPLES).astype(np.float32)
     a, b = BONES[:, 0], BONES[:, 1]
     both = (conf[..., a] > 0) & (conf[..., b] > 0)
-    pts = (xy.reshape(V, P, J, 2)[..., a, None, :] * (1 - s[:, None])
-           + xy.reshape(V, P, J, 2)[..., b, None, :] * s[:, None]).reshape(V, -1, 2)   # (V, P * B * S, 2)
+    joints_xy = xy.reshape(V, P, J, 2)
+    pts = (joints_xy[..., a, None, :] * (1 - s[:, None])
+           + joints_xy[..., b, None, :] * s[:, None]).reshape(V, -1, 2)                  # (V, P * B * S, 2)
     depth = depth_cm[..., a, None] * (1 - s) + depth_cm[..., b, None] * s
     near = (np.clip((FAR_CM - depth) / (FAR_CM - NEAR_CM), 0, 1) * both[..., None] / BONE_SAMPLES).astype(np.float32)
 
@@ -90,7 +90,7 @@ def render(detections, depth_cm, resolution=(1920, 1080)):
                            np.repeat(view.ravel() * C + J, near[0].size)])
     x, y = (np.concatenate([xy[..., k].ravel(), xy[..., k][low], pts[..., k].ravel()]) for k in (0, 1))
     weight = np.concatenate([conf.ravel(), conf.reshape(V, -1)[low], near.ravel()])
-    index, w, _ = _splat(maps, x, y, weight, (H, W))
+    index, w = _splat(maps, x, y, weight, (H, W))
     return np.minimum(np.bincount(index, w, minlength=V * C * H * W), 1.0).astype(np.float32).reshape(V, C, H, W)
 
 
