@@ -50,7 +50,9 @@ def test_parity_holds_with_every_camera_in_one_backbone_and_one_agent_process_as
     assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
 
 
-def test_an_agent_process_plans_its_next_agent_ahead_and_uses_it_only_for_the_same_earlier_plans(hd_dome):
+def two_agents_with_tick_3_encoded(hd_dome):
+    """Agents 0 and 1 of the shipped policy as the agent service runs them (no bus), each with its
+    feature of tick 3 in."""
     from types import SimpleNamespace
 
     from maopose.policy.camera_agent import CameraAgent
@@ -63,10 +65,15 @@ def test_an_agent_process_plans_its_next_agent_ahead_and_uses_it_only_for_the_sa
     bus = SimpleNamespace(telemetry=Telemetry("agent"), keys=Keys(), put=lambda *args, **fields: None)
     first, second = (AgentService(bus, CameraAgent(planner.agents, i, hd_dome, planner.kappa), shape, hd_dome)
                      for i in (0, 1))
-    first.next = second
     feature = np.random.default_rng(0).random(shape).astype(np.float16)
     for service, viewpoint in ((first, 4), (second, 11)):
         service.on_feature("f", dict(tick=3, capture_ns=1, feature=feature, n_people=7, viewpoint=viewpoint))
+    return first, second
+
+
+def test_an_agent_process_plans_its_next_agent_ahead_and_uses_it_only_for_the_same_earlier_plans(hd_dome):
+    first, second = two_agents_with_tick_3_encoded(hd_dome)
+    first.next = second
     replies = []
     first.on_plan(dict(tick=3, earlier=[], deadline_ns=0), replies.append)
     mine = replies[0]["viewpoint"]
@@ -78,24 +85,9 @@ def test_an_agent_process_plans_its_next_agent_ahead_and_uses_it_only_for_the_sa
 
 
 def test_an_agent_told_the_previous_answer_by_another_process_plans_ahead(hd_dome):
-    from types import SimpleNamespace
-
-    from maopose.policy.camera_agent import CameraAgent
-    from maopose.policy.planner import load_planner
-    from maopose.telemetry import Telemetry
-    from services.agent.__main__ import AgentService
-
-    planner = load_planner("models/maopose-5cam.pt")
-    shape = tuple(planner.meta["feature_shape"])
-    first, second = (AgentService(SimpleNamespace(telemetry=Telemetry("agent"), keys=Keys(), put=None),
-                                  CameraAgent(planner.agents, i, hd_dome, planner.kappa), shape, hd_dome)
-                     for i in (0, 1))
+    first, second = two_agents_with_tick_3_encoded(hd_dome)
     told = []
     first.tell_next = lambda tick, plans: told.append((tick, plans))
-    feature = np.random.default_rng(0).random(shape).astype(np.float16)
-    for service, viewpoint in ((first, 4), (second, 11)):
-        service.bus.put = lambda *args, **fields: None
-        service.on_feature("f", dict(tick=3, capture_ns=1, feature=feature, n_people=7, viewpoint=viewpoint))
     replies = []
     first.on_plan(dict(tick=3, earlier=[], deadline_ns=0), replies.append)
     assert told == [(3, [replies[0]["viewpoint"]])]

@@ -53,11 +53,17 @@ class AgentService:
                     and (self.speculated is None or self.speculated[0] != tick)):
                 self.speculated = (tick, tuple(earlier), self.plan(tick, earlier)[0])
 
+    def earlier_problem(self, earlier):
+        """What is wrong with the plans said to come before this agent's, or None."""
+        if len(earlier) != self.id or not all(0 <= v < self.dome.size for v in earlier):
+            return f"agent {self.id} expected {self.id} earlier plans on the dome, got {earlier}"
+        return None
+
     def on_planned(self, key, m):
         """The previous agent's answer, told from another process."""
-        if len(m["earlier"]) != self.id or not all(0 <= v < self.dome.size for v in m["earlier"]):
-            self.bus.telemetry.bad_message(key, f"agent {self.id} expected {self.id} plans on the dome, "
-                                                f"got {m['earlier']}")
+        problem = self.earlier_problem(m["earlier"])
+        if problem:
+            self.bus.telemetry.bad_message(key, problem)
             return
         self.speculate(m["tick"], m["earlier"])
 
@@ -98,8 +104,9 @@ class AgentService:
 
     def on_plan(self, request, respond):
         tick, earlier = request["tick"], request["earlier"]
-        if len(earlier) != self.id or not all(0 <= v < self.dome.size for v in earlier):
-            respond(f"agent {self.id} expected {self.id} earlier plans on the dome, got {earlier}")
+        problem = self.earlier_problem(earlier)
+        if problem:
+            respond(problem)
             return
         with self.state:
             if self.encoded["tick"] == tick:
