@@ -36,6 +36,22 @@ def test_baselines_choose_distinct_viewpoints(short_world, name):
         assert (ep.viewpoints == ep.viewpoints[0]).all() and ep.camdist_cm.sum() == 0
 
 
+def test_expected_greedy_reads_the_truth_but_not_this_frames_detections(short_world, monkeypatch):
+    observe = short_world.observe
+
+    def chosen_views_only(tick, viewpoints=None):
+        assert viewpoints is not None, "read the detections of every viewpoint of the frame"
+        return observe(tick, viewpoints)
+
+    monkeypatch.setattr(short_world, "observe", chosen_views_only)
+    from maopose.baselines import ExpectedGreedyPlanner
+
+    ep = run_episode(short_world, ExpectedGreedyPlanner(draws=2), 5, seed=0)
+    assert np.all(np.isfinite(ep.mpjpe_mm))
+    with pytest.raises(AssertionError, match="every viewpoint"):
+        run_episode(short_world, make_baseline("greedy"), 5, seed=0)
+
+
 def test_episodes_are_deterministic(short_world):
     a = run_episode(short_world, make_baseline("anglespread"), 5, seed=3)
     b = run_episode(short_world, make_baseline("anglespread"), 5, seed=3)
@@ -63,7 +79,7 @@ def test_a_given_rig_holds_its_viewpoints(short_world):
 
 
 def test_unknown_policy_is_refused_before_any_work():
-    with pytest.raises(InputError, match="random, anglespread, greedy, fixed"):
+    with pytest.raises(InputError, match="random, anglespread, greedy, greedy-expected, fixed"):
         evaluate(EvalSettings(policies=("random", "smart")), make_baseline)
 
 

@@ -245,6 +245,7 @@ def test_killed_backbone_costs_its_views_not_the_tick():
     (["--parity"], "--parity needs --frames"),
     (["--record", "/nonexistent/session.mcap"], "not a writable directory"),
     (["--agents-per-process", "0"], "--agents-per-process 0"),
+    (["--seconds", "-5"], "--seconds -5.0: expected a duration above 0"),
     (["--rt-priority", "100"], "--rt-priority 100: expected 1-99"),
 ])
 def test_up_refuses_bad_input_before_starting_anything(args, message, capsys):
@@ -321,3 +322,14 @@ def test_bench_bus_times_rounds_of_five_real_queries(capsys):
     for mode in ("at_rate", "back_to_back"):
         round_ms, get_ms = result[mode]["round_ms"], result[mode]["get_ms"]
         assert 0 < get_ms["p50"] <= round_ms["p50"] and round_ms["p50"] <= round_ms["p99"]
+
+
+def test_bench_consensus_times_the_torch_agents_and_the_camera_agents_the_services_run(capsys):
+    from maopose.cli import main
+    assert main(["bench", "consensus", "--repeats", "5", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["agents"] == 5
+    camera_agent = result["camera_agent"]
+    for forward, round_ms in [(result["policy_forward_ms"], result["round_ms"]),
+                              (camera_agent["forward_ms"], camera_agent["round_ms"])]:
+        assert 0 < forward["p50"] <= forward["p99"] and forward["p50"] < round_ms["p50"] <= round_ms["p99"]

@@ -58,8 +58,8 @@ class Readiness:
 def main(argv=None):
     p = parser(__doc__)
     p.add_argument("--policy", default=env("POLICY", "random"),
-                   help="random | anglespread | greedy | fixed | fixed=V,V,... | actor=PATH (planned here) | "
-                        "maopose=PATH (agents)")
+                   help="random | anglespread | greedy | greedy-expected | fixed | fixed=V,V,... | "
+                        "actor=PATH (planned here) | maopose=PATH (agents)")
     p.add_argument("--rate", type=float, default=float(env("RATE", "10")), help="ticks per second; 0 free-running")
     p.add_argument("--ticks", type=int, default=int(env("TICKS", "0")), help="stop after this many ticks (0: never)")
     p.add_argument("--ready-deadline-ms", type=float, default=float(env("READY_DEADLINE_MS", "60")),

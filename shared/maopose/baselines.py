@@ -11,6 +11,7 @@ from scipy.optimize import linear_sum_assignment
 from .errors import InputError
 from .fusion.triangulation import Cameras, _weights, normal_matrices, solve_views, undistort
 from .metrics import joint_errors_mm
+from .world.simulation import World
 
 GREEDY_MAX_PAIRS = 2000  # first step of Greedy on big domes: this many candidate pairs, sampled
 
@@ -109,32 +110,64 @@ class GreedyPlanner(Planner):
         self.cams = Cameras.from_dome(self.dome, np.arange(self.dome.size))
 
     def select(self, tick, previous, reconstructor):
-        obs = self.world.observe(tick)
         truth, valid = self.world.truth(tick)
-        V, P, J = obs.detections.shape[:3]
-        points = obs.detections.reshape(V, P * J, 3)
-        xy = undistort(points[..., :2], self.cams.K, self.cams.dist)
-        w, _ = _weights(points, reconstructor.config.min_confidence)
-        chosen = greedy_views(self.cams, xy, w, truth, valid, reconstructor.memory, self.n,
+        xy, w = zip(*(self._views(world, tick, reconstructor) for world in self._draws()))
+        chosen = greedy_views(self.cams, np.stack(xy), np.stack(w), truth, valid, reconstructor.memory, self.n,
                               reconstructor.config.outlier_px, self.rng)
         return match_identities(self.dome, previous, chosen)
 
+    def _draws(self):
+        """The worlds whose detections Greedy weighs: this frame's own."""
+        return [self.world]
+
+    def _views(self, world, tick, reconstructor):
+        """Undistorted positions (V, P*J, 2) and weights (V, P*J) of what every viewpoint detects."""
+        detections = world.observe(tick).detections
+        V, P, J = detections.shape[:3]
+        points = detections.reshape(V, P * J, 3)
+        w, _ = _weights(points, reconstructor.config.min_confidence)
+        return undistort(points[..., :2], self.cams.K, self.cams.dist), w
+
+
+class ExpectedGreedyPlanner(GreedyPlanner):
+    """Greedy blind to this frame's detector noise: it reads the true poses, but weighs each set of
+    views by its mean true error over `draws` detections drawn for other seeds of the same world.
+    Greedy also reads where the detector happened to err this frame, which no camera can know
+    beforehand (the simulated errors are drawn afresh every tick); this is the bound for a policy
+    that knows everything else. More draws make it tighter and slower (16: ~16x Greedy's time)."""
+    name = "greedy-expected"
+
+    def __init__(self, draws=16):
+        self.draws = draws
+
+    def reset(self, world, n_cameras, rng):
+        super().reset(world, n_cameras, rng)
+        self.others = [World(world.people, world.dome, seed, world.detector, cache=False)
+                       for seed in np.random.SeedSequence([world.seed, 7]).generate_state(self.draws)]
+
+    def _draws(self):
+        return self.others
+
 
 def greedy_views(cams, xy, w, truth, valid, memory, n, outlier_px, rng):
-    """Greedy's choice of n views of one frame: cams for every viewpoint, xy (V, P*J, 2) undistorted
-    and w (V, P*J) weights of what each sees, truth/valid/memory (P, J, ...) as the pipeline has them
-    (memory None: nothing reconstructed yet)."""
-    V = len(xy)
+    """Greedy's choice of n views of one frame: cams for every viewpoint, xy (D, V, P*J, 2) undistorted
+    and w (D, V, P*J) weights of what each sees in each of D draws of the detections (a set's error
+    is its mean over the draws; D = 1: the frame's own), truth/valid/memory (P, J, ...) as the
+    pipeline has them (memory None: nothing reconstructed yet)."""
+    V = xy.shape[1]
     P, J = truth.shape[:2]
     memory = np.full((P, J, 3), np.nan) if memory is None else memory
-    normal = normal_matrices(cams.P, xy, w)  # each view's share, summed per candidate set
+    normals = [normal_matrices(cams.P, x, wd) for x, wd in zip(xy, w)]  # each view's share, summed per set
 
     def errors(sets):
-        Xn, _ = solve_views(cams.P[sets], xy[sets], w[sets], cams.focal_px[sets], outlier_px=outlier_px,
-                            normal=normal[sets])
-        X = (Xn * cams.scale_cm + cams.center_cm).reshape(len(sets), P, J, 3)
-        X = np.where(np.isfinite(X), X, memory)
-        return np.nanmean(joint_errors_mm(X, truth, valid).reshape(len(sets), -1), axis=1)
+        total = 0.0
+        for x, wd, normal in zip(xy, w, normals):  # a handful of draws, each vectorised over the sets
+            Xn, _ = solve_views(cams.P[sets], x[sets], wd[sets], cams.focal_px[sets], outlier_px=outlier_px,
+                                normal=normal[sets])
+            X = (Xn * cams.scale_cm + cams.center_cm).reshape(len(sets), P, J, 3)
+            X = np.where(np.isfinite(X), X, memory)
+            total = total + np.nanmean(joint_errors_mm(X, truth, valid).reshape(len(sets), -1), axis=1)
+        return total / len(xy)
 
     i, j = np.triu_indices(V, 1)
     if len(i) > GREEDY_MAX_PAIRS:
@@ -149,7 +182,8 @@ def greedy_views(cams, xy, w, truth, valid, memory, n, outlier_px, rng):
     return np.array(chosen)
 
 
-BASELINES = {p.name: p for p in (RandomPlanner, AngleSpreadPlanner, GreedyPlanner, FixedPlanner)}
+BASELINES = {p.name: p for p in (RandomPlanner, AngleSpreadPlanner, GreedyPlanner, ExpectedGreedyPlanner,
+                                   FixedPlanner)}
 
 
 def make_baseline(name):

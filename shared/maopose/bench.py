@@ -103,6 +103,8 @@ def bench_consensus(args):
 
     from .policy import checkpoint
     from .policy.agents import Agents
+    from .policy.camera_agent import CameraAgent
+    from .policy.consensus import consensus_round
     from .policy.observation import observe
     from .world import features
 
@@ -123,7 +125,19 @@ def bench_consensus(args):
     kappa = (10.0, 10.0)
     feature = torch.from_numpy(o.feature[:, 0])
     c1, c2, n1, n2 = (torch.from_numpy(a[:, 0]) for a in (o.c1, o.c2, o.n1, o.n2))
-    forward, rounds = [], []
+    # the services' and `maopose eval`'s path: one CameraAgent per camera, numpy, float16 features
+    camera_agents = [CameraAgent(agents, i, dome, kappa) for i in range(agents_n)]
+    wire = o.feature[0].astype(features.WIRE_DTYPE)
+    n_people = features.people_detected(obs.detections)
+
+    def camera_round():
+        for i, agent in enumerate(camera_agents):
+            agent.ingest(0, wire[i], n_people[i], vps[i], first=False)
+        c1_own = np.stack([a.c1_own for a in camera_agents], 1)
+        consensus_round(lambda i, c1_i: np.array([camera_agents[i].plan(c1_i).viewpoint]), c1_own, vps[None],
+                        camera_agents[0].local_bin, True)
+
+    forward, rounds, agent_forward, agent_rounds = [], [], [], []
     with torch.no_grad():
         for _ in range(args.repeats):
             t0 = time.perf_counter()
@@ -131,11 +145,18 @@ def bench_consensus(args):
             t1 = time.perf_counter()
             agents.act(o, vps[None], dome, lambda a, b: local_bins[a, b], kappa, sample=False)
             t2 = time.perf_counter()
-            forward.append(t1 - t0), rounds.append(t2 - t1)
+            camera_agents[0].ingest(0, wire[0], n_people[0], vps[0], first=False)
+            camera_agents[0].plan(camera_agents[0].heard([]))
+            t3 = time.perf_counter()
+            camera_round()
+            t4 = time.perf_counter()
+            forward.append(t1 - t0), rounds.append(t2 - t1), agent_forward.append(t3 - t2), agent_rounds.append(t4 - t3)
     return {"policy_forward_ms": _percentiles_ms(forward), "round_ms": _percentiles_ms(rounds), "agents": agents_n,
+            "camera_agent": {"forward_ms": _percentiles_ms(agent_forward), "round_ms": _percentiles_ms(agent_rounds)},
             "weights": str(shipped) if shipped.exists() else "untrained",
             "note": "in process, one torch thread; the round includes every agent's forward, von Mises "
-                    "mode, snapping and the Consensus updates of C1"}
+                    "mode, snapping and the Consensus updates of C1. camera_agent: the same with the "
+                    "numpy CameraAgent the agent services and `maopose eval` run"}
 
 
 def bench_pipeline(args):

@@ -171,8 +171,8 @@ def _add_stack_args(p):
     p.add_argument("--cameras", type=int, default=5)
     p.add_argument("--seed", type=int, default=0, help="the scene `maopose eval --seeds 1 --seed-base N` runs")
     p.add_argument("--policy", default=None,
-                   help="maopose=PATH (agents) | random | anglespread | greedy | fixed | fixed=V,V,... | "
-                        "actor=PATH; default: the shipped models/maopose-<N>cam.pt")
+                   help="maopose=PATH (agents) | random | anglespread | greedy | greedy-expected | fixed | "
+                        "fixed=V,V,... | actor=PATH; default: the shipped models/maopose-<N>cam.pt")
     p.add_argument("--rate", type=float, default=10.0, help="ticks per second; 0 free-running")
     p.add_argument("--seconds", type=float, default=None, help="stop this long after the first tick")
     p.add_argument("--frames", type=int, default=None, help="stop after this many ticks")
@@ -266,8 +266,8 @@ def build_parser():
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--seed-base", type=int, default=0, help="seeds used are N, N+1, ...")
     p.add_argument("--policy", action="append",
-                   help="random | anglespread | greedy | fixed | fixed=V,V,... (a given rig's viewpoints) | "
-                        "maopose=PATH | actor=PATH (repeatable)")
+                   help="random | anglespread | greedy | greedy-expected | fixed | fixed=V,V,... (a given rig's "
+                        "viewpoints) | maopose=PATH | actor=PATH (repeatable)")
     p.add_argument("--triangulation", choices=TRIANGULATION_METHODS, default="dlt")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
     p.add_argument("--json"), p.add_argument("--markdown"), p.add_argument("--plot")

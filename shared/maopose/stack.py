@@ -346,6 +346,8 @@ def validate(options, policy):
         raise InputError(f"--zenoh-mode {options.zenoh_mode!r}: expected peer or client")
     if options.frames is not None and options.frames < 1:
         raise InputError(f"--frames {options.frames}: expected at least 1")
+    if options.seconds is not None and not options.seconds > 0:
+        raise InputError(f"--seconds {options.seconds}: expected a duration above 0")
     check_realtime(rt_priority(options))
     planner = make_planner(policy)
     if hasattr(planner, "check"):
