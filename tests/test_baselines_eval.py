@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from maopose.baselines import BASELINES, match_identities, make_baseline
+from maopose.baselines import BASELINES, ExpectedGreedyPlanner, match_identities, make_baseline
 from maopose.errors import InputError
 from maopose.evaluate import EvalSettings, evaluate, make_world, run_episode
 
@@ -44,8 +44,6 @@ def test_expected_greedy_reads_the_truth_but_not_this_frames_detections(short_wo
         return observe(tick, viewpoints)
 
     monkeypatch.setattr(short_world, "observe", chosen_views_only)
-    from maopose.baselines import ExpectedGreedyPlanner
-
     ep = run_episode(short_world, ExpectedGreedyPlanner(draws=2), 5, seed=0)
     assert np.all(np.isfinite(ep.mpjpe_mm))
     with pytest.raises(AssertionError, match="every viewpoint"):

@@ -134,7 +134,7 @@ class ExpectedGreedyPlanner(GreedyPlanner):
     views by its mean true error over `draws` detections drawn for other seeds of the same world.
     Greedy also reads where the detector happened to err this frame, which no camera can know
     beforehand (the simulated errors are drawn afresh every tick); this is the bound for a policy
-    that knows everything else. More draws make it tighter and slower (16: ~16x Greedy's time)."""
+    that knows everything else. More draws make the bound tighter and slower."""
     name = "greedy-expected"
 
     def __init__(self, draws=16):

@@ -150,7 +150,8 @@ def bench_consensus(args):
             t3 = time.perf_counter()
             camera_round()
             t4 = time.perf_counter()
-            forward.append(t1 - t0), rounds.append(t2 - t1), agent_forward.append(t3 - t2), agent_rounds.append(t4 - t3)
+            forward.append(t1 - t0), rounds.append(t2 - t1)
+            agent_forward.append(t3 - t2), agent_rounds.append(t4 - t3)
     return {"policy_forward_ms": _percentiles_ms(forward), "round_ms": _percentiles_ms(rounds), "agents": agents_n,
             "camera_agent": {"forward_ms": _percentiles_ms(agent_forward), "round_ms": _percentiles_ms(agent_rounds)},
             "weights": str(shipped) if shipped.exists() else "untrained",

@@ -29,8 +29,8 @@ def teacher_targets(env, rng):
     out = np.empty_like(env.viewpoints)
     for b, cache in enumerate(env.caches):  # one Greedy search per scene: it is batched inside
         memory = None if env.recon.memory is None else env.recon.memory[b]
-        chosen = greedy_views(env.cams, cache.xy[t][None], cache.w[t][None], cache.truth[t], cache.valid[t], memory,
-                              env.n, env.fusion.outlier_px, rng)
+        chosen = greedy_views(env.cams, cache.xy[t][None], cache.w[t][None], cache.truth[t], cache.valid[t],
+                              memory, env.n, env.fusion.outlier_px, rng)
         out[b] = match_identities(env.dome, env.viewpoints[b], chosen)
     return out
 
