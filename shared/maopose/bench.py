@@ -104,7 +104,7 @@ def bench_consensus(args):
     from .policy import checkpoint
     from .policy.agents import Agents
     from .policy.camera_agent import CameraAgent
-    from .policy.consensus import consensus_round
+    from .policy.planner import camera_round
     from .policy.observation import observe
     from .world import features
 
@@ -130,13 +130,6 @@ def bench_consensus(args):
     wire = o.feature[0].astype(features.WIRE_DTYPE)
     n_people = features.people_detected(obs.detections)
 
-    def camera_round():
-        for i, agent in enumerate(camera_agents):
-            agent.ingest(0, wire[i], n_people[i], vps[i], first=False)
-        c1_own = np.stack([a.c1_own for a in camera_agents], 1)
-        consensus_round(lambda i, c1_i: np.array([camera_agents[i].plan(c1_i).viewpoint]), c1_own, vps[None],
-                        camera_agents[0].local_bin, True)
-
     forward, rounds, agent_forward, agent_rounds = [], [], [], []
     with torch.no_grad():
         for _ in range(args.repeats):
@@ -145,10 +138,10 @@ def bench_consensus(args):
             t1 = time.perf_counter()
             agents.act(o, vps[None], dome, lambda a, b: local_bins[a, b], kappa, sample=False)
             t2 = time.perf_counter()
-            camera_agents[0].ingest(0, wire[0], n_people[0], vps[0], first=False)
+            camera_agents[0].ingest(1, wire[0], n_people[0], vps[0], first=False)
             camera_agents[0].plan(camera_agents[0].heard([]))
             t3 = time.perf_counter()
-            camera_round()
+            camera_round(camera_agents, 1, wire, n_people, vps, communicate=True)
             t4 = time.perf_counter()
             forward.append(t1 - t0), rounds.append(t2 - t1)
             agent_forward.append(t3 - t2), agent_rounds.append(t4 - t3)

@@ -47,13 +47,20 @@ class LearnedPlanner(Planner):
             return self.initial
         seen_tick, vps, obs = self.last
         feat = features.render(obs.detections, obs.depth_cm, self.resolution).astype(features.WIRE_DTYPE)
-        n_people = features.people_detected(obs.detections)
-        for i, agent in enumerate(self.camera_agents):
-            agent.ingest(seen_tick, feat[i], n_people[i], vps[i], first=seen_tick == 0)
-        c1 = np.stack([a.c1_own for a in self.camera_agents], 1)           # (1, N, h, w)
-        targets, _ = consensus_round(lambda i, c1_i: np.array([self.camera_agents[i].plan(c1_i).viewpoint]),
-                                     c1, vps[None], self.camera_agents[0].local_bin, self.communicate)
-        return targets[0]
+        return camera_round(self.camera_agents, seen_tick, feat, features.people_detected(obs.detections), vps,
+                            self.communicate)
+
+
+def camera_round(camera_agents, tick, wire_features, n_people, viewpoints, communicate):
+    """One Consensus round of CameraAgents, as the agent services run it: each ingests its camera's
+    float16 feature (N, C, H, W) seen from viewpoints (N,) at `tick`, then they plan in ID order.
+    Returns the targets (N,)."""
+    for i, agent in enumerate(camera_agents):
+        agent.ingest(tick, wire_features[i], n_people[i], viewpoints[i], first=tick == 0)
+    c1 = np.stack([a.c1_own for a in camera_agents], 1)           # (1, N, h, w)
+    targets, _ = consensus_round(lambda i, c1_i: np.array([camera_agents[i].plan(c1_i).viewpoint]),
+                                 c1, np.asarray(viewpoints)[None], camera_agents[0].local_bin, communicate)
+    return targets[0]
 
 
 class ActorPlanner(LearnedPlanner):
