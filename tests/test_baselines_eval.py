@@ -9,6 +9,7 @@ import pytest
 from maopose.baselines import BASELINES, ExpectedGreedyPlanner, match_identities, make_baseline
 from maopose.errors import InputError
 from maopose.evaluate import EvalSettings, evaluate, make_world, run_episode
+from maopose.world.detector import DetectorConfig
 
 
 def test_hungarian_matching_minimises_the_distance_travelled(hd_dome, rng):
@@ -89,11 +90,15 @@ def test_eval_command_writes_json_markdown_and_plot(tmp_path):
     out = tmp_path / "out.json"
     r = _maopose("eval", "--scene", "haggling", "--cameras", "4", "5", "--frames", "6", "--seeds", "2",
                  "--policy", "random", "--policy", "fixed", "--json", str(out), "--markdown",
-                 str(tmp_path / "out.md"), "--plot", str(tmp_path / "out.png"), "--jobs", "1")
+                 str(tmp_path / "out.md"), "--plot", str(tmp_path / "out.png"), "--jobs", "1",
+                 "--detector", "hidden_sigma_px=60,hidden_confidence=0.3:0.9")
     assert r.returncode == 0, r.stderr
     assert "MPJPE" in r.stdout or "mpjpe_mm" in r.stdout
     doc = json.loads(out.read_text())
     assert doc["settings"]["scene"] == "haggling" and doc["settings"]["cameras"] == [4, 5]
+    detector = doc["settings"]["detector"]
+    assert detector["hidden_sigma_px"] == 60 and detector["hidden_confidence"] == [0.3, 0.9]
+    assert detector["hidden_miss_prob"] == DetectorConfig().hidden_miss_prob
     assert len(doc["results"]) == 4
     row = doc["results"][0]
     assert set(row) >= {"policy", "cameras", "mpjpe_mm", "camdist_cm"}
@@ -121,6 +126,9 @@ def test_eval_on_real_panoptic_frames(poses_dir, tmp_path):
     (["eval", "--scene", "panoptic:/nonexistent/poses", "--frames", "2"], "/nonexistent/poses"),
     (["eval", "--dome", "huge"], "WxH"),
     (["eval", "--frames", "many"], "invalid int"),
+    (["eval", "--detector", "hidden_sigma=5", "--frames", "2"], "expected KEY=VALUE with KEY one of"),
+    (["eval", "--detector", "hidden_confidence=0.3", "--frames", "2"], "expected LO:HI"),
+    (["eval", "--detector", "outlier_prob=-1", "--frames", "2"], "expected one number >= 0"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle):
     r = _maopose(*args)

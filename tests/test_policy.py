@@ -99,7 +99,7 @@ def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet):
         with torch.no_grad():
             z = agents.net(i).encode(torch.from_numpy(obs.feature[:1, i].astype(np.float32))).numpy()
         assert np.abs(z).max() > 0.1
-        np.testing.assert_allclose(cam.z, z, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(cam.z, z, rtol=1e-5, atol=1e-5)  # float32 sums in another order
     planned = []
     for i, cam in enumerate(cams):
         plan = cam.plan(cam.heard(planned))

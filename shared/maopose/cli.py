@@ -28,11 +28,13 @@ def _cmd_eval(args):
 
     from .evaluate import EvalSettings, evaluate, markdown, plot, table, write_json
     from .fusion.reconstruct import FusionConfig
+    from .world.detector import DetectorConfig
 
     settings = EvalSettings(scene=args.scene, cameras=tuple(args.cameras), frames=args.frames, seeds=args.seeds,
                             seed_base=args.seed_base, fps=args.fps, people=args.people, dome=args.dome,
                             calibration=args.calibration,
                             policies=tuple(args.policy or ("random", "anglespread", "greedy", "fixed")),
+                            detector=DetectorConfig.from_overrides(args.detector),
                             fusion=FusionConfig(method=args.triangulation))
     if args.frames < 1 or args.seeds < 1:
         raise InputError("--frames and --seeds must be at least 1")
@@ -269,6 +271,9 @@ def build_parser():
                    help="random | anglespread | greedy | greedy-expected | fixed | fixed=V,V,... (a given rig's "
                         "viewpoints) | maopose=PATH | actor=PATH (repeatable)")
     p.add_argument("--triangulation", choices=TRIANGULATION_METHODS, default="dlt")
+    p.add_argument("--detector", default="", metavar="KEY=VALUE,...",
+                   help="change the simulated detector, e.g. hidden_sigma_px=60,hidden_miss_prob=0.2 "
+                        "(a range as LO:HI; the keys are DetectorConfig's)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
     p.add_argument("--json"), p.add_argument("--markdown"), p.add_argument("--plot")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -161,6 +161,13 @@ def sweep_table(by_count):
                     "an empty cell: none shipped); the per-scene figures are in RESULTS.json and each model card.", ""]
 
 
+def _detector_line(detector):
+    if detector is None:  # checkpoints from before the detector was recorded in them
+        return "the simulated detector before its hidden-joint fit (20 % of hidden joints missed, the rest 60 px σ off)"
+    return (f"simulated; hidden joints {detector['hidden_miss_prob']:.0%} missed, the rest {detector['hidden_sigma_px']:g} "
+            f"px σ off; visible joints {detector['visible_sigma_px']:g} px σ (all figures in the checkpoint)")
+
+
 def write_model_card(path, results, results_file):
     """models/<name>.md beside the checkpoint: how it was trained, on what, and how it does."""
     import torch
@@ -189,7 +196,8 @@ def write_model_card(path, results, results_file):
              f"- data: simulated `{args.get('scene')}` scenes (seeds 1000-{999 + args.get('train_scenes', 0)}, "
              f"{args.get('frames')} frames at {args.get('fps', 10)} fps) on the Panoptic 160906 HD dome; early "
              f"stopping on seeds 2000-{1999 + args.get('val_scenes', 0)} ({best})",
-             f"- features: {tuple(meta['feature_shape'])} (sim backbone); grid {tuple(meta['grid_hw'])}", "",
+             f"- features: {tuple(meta['feature_shape'])} (sim backbone); grid {tuple(meta['grid_hw'])}",
+             f"- detector: {_detector_line(meta.get('detector'))}", "",
              f"## Results on held-out seeds 0-4 ({results_file})", "", "| scene | MPJPE (mm) | CamDist (cm) |", "|---|---|---|"]
     for scene in SCENES:
         row = next((r for r in results.get(scene, []) if r["policy"] == stem), None)

@@ -1,7 +1,7 @@
 """Projection with the real K, R, t and distortion, and the simulated 2D pose detector.
 
 The detector is a model of what real 2D backbones do at 1080p: a few pixels of noise on visible
-joints, hidden joints either missed or placed far off with low confidence, occasional confident
+joints, hidden joints guessed far off with lower confidence (or missed), occasional confident
 mistakes (a left/right swap, a joint snapped to a wrong place), and a person missed altogether when
 most of the body is hidden. Noise is drawn from a generator seeded by (seed, tick, viewpoint), so the
 same viewpoint at the same tick sees the same thing in any process.
@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..errors import InputError
 from ..skeleton import FLIP, INDEX, J
 
 # Relative 2D error per joint: real backbones place wrists, ankles and ears worse than shoulders.
@@ -23,8 +24,11 @@ JOINT_NOISE_SCALE[[INDEX[n] for n in ("nose", "l_eye", "r_eye")]] = 0.7
 @dataclass(frozen=True)
 class DetectorConfig:
     visible_sigma_px: float = 10.0       # noise on visible joints, px at 1080 lines (scaled with image height)
-    hidden_miss_prob: float = 0.2        # a hidden joint is not reported
-    hidden_sigma_px: float = 60.0        # otherwise it is reported this far off ...
+    # Hidden joints: a top-down backbone reports every joint of a person it finds, and where a joint is
+    # hidden it guesses (often at the occluder's joint). These two are fitted to the paper's Random and
+    # AngleSpread figures on real Panoptic (docs/ARCHITECTURE.md, "What the simulated world reproduces").
+    hidden_miss_prob: float = 0.0        # a hidden joint is not reported
+    hidden_sigma_px: float = 150.0       # otherwise it is reported this far off ...
     hidden_confidence: tuple = (0.2, 0.8)    # ... with a confidence drawn from this range
     visible_confidence: tuple = (0.6, 1.0)
     outlier_prob: float = 0.08           # a visible joint placed confidently at a wrong spot
@@ -35,6 +39,28 @@ class DetectorConfig:
 
     def as_dict(self):
         return asdict(self)
+
+    @classmethod
+    def from_overrides(cls, spec):
+        """The default detector with `KEY=VALUE,...` changed (`maopose eval --detector`); a range is
+        `LO:HI`, e.g. `hidden_sigma_px=60,hidden_miss_prob=0.2,hidden_confidence=0.3:0.9`."""
+        defaults = cls().as_dict()
+        changes = {}
+        for item in filter(None, (spec or "").split(",")):
+            key, sep, value = item.partition("=")
+            if not sep or key not in defaults:
+                raise InputError(f"--detector {item!r}: expected KEY=VALUE with KEY one of {', '.join(defaults)}")
+            is_range = isinstance(defaults[key], tuple)
+            kind = type(defaults[key][0] if is_range else defaults[key])
+            try:
+                parts = tuple(kind(v) for v in value.split(":"))
+            except ValueError:
+                parts = ()
+            if len(parts) != (2 if is_range else 1) or min(parts) < 0:
+                raise InputError(f"--detector {item!r}: expected {'LO:HI, two' if is_range else 'one'} "
+                                 f"{'integer' if kind is int else 'number'}{'s' if is_range else ''} >= 0")
+            changes[key] = parts if is_range else parts[0]
+        return cls(**changes)
 
 
 def view_rng(seed, tick, viewpoint, stream=0):
