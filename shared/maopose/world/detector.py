@@ -26,7 +26,8 @@ class DetectorConfig:
     visible_sigma_px: float = 10.0       # noise on visible joints, px at 1080 lines (scaled with image height)
     # Hidden joints: a top-down backbone reports every joint of a person it finds, and where a joint is
     # hidden it guesses (often at the occluder's joint). These two are fitted to the paper's Random and
-    # AngleSpread figures on real Panoptic (docs/ARCHITECTURE.md, "What the simulated world reproduces").
+    # AngleSpread figures on real Panoptic (docs/BENCHMARKS.md, "Fitting the detector to the paper's
+    # baselines").
     hidden_miss_prob: float = 0.0        # a hidden joint is not reported
     hidden_sigma_px: float = 150.0       # otherwise it is reported this far off ...
     hidden_confidence: tuple = (0.2, 0.8)    # ... with a confidence drawn from this range
