@@ -305,4 +305,8 @@ def test_report_writes_results_and_model_cards(tmp_path):
     assert "| actor |" in camdist and "| random |" in camdist
     card = (models / "maopose-5cam.md").read_text()
     assert "training on this project" in card and "the run stopped after" in card and "| mafia |" in card
+    from maopose.world.detector import DetectorConfig
+    recorded = torch.load(models / "maopose-5cam.pt", map_location="cpu", weights_only=False)["meta"]["detector"]
+    assert recorded == DetectorConfig().as_dict()
+    assert f"the rest {DetectorConfig().hidden_sigma_px:g} px σ off" in card
     assert (tmp_path / "plots" / "haggling-5cam.png").exists()

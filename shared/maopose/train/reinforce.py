@@ -23,7 +23,6 @@ from ..evaluate import EvalSettings, make_world
 from ..policy import checkpoint
 from ..policy.agents import Agents
 from ..world import features
-from ..world.detector import DetectorConfig
 from .env import BatchedEnv
 from .imitate import imitate
 
@@ -145,7 +144,8 @@ def policy_meta(args, dome, variant, shared, prophet, command):
             "feature_shape": list(features.feature_shape(tuple(dome.resolution[0])).as_tuple()),
             "grid_hw": [dome.grid_h, dome.grid_w], "elevation_span_rad": float(np.ptp(dome.elevation_range)),
             "dome": {"spec": args.dome, "viewpoints": dome.size}, "shared": shared, "hidden": args.hidden,
-            "prophet": prophet, "fps": args.fps, "detector": DetectorConfig().as_dict(),
+            "prophet": prophet, "fps": args.fps,
+            "detector": EvalSettings().detector.as_dict(),  # the one make_env's worlds see
             "training": {"args": asdict(args), "command": command, "commit": checkpoint.git_commit()}}
 
 
