@@ -184,6 +184,12 @@ def test_training_can_start_from_another_checkpoint_and_its_concentrations(tmp_p
         train(_tiny(tmp_path, shared=True, init=str(tmp_path / "m.pt"), out=str(tmp_path / "s.pt")))
     with pytest.raises(InputError, match="trained for 3 cameras"):
         train(_tiny(tmp_path, cameras=4, init=str(tmp_path / "m.pt"), out=str(tmp_path / "s.pt")))
+    # One shared network fits any camera count, so it may start another count's training.
+    train(_tiny(tmp_path, shared=True, iterations=1, out=str(tmp_path / "s3.pt")))
+    train(_tiny(tmp_path, shared=True, cameras=4, iterations=1, learning_rate=0.0, init=str(tmp_path / "s3.pt"),
+                out=str(tmp_path / "s4.pt")))
+    s3, s4 = (torch.load(tmp_path / f, weights_only=False) for f in ("s3.pt", "s4.pt"))
+    assert s4["meta"]["cameras"] == 4 and all(torch.equal(w, s4["state_dict"][k]) for k, w in s3["state_dict"].items())
 
 
 def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path):

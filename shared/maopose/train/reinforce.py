@@ -98,8 +98,8 @@ class Args:
     resume: bool = False
     """continue from <out>.last"""
     init: str = ""
-    """start from this checkpoint's networks and concentrations (same cameras, features and network
-    shape), e.g. a `maopose` checkpoint fine-tuned as `cons`"""
+    """start from this checkpoint's networks and concentrations (same features and network shape, and
+    same cameras unless --shared), e.g. a `maopose` checkpoint fine-tuned as `cons`"""
     imitate_rounds: int = 0
     """rounds of DAgger imitation of the Greedy oracle on the training scenes before REINFORCE (a
     warm start; 0: none)"""
@@ -178,7 +178,8 @@ def train(args, command=None):
     initial = None
     if args.init:  # its concentrations too, so that fine-tuning starts from its behaviour
         shape = features.feature_shape(tuple(dome.resolution[0])).as_tuple()
-        initial, doc = checkpoint.load(args.init, shape, args.cameras)
+        # One shared network plans for any number of cameras, so it may start from another count's.
+        initial, doc = checkpoint.load(args.init, shape, None if args.shared else args.cameras)
         args.kappa_az, args.kappa_el = doc["meta"]["kappa"]
     meta = policy_meta(args, dome, args.variant, args.shared, args.prophet, command)
     agents = Agents(args.cameras, meta["feature_shape"], meta["grid_hw"], meta["elevation_span_rad"],
