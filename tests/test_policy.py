@@ -158,16 +158,18 @@ def _tiny(tmp_path, **kw):
 
 
 def test_training_writes_a_checkpoint_and_a_log_and_resumes(tmp_path):
-    best = train(_tiny(tmp_path))
+    best = train(_tiny(tmp_path), command="maopose train")
     assert math.isfinite(best)
     doc = torch.load(tmp_path / "m.pt", weights_only=False)
     assert doc["meta"]["variant"] == "maopose" and doc["meta"]["cameras"] == 3
     assert doc["meta"]["training"]["args"]["iterations"] == 3
     log = (tmp_path / "m.csv").read_text().splitlines()
     assert log[0].startswith("update,env_steps,loss,mean_reward,reward_agent0") and len(log) == 4
-    train(_tiny(tmp_path, iterations=5, resume=True))
+    train(_tiny(tmp_path, iterations=5, resume=True), command="maopose train --resume")
     log = (tmp_path / "m.csv").read_text().splitlines()
     assert len(log) == 6 and log[-1].startswith("4,")
+    last = torch.load(tmp_path / "m.pt.last", weights_only=False)["meta"]["training"]
+    assert last["command"] == "maopose train; maopose train --resume" and last["args"]["iterations"] == 5
 
 
 def test_training_can_start_from_another_checkpoint_and_its_concentrations(tmp_path):
