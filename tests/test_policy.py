@@ -170,6 +170,12 @@ def test_training_writes_a_checkpoint_and_a_log_and_resumes(tmp_path):
     assert len(log) == 6 and log[-1].startswith("4,")
     last = torch.load(tmp_path / "m.pt.last", weights_only=False)["meta"]["training"]
     assert last["command"] == "maopose train; maopose train --resume" and last["args"]["iterations"] == 5
+    commit = checkpoint.git_commit()
+    assert last["commit"] == (f"{commit}; {commit}" if commit else None)
+    from maopose.report import write_model_card
+    write_model_card(tmp_path / "m.pt.last", {}, "RESULTS.md")
+    assert (f"`maopose train` at commit `{commit}`, then `maopose train --resume` at commit `{commit}`"
+            in (tmp_path / "m.pt.md").read_text())
 
 
 def test_training_can_start_from_another_checkpoint_and_its_concentrations(tmp_path):

@@ -161,9 +161,18 @@ def sweep_table(by_count):
                     "an empty cell: none shipped); the per-scene figures are in RESULTS.json and each model card.", ""]
 
 
+def _runs_line(training):
+    """Each run that made a checkpoint (a resumed one records them joined by "; ") with its commit."""
+    commands = str(training.get("command")).split("; ")
+    commits = str(training.get("commit")).split("; ")
+    if len(commands) != len(commits):
+        commits = ["; ".join(commits)] * len(commands)
+    return ", then ".join(f"`{c}` at commit `{k}`" for c, k in zip(commands, commits))
+
+
 def _detector_line(detector):
-    if detector is None:  # checkpoints from before the detector was recorded in them
-        return "the simulated detector before its hidden-joint fit (20 % of hidden joints missed, the rest 60 px σ off)"
+    if detector is None:
+        return "not recorded in the checkpoint"
     return (f"simulated; hidden joints {detector['hidden_miss_prob']:.0%} missed, the rest {detector['hidden_sigma_px']:g} "
             f"px σ off; visible joints {detector['visible_sigma_px']:g} px σ (all figures in the checkpoint)")
 
@@ -185,7 +194,7 @@ def write_model_card(path, results, results_file):
     lines = [f"# {stem}", "",
              f"- variant: `{meta['variant']}`{' + Prophet' if meta.get('prophet') else ''}; {meta['cameras']} cameras; "
              f"{'one shared network' if meta.get('shared') else 'one network per agent'}",
-             f"- trained with: `{train.get('command')}` at commit `{train.get('commit')}`"
+             f"- trained with: {_runs_line(train)}"
              + (f", starting from `{args['init']}` (its own training not counted below)" if args.get("init") else ""),
              f"- training on this project's 2-core CPU machine (one core per run): this checkpoint, the best on "
              f"validation, came after {meta.get('train_seconds', 0) / 60:.1f} min and {meta.get('iterations')} updates"

@@ -211,8 +211,9 @@ def train(args, command=None):
         start = doc["iteration"]
         best = doc["meta"].get("best_val_mpjpe_mm", math.inf)
         elapsed_before = doc["meta"].get("train_seconds", 0.0)
-        earlier = doc["meta"]["training"].get("command")  # the card shows every run that made it
-        meta["training"]["command"] = "; ".join(c for c in (earlier, command) if c) or None
+        earlier = doc["meta"]["training"]  # the card shows every run that made it, and its commit
+        for field in ("command", "commit"):
+            meta["training"][field] = "; ".join(c for c in (earlier.get(field), meta["training"][field]) if c) or None
         print(f"resumed from {last_path} at update {start}", file=sys.stderr)
     elif args.imitate_rounds:
         meta["kappa"] = list(kappa_at(args, 0))
