@@ -163,10 +163,11 @@ def sweep_table(by_count):
 
 def _runs_line(training):
     """Each run that made a checkpoint (a resumed one records them joined by "; ") with its commit."""
-    commands = str(training.get("command")).split("; ")
-    commits = str(training.get("commit")).split("; ")
-    if len(commands) != len(commits):
-        commits = ["; ".join(commits)] * len(commands)
+    command, commit = training.get("command"), training.get("commit")
+    commands = str(command).split("; ")
+    commits = commit.split("; ") if commit else ["None"] * len(commands)
+    if len(commits) != len(commands):  # resumed before each run's commit was recorded: no pairs to show
+        return f"`{command}` at commit `{commit}`"
     return ", then ".join(f"`{c}` at commit `{k}`" for c, k in zip(commands, commits))
 
 

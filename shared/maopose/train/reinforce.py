@@ -211,9 +211,11 @@ def train(args, command=None):
         start = doc["iteration"]
         best = doc["meta"].get("best_val_mpjpe_mm", math.inf)
         elapsed_before = doc["meta"].get("train_seconds", 0.0)
-        earlier = doc["meta"]["training"]  # the card shows every run that made it, and its commit
+        # The card shows every run that made it with its commit: both fields keep one entry a run.
+        earlier = doc["meta"]["training"]
         for field in ("command", "commit"):
-            meta["training"][field] = "; ".join(c for c in (earlier.get(field), meta["training"][field]) if c) or None
+            runs = (earlier.get(field), meta["training"][field])
+            meta["training"][field] = None if runs == (None, None) else "; ".join(map(str, runs))
         print(f"resumed from {last_path} at update {start}", file=sys.stderr)
     elif args.imitate_rounds:
         meta["kappa"] = list(kappa_at(args, 0))
