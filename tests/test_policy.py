@@ -172,11 +172,10 @@ def test_training_writes_a_checkpoint_and_a_log_and_resumes(tmp_path):
     assert last["command"] == "maopose train; maopose train --resume" and last["args"]["iterations"] == 5
     commit = checkpoint.git_commit()
     assert last["commit"] == (f"{commit}; {commit}" if commit else None)
-    from maopose.report import write_model_card
+    from maopose.report import _runs_line, write_model_card
     write_model_card(tmp_path / "m.pt.last", {}, "RESULTS.md")
     assert (f"`maopose train` at commit `{commit}`, then `maopose train --resume` at commit `{commit}`"
             in (tmp_path / "m.pt.md").read_text())
-    from maopose.report import _runs_line
     # Resumed before each run's commit was recorded (models/maopose-8cam.pt): shown as recorded, unpaired.
     assert _runs_line({"command": "a; b", "commit": "c"}) == "`a; b` at commit `c`"
 
