@@ -33,6 +33,24 @@ def test_rewards_are_q_plus_the_collision_penalty(env):
     assert info["mpjpe_mm"].shape == (3,) and np.all(info["mpjpe_mm"] > 0)
 
 
+def test_difference_credit_is_each_cameras_own_contribution(hd_dome):
+    """With credit=difference agent i gets Q less the Q had camera i alone stayed: 0 for a camera that
+    stays, and the others' rewards do not move when one camera does."""
+    from maopose.metrics import visibility_reward
+
+    worlds = [make_world(EvalSettings(scene="mafia", frames=4), seed=s, dome=hd_dome) for s in (0, 1)]
+    env = BatchedEnv(worlds, 5, seed=0, credit="difference")
+    env.reset(np.tile([0, 5, 10, 20, 25], (2, 1)))
+    moved = np.tile([2, 5, 10, 20, 25], (2, 1))  # camera 0 leaves 0 for 2 (better in one scene, worse in the other)
+    _, reward, _, info = env.step(moved)
+    assert np.all(reward[:, 1:] == 0)
+    stayed = np.stack([visibility_reward(c.detections[env.t, [0, 5, 10, 20, 25]]) for c in env.caches])
+    np.testing.assert_allclose(reward[:, 0], info["q"] - stayed, atol=1e-6)
+    assert reward[0, 0] > 0 > reward[1, 0]
+    with pytest.raises(ValueError, match="difference with visibility"):
+        BatchedEnv(worlds, 5, reward="supervised", credit="difference")
+
+
 def test_environment_and_evaluation_agree(env, hd_dome):
     """The same library code: the env's MPJPE equals run_episode's for the same camera paths."""
     world = env.worlds[1]

@@ -44,10 +44,12 @@ class _SceneCache:
 
 class BatchedEnv:
     def __init__(self, worlds, n_cameras, fusion=FusionConfig(), seed=0, reward="visibility",
-                 movement=False, episode_steps=None, rollouts_per_scene=1):
+                 movement=False, episode_steps=None, rollouts_per_scene=1, credit="team"):
         """worlds: one World per scene, all on the same dome with the same number of people.
         reward: visibility (self-supervised Q) or supervised (1 - MPJPE / 200 mm); movement: add the
-        movement penalty; episode_steps: episodes of this many steps from a random start frame;
+        movement penalty; credit: team (every agent gets the shared reward) or difference (agent i
+        gets Q less the Q had its camera stayed, visibility only); episode_steps: episodes of this
+        many steps from a random start frame;
         rollouts_per_scene: K environments per scene (env b plays scene b // K) that start an
         episode alike, so that a trainer can compare their returns with each other."""
         self.worlds, self.n = worlds, n_cameras
@@ -57,6 +59,9 @@ class BatchedEnv:
         self.B = len(worlds) * self.K
         self.fusion = fusion
         self.reward_kind, self.movement, self.episode_steps = reward, movement, episode_steps
+        if credit not in ("team", "difference") or (credit == "difference" and reward != "visibility"):
+            raise ValueError(f"credit {credit!r} with reward {reward!r}: expected team, or difference with visibility")
+        self.credit = credit
         self.rng = np.random.default_rng(seed)
         self.caches = [cache for w in worlds for cache in [_SceneCache(w, fusion.min_confidence)] * self.K]
         self.cams = Cameras.from_dome(self.dome, np.arange(self.dome.size))
@@ -89,7 +94,8 @@ class BatchedEnv:
         q, mpjpe = self._capture()
         shared = (viewpoints[:, :, None] == viewpoints[:, None, :]).sum(-1) > 1
         distance = self.dome.geodesic_cm(previous, viewpoints)
-        reward = shared_reward(self.reward_kind, q, mpjpe)[:, None] + COLLISION_PENALTY * shared
+        team = shared_reward(self.reward_kind, q, mpjpe)[:, None]
+        reward = (team - self._q_had_stayed(previous) if self.credit == "difference" else team) + COLLISION_PENALTY * shared
         if self.movement:
             reward = reward + movement_penalty(distance)
         done = self.t >= self.frames - 1 or (
@@ -116,6 +122,14 @@ class BatchedEnv:
         self._dets = self._gather("detections")                            # (B, N, P, J, 3)
         q = visibility_reward(self._dets)
         return q, mpjpe
+
+    def _q_had_stayed(self, previous):
+        """(B, N) Q of this frame had camera i alone stayed at its previous viewpoint."""
+        B, N = previous.shape
+        stayed = np.stack([c.detections[self.t, v] for c, v in zip(self.caches, previous)])  # (B, N, P, J, 3)
+        each = np.repeat(self._dets[:, None], N, axis=1)                                     # (B, N, N, P, J, 3)
+        each[:, np.arange(N), np.arange(N)] = stayed
+        return visibility_reward(each)
 
     def _observation(self, first):
         return observe(self.dome, self.viewpoints, self._dets, self._gather("feature"), first)

@@ -52,6 +52,9 @@ class Args:
     far (cm), so that no one rig fits every scene (0: scenes as generated)"""
     train_scenes: int = 12
     """training scenes (seeds 1000, 1001, ...)"""
+    credit: str = "team"
+    """team: every agent is rewarded with the shared Q; difference: agent i with Q less the Q had its
+    camera alone stayed where it was (its own contribution; self-supervised reward only)"""
     rollouts_per_scene: int = 1
     """episodes per training scene and update, from the same start; with 2 or more, a return is
     compared with the other rollouts of its scene (a per-scene baseline) before normalising"""
@@ -126,7 +129,8 @@ def kappa_at(args, iteration):
             min(args.kappa_el + args.kappa_el_rate * iteration, args.kappa_max))
 
 
-def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=False, rollouts_per_scene=1):
+def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=False, rollouts_per_scene=1,
+             credit="team"):
     scenes = args.scene.split(",")
     people = args.people or None
     if len(set(scenes)) > 1 and people is None:
@@ -135,7 +139,7 @@ def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=Fal
                                       people=people), seed=s, dome=dome, shift_cm=args.shift_cm)
               for k, s in enumerate(seeds)]
     return BatchedEnv(worlds, args.cameras, seed=seeds[0], reward=reward, movement=movement,
-                      episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene)
+                      episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene, credit=credit)
 
 
 def policy_meta(args, dome, variant, shared, prophet, command):
@@ -197,8 +201,11 @@ def train(args, command=None):
         raise InputError(f"--rollouts-per-scene {args.rollouts_per_scene}: expected at least 1")
     if args.imitate_rounds < 0:
         raise InputError(f"--imitate-rounds {args.imitate_rounds}: expected 0 or more")
+    if args.credit not in ("team", "difference") or (args.credit == "difference" and reward != "visibility"):
+        raise InputError(f"--credit {args.credit!r} with --variant {args.variant}: expected team, or difference "
+                         f"with a self-supervised variant")
     env = make_env(args, list(range(1000, 1000 + args.train_scenes)), dome, args.episode_steps, reward, movement,
-                   args.rollouts_per_scene)
+                   args.rollouts_per_scene, args.credit)
     val_env = make_env(args, list(range(2000, 2000 + args.val_scenes)), dome, None, reward, movement)
     print(f"scenes built in {time.perf_counter() - t_build:.0f} s", file=sys.stderr)
 
