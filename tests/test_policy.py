@@ -234,6 +234,17 @@ def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path):
         actor.train(_tiny(tmp_path, variant="actor", imitate_rounds=1, out=str(tmp_path / "a.pt")))
 
 
+def test_difference_credit_trains_and_is_refused_where_it_has_no_meaning(tmp_path):
+    assert math.isfinite(train(_tiny(tmp_path, credit="difference", iterations=2)))
+    doc = torch.load(tmp_path / "m.pt", weights_only=False)
+    assert doc["meta"]["training"]["args"]["credit"] == "difference"
+    with pytest.raises(InputError, match="--credit 'difference' with --variant supervised"):
+        train(_tiny(tmp_path, variant="supervised", credit="difference"))
+    from maopose.train import actor
+    with pytest.raises(InputError, match="--credit difference: ACTOR"):
+        actor.train(_tiny(tmp_path, variant="actor", credit="difference", out=str(tmp_path / "a.pt")))
+
+
 def test_returns_are_discounted_and_several_rollouts_of_a_scene_lose_what_the_scene_gives():
     from maopose.train.reinforce import normalised_returns
 

@@ -63,6 +63,9 @@ def train(args, command=None):
     if args.imitate_rounds:
         raise InputError(f"--imitate-rounds {args.imitate_rounds}: ACTOR trains from scratch; imitation of Greedy "
                          "is for the camera-agent variants")
+    if args.credit != "team":
+        raise InputError(f"--credit {args.credit}: ACTOR is one agent, rewarded with Q; --credit is for the "
+                         "camera-agent variants")
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
