@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from maopose.baselines import make_baseline
+from maopose.errors import InputError
 from maopose.evaluate import EvalSettings, make_world, run_episode
 from maopose.train.env import COLLISION_PENALTY, BatchedEnv
 from maopose.world import features
@@ -47,7 +48,11 @@ def test_difference_credit_is_each_cameras_own_contribution(hd_dome):
     stayed = np.stack([visibility_reward(c.detections[env.t, [0, 5, 10, 20, 25]]) for c in env.caches])
     np.testing.assert_allclose(reward[:, 0], info["q"] - stayed, atol=1e-6)
     assert reward[0, 0] > 0 > reward[1, 0]
-    with pytest.raises(ValueError, match="difference with visibility"):
+    both = BatchedEnv(worlds, 5, seed=0, credit="both")
+    both.reset(np.tile([0, 5, 10, 20, 25], (2, 1)))
+    _, reward_both, _, _ = both.step(moved)
+    np.testing.assert_allclose(reward_both, reward + info["q"][:, None], atol=1e-6)
+    with pytest.raises(InputError, match="--credit difference with the supervised reward"):
         BatchedEnv(worlds, 5, reward="supervised", credit="difference")
 
 

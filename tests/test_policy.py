@@ -238,7 +238,7 @@ def test_difference_credit_trains_and_is_refused_where_it_has_no_meaning(tmp_pat
     assert math.isfinite(train(_tiny(tmp_path, credit="difference", iterations=2)))
     doc = torch.load(tmp_path / "m.pt", weights_only=False)
     assert doc["meta"]["training"]["args"]["credit"] == "difference"
-    with pytest.raises(InputError, match="--credit 'difference' with --variant supervised"):
+    with pytest.raises(InputError, match="--credit difference with the supervised reward"):
         train(_tiny(tmp_path, variant="supervised", credit="difference"))
     from maopose.train import actor
     with pytest.raises(InputError, match="--credit difference: ACTOR"):

@@ -15,7 +15,7 @@ from ..metrics import joint_errors_mm, visibility_reward
 from ..policy.observation import observe
 from ..skeleton import J
 from ..world import features
-from .rewards import COLLISION_PENALTY, movement_penalty, shared_reward
+from .rewards import COLLISION_PENALTY, check_credit, movement_penalty, shared_reward
 
 
 class _SceneCache:
@@ -47,9 +47,8 @@ class BatchedEnv:
                  movement=False, episode_steps=None, rollouts_per_scene=1, credit="team"):
         """worlds: one World per scene, all on the same dome with the same number of people.
         reward: visibility (self-supervised Q) or supervised (1 - MPJPE / 200 mm); movement: add the
-        movement penalty; credit: team (every agent gets the shared reward) or difference (agent i
-        gets Q less the Q had its camera stayed, visibility only); episode_steps: episodes of this
-        many steps from a random start frame;
+        movement penalty; credit: which Q an agent is paid (rewards.CREDITS); episode_steps:
+        episodes of this many steps from a random start frame;
         rollouts_per_scene: K environments per scene (env b plays scene b // K) that start an
         episode alike, so that a trainer can compare their returns with each other."""
         self.worlds, self.n = worlds, n_cameras
@@ -59,8 +58,7 @@ class BatchedEnv:
         self.B = len(worlds) * self.K
         self.fusion = fusion
         self.reward_kind, self.movement, self.episode_steps = reward, movement, episode_steps
-        if credit not in ("team", "difference") or (credit == "difference" and reward != "visibility"):
-            raise ValueError(f"credit {credit!r} with reward {reward!r}: expected team, or difference with visibility")
+        check_credit(credit, reward)
         self.credit = credit
         self.rng = np.random.default_rng(seed)
         self.caches = [cache for w in worlds for cache in [_SceneCache(w, fusion.min_confidence)] * self.K]
@@ -95,7 +93,8 @@ class BatchedEnv:
         shared = (viewpoints[:, :, None] == viewpoints[:, None, :]).sum(-1) > 1
         distance = self.dome.geodesic_cm(previous, viewpoints)
         team = shared_reward(self.reward_kind, q, mpjpe)[:, None]
-        reward = (team - self._q_had_stayed(previous) if self.credit == "difference" else team) + COLLISION_PENALTY * shared
+        own = team - self._q_had_stayed(previous) if self.credit != "team" else 0.0
+        reward = {"team": team, "difference": own, "both": team + own}[self.credit] + COLLISION_PENALTY * shared
         if self.movement:
             reward = reward + movement_penalty(distance)
         done = self.t >= self.frames - 1 or (
@@ -125,7 +124,7 @@ class BatchedEnv:
 
     def _q_had_stayed(self, previous):
         """(B, N) Q of this frame had camera i alone stayed at its previous viewpoint."""
-        B, N = previous.shape
+        N = previous.shape[1]
         stayed = np.stack([c.detections[self.t, v] for c, v in zip(self.caches, previous)])  # (B, N, P, J, 3)
         each = np.repeat(self._dets[:, None], N, axis=1)                                     # (B, N, N, P, J, 3)
         each[:, np.arange(N), np.arange(N)] = stayed

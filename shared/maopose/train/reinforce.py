@@ -54,7 +54,8 @@ class Args:
     """training scenes (seeds 1000, 1001, ...)"""
     credit: str = "team"
     """team: every agent is rewarded with the shared Q; difference: agent i with Q less the Q had its
-    camera alone stayed where it was (its own contribution; self-supervised reward only)"""
+    camera alone stayed where it was (its own part); both: the sum (the last two: self-supervised
+    reward only)"""
     rollouts_per_scene: int = 1
     """episodes per training scene and update, from the same start; with 2 or more, a return is
     compared with the other rollouts of its scene (a per-scene baseline) before normalising"""
@@ -201,9 +202,6 @@ def train(args, command=None):
         raise InputError(f"--rollouts-per-scene {args.rollouts_per_scene}: expected at least 1")
     if args.imitate_rounds < 0:
         raise InputError(f"--imitate-rounds {args.imitate_rounds}: expected 0 or more")
-    if args.credit not in ("team", "difference") or (args.credit == "difference" and reward != "visibility"):
-        raise InputError(f"--credit {args.credit!r} with --variant {args.variant}: expected team, or difference "
-                         f"with a self-supervised variant")
     env = make_env(args, list(range(1000, 1000 + args.train_scenes)), dome, args.episode_steps, reward, movement,
                    args.rollouts_per_scene, args.credit)
     val_env = make_env(args, list(range(2000, 2000 + args.val_scenes)), dome, None, reward, movement)

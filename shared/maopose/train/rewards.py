@@ -4,14 +4,28 @@ Q is shared by all agents: self-supervised, the visibility reward (metrics.visib
 people of the fraction of joints seen in >= 2 views), or supervised, 1 - e/E with e the frame's MPJPE
 and E = 200 mm. P_i = -0.2 when agent i shares its viewpoint with another, plus, for the `cons`
 variants, w_dis * tau_dis(distance moved).
+
+Credit says which Q an agent is paid: `team`, the shared Q (the paper); `difference`, Q less the Q
+had its camera alone stayed where it was (its own part, 0 for staying); `both`, the sum of the two.
 """
 
 import numpy as np
+
+from ..errors import InputError
 
 COLLISION_PENALTY = -0.2
 SUPERVISED_E_MM = 200.0
 # Movement penalty: free below LAMBDA1_CM, then a sigmoid centred at LAMBDA2_CM of width MU_CM.
 LAMBDA1_CM, LAMBDA2_CM, MU_CM, W_DIS = 5.0, 100.0, 10.0, -0.2
+
+
+CREDITS = ("team", "difference", "both")
+
+
+def check_credit(credit, kind):
+    if credit not in CREDITS or (credit != "team" and kind != "visibility"):
+        raise InputError(f"--credit {credit} with the {kind} reward: expected team, or difference or both "
+                         f"with the self-supervised (visibility) reward")
 
 
 def shared_reward(kind, q, mpjpe_mm):
