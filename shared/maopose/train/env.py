@@ -92,9 +92,11 @@ class BatchedEnv:
         q, mpjpe = self._capture()
         shared = (viewpoints[:, :, None] == viewpoints[:, None, :]).sum(-1) > 1
         distance = self.dome.geodesic_cm(previous, viewpoints)
-        team = shared_reward(self.reward_kind, q, mpjpe)[:, None]
-        own = team - self._q_had_stayed(previous) if self.credit != "team" else 0.0
-        reward = {"team": team, "difference": own, "both": team + own}[self.credit] + COLLISION_PENALTY * shared
+        reward = shared_reward(self.reward_kind, q, mpjpe)[:, None]
+        if self.credit != "team":
+            own = reward - self._q_had_stayed(previous)
+            reward = own if self.credit == "difference" else reward + own
+        reward = reward + COLLISION_PENALTY * shared
         if self.movement:
             reward = reward + movement_penalty(distance)
         done = self.t >= self.frames - 1 or (
