@@ -47,6 +47,14 @@ def test_procedural_scenes_are_seeded_and_have_real_body_sizes(scene):
     assert bones.std(0).max() < 1e-6 + 0.05 * bones.mean()  # rigid limbs: lengths hold over time
 
 
+def test_groups_stand_where_their_seed_puts_them_and_stay():
+    floor = [make_people("groups", 200, seed=s).joints_cm[:, :, 2][..., [0, 2]] for s in range(4)]
+    for f in floor:  # everyone keeps to their place in their group
+        assert np.linalg.norm(f - f.mean(0), axis=-1).max() < 30
+    centres = np.array([f.mean((0, 1)) for f in floor])  # the crowd's middle moves with the seed
+    assert np.linalg.norm(centres - centres.mean(0), axis=-1).max() > 20
+
+
 def test_scene_time_does_not_depend_on_fps():
     ten = make_people("mafia", 31, fps=10, seed=1)
     one = make_people("mafia", 4, fps=1, seed=1)

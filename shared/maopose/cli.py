@@ -16,7 +16,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _add_scene_args(p):
-    p.add_argument("--scene", default="mafia", help="mafia | ultimatum | haggling | walk | panoptic:DIR")
+    p.add_argument("--scene", default="mafia", help="mafia | ultimatum | haggling | walk | groups | panoptic:DIR")
     p.add_argument("--people", type=int, default=None, help="override the scene's number of people")
     p.add_argument("--fps", type=float, default=10.0, help="control rate the scene is sampled at")
     p.add_argument("--dome", default="hd", help="hd | vga (from --calibration) | WxH synthetic sphere")

@@ -1,4 +1,4 @@
-"""Seeded procedural crowds on real body sizes: `mafia`, `ultimatum`, `haggling`, `walk`.
+"""Seeded procedural crowds on real body sizes: `mafia`, `ultimatum`, `haggling`, `walk`, `groups`.
 
 Motion is written as smooth functions of continuous time (sums of a few sinusoids, walking phase from
 the distance travelled), so one scene sampled at 10, 2 or 1 fps shows the same people doing the same
@@ -13,8 +13,8 @@ from ..errors import InputError
 from ..skeleton import INDEX, J
 from .people import People, body_sizes_cm, load_panoptic_poses
 
-SCENES = ("mafia", "ultimatum", "haggling", "walk")
-DEFAULT_PEOPLE = {"mafia": 7, "ultimatum": 7, "haggling": 3, "walk": 5}
+SCENES = ("mafia", "ultimatum", "haggling", "walk", "groups")
+DEFAULT_PEOPLE = {"mafia": 7, "ultimatum": 7, "haggling": 3, "walk": 5, "groups": 7}
 UP = np.array([0.0, -1.0, 0.0])  # Panoptic: y points down, the floor is y = 0
 
 
@@ -114,7 +114,23 @@ def _walk(rng, t, n):
     return root, heading, np.full(n, 0.5)
 
 
-_ROOTS = {"mafia": _mafia, "ultimatum": _ultimatum, "haggling": _haggling, "walk": _walk}
+def _groups(rng, t, n):
+    # Two or three conversation groups, each placed at random on the floor; nobody changes group,
+    # so which rig sees everyone best depends on where the groups stand.
+    k = min(n, int(rng.integers(2, 4)))
+    centre = rng.uniform(-100, 100, (k, 2))
+    member = np.arange(n) % k
+    size = np.bincount(member, minlength=k)[member]
+    seat = np.arange(n) // k
+    angle = 2 * np.pi * seat / size + rng.uniform(0, 2 * np.pi, k)[member]
+    radius = np.where(size > 1, rng.uniform(35, 55, k)[member], 0.0)
+    home = centre[member] + radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
+    root = home + _smooth(rng, t, (n, 2), 5.0)
+    heading = _facing(root, centre[member]) + _smooth(rng, t, (n,), 0.5)
+    return root, heading, np.full(n, 1.0)
+
+
+_ROOTS = {"mafia": _mafia, "ultimatum": _ultimatum, "haggling": _haggling, "walk": _walk, "groups": _groups}
 
 
 def _rot2(a):
