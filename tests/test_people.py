@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from maopose.errors import InputError
-from maopose.skeleton import BONES
+from maopose.skeleton import BONES, INDEX
 from maopose.world.people import body_sizes_cm, load_panoptic_poses
 from maopose.world.scenes import SCENES, make_people, shift_floor
 
@@ -48,7 +48,8 @@ def test_procedural_scenes_are_seeded_and_have_real_body_sizes(scene):
 
 
 def test_groups_stand_where_their_seed_puts_them_and_stay():
-    floor = [make_people("groups", 200, seed=s).joints_cm[:, :, 2][..., [0, 2]] for s in range(4)]
+    pelvis = INDEX["body_center"]
+    floor = [make_people("groups", 200, seed=s).joints_cm[:, :, pelvis][..., [0, 2]] for s in range(4)]
     for f in floor:  # everyone keeps to their place in their group
         assert np.linalg.norm(f - f.mean(0), axis=-1).max() < 30
     centres = np.array([f.mean((0, 1)) for f in floor])  # the crowd's middle moves with the seed
