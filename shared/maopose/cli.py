@@ -7,6 +7,7 @@ import sys
 
 from .errors import InputError
 from .fusion import TRIANGULATION_METHODS
+from .world.scenes import SCENE_HELP
 
 
 class _Parser(argparse.ArgumentParser):
@@ -16,7 +17,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _add_scene_args(p):
-    p.add_argument("--scene", default="mafia", help="mafia | ultimatum | haggling | walk | groups | panoptic:DIR")
+    p.add_argument("--scene", default="mafia", help=SCENE_HELP)
     p.add_argument("--people", type=int, default=None, help="override the scene's number of people")
     p.add_argument("--fps", type=float, default=10.0, help="control rate the scene is sampled at")
     p.add_argument("--dome", default="hd", help="hd | vga (from --calibration) | WxH synthetic sphere")

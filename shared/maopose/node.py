@@ -7,13 +7,14 @@ from . import dome as dome_mod
 from .bus import env, service_parser
 from .evaluate import EvalSettings, make_world
 from .fusion import TRIANGULATION_METHODS
+from .world.scenes import SCENE_HELP
 
 DEFAULT_SCENE_FRAMES = 200
 
 
 def add_scene_args(parser):
     g = parser.add_argument_group("scene")
-    g.add_argument("--scene", default=env("SCENE", "mafia"), help="mafia | ultimatum | haggling | walk | groups | panoptic:DIR")
+    g.add_argument("--scene", default=env("SCENE", "mafia"), help=SCENE_HELP)
     g.add_argument("--people", type=int, default=int(env("PEOPLE", "0")) or None, help="override the scene's people")
     g.add_argument("--frames", type=int, default=int(env("FRAMES", str(DEFAULT_SCENE_FRAMES))),
                    help="frames of the scene (ticks past the end play it backwards and forwards again)")

@@ -15,6 +15,7 @@ from .people import People, body_sizes_cm, load_panoptic_poses
 
 SCENES = ("mafia", "ultimatum", "haggling", "walk", "groups")
 DEFAULT_PEOPLE = {"mafia": 7, "ultimatum": 7, "haggling": 3, "walk": 5, "groups": 7}
+SCENE_HELP = " | ".join(SCENES) + " | panoptic:DIR"  # what --scene takes, for every command's help
 UP = np.array([0.0, -1.0, 0.0])  # Panoptic: y points down, the floor is y = 0
 
 
