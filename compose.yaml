@@ -3,7 +3,7 @@
 #   docker compose --profile recording up                      + the recorder (sessions/, live Foxglove :8765)
 #   docker compose --profile monitoring up                     + Prometheus :9090 and Grafana :3000
 # Configuration by environment (or a .env file beside this one): MAOPOSE_SCENE, MAOPOSE_SEED,
-# MAOPOSE_PEOPLE, MAOPOSE_RATE, MAOPOSE_POLICY_CHECKPOINT, MAOPOSE_ROUTER, MAOPOSE_ROUTER_CONFIG,
+# MAOPOSE_PEOPLE, MAOPOSE_DETECTOR, MAOPOSE_RATE, MAOPOSE_POLICY_CHECKPOINT, MAOPOSE_ROUTER, MAOPOSE_ROUTER_CONFIG,
 # MAOPOSE_RT_PRIORITY (SCHED_FIFO for world, coordinator, backbones and agents; 0: off).
 # Several hosts: docs/DEPLOY.md. The file is checked by tests/test_compose.py, which also starts
 # every service's command below, with its environment, on this machine.
@@ -33,6 +33,7 @@ x-environment: &environment
   MAOPOSE_SEED: ${MAOPOSE_SEED:-0}
   MAOPOSE_PEOPLE: ${MAOPOSE_PEOPLE:-0}
   MAOPOSE_DOME: ${MAOPOSE_DOME:-hd}
+  MAOPOSE_DETECTOR: ${MAOPOSE_DETECTOR:-}
   MAOPOSE_CAMERAS: "5"
 
 x-realtime-environment: &realtime_environment  # the services a tick's commit waits for

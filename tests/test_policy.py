@@ -287,6 +287,21 @@ def test_training_on_a_list_of_scenes_alternates_them_with_one_people_count(tmp_
         np.testing.assert_array_equal(cache.truth, make_people(scene, 16, people=4, seed=seed).joints_cm)
 
 
+def test_training_sees_and_records_the_detector_it_is_given(tmp_path):
+    from maopose import dome as dome_mod
+    from maopose.report import write_model_card
+    from maopose.train.reinforce import make_env
+    from maopose.world.detector import DetectorConfig
+
+    args = _tiny(tmp_path, detector="error_hold_ticks=4", iterations=1)
+    env = make_env(args, [1000], dome_mod.from_spec("hd"), 6)
+    assert env.worlds[0].detector == DetectorConfig(error_hold_ticks=4)
+    train(args)
+    assert torch.load(tmp_path / "m.pt", weights_only=False)["meta"]["detector"]["error_hold_ticks"] == 4
+    write_model_card(tmp_path / "m.pt", {}, "RESULTS.md")
+    assert "mistakes held 4 ticks on a viewpoint" in (tmp_path / "m.md").read_text()
+
+
 def test_training_that_goes_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     train(_tiny(tmp_path, iterations=2))
     good = (tmp_path / "m.pt").read_bytes()

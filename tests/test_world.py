@@ -1,6 +1,8 @@
 import cv2
 import numpy as np
+import pytest
 
+from maopose.errors import InputError
 from maopose.skeleton import INDEX
 from maopose.world import features
 from maopose.world.detector import DetectorConfig, in_image, project
@@ -98,6 +100,35 @@ def test_detector_noise_follows_its_config(hd_dome):
     assert np.mean(reported_visible) > 0.8
 
 
+def _kept(world, mask_of, ticks=12):
+    """Per pair of consecutive ticks, the fraction of joints (where mask_of(obs) holds at both) whose
+    detection lies at the same offset from the truth on the same viewpoint."""
+    obs = [world.observe(t) for t in range(ticks)]
+    offset = [o.detections[..., :2] - o.uv_px for o in obs]
+    kept = []
+    for t in range(ticks - 1):
+        both = mask_of(obs[t]) & mask_of(obs[t + 1]) & np.isfinite(offset[t][..., 0]) & np.isfinite(offset[t + 1][..., 0])
+        kept.append(np.all(np.abs(offset[t] - offset[t + 1]) < 1e-6, axis=-1)[both].mean())  # px
+    return np.array(kept)
+
+
+def test_held_mistakes_last_on_a_viewpoint_and_change_joint_by_joint(hd_dome):
+    people = make_people("mafia", 12, seed=1)
+    def hidden(o):
+        return o.in_view & ~o.seen
+    def visible(o):
+        return o.seen
+    fresh, held = (World(people, hd_dome, seed=0, detector=DetectorConfig(error_hold_ticks=h)) for h in (1, 10))
+    assert _kept(fresh, hidden).max() < 0.01
+    # A tenth of the joints draws new mistakes each tick (each at its own phase), never all at once;
+    # swapped people move their joints' offsets with the pose.
+    assert 0.75 < _kept(held, hidden).min() and _kept(held, hidden).max() < 0.97
+    # The few pixels of noise on visible joints stay fresh: only their confident mistakes stay put.
+    assert _kept(held, visible).max() < 0.15
+    with pytest.raises(InputError, match="error_hold_ticks=x"):
+        DetectorConfig.from_overrides("error_hold_ticks=x")
+
+
 def test_feature_maps_have_the_declared_shape_and_peaks(hd_dome):
     people = make_people("mafia", 1, seed=0)
     o = World(people, hd_dome, seed=0).observe(0, [0, 5])
@@ -112,11 +143,12 @@ def test_feature_maps_have_the_declared_shape_and_peaks(hd_dome):
     assert f[:, -2].max() > 0 and f[:, -1].max() > 0  # skeleton and occlusion cue drawn
 
 
-def test_sim_backbone_sees_what_the_world_sees(hd_dome):
+@pytest.mark.parametrize("detector", [DetectorConfig(), DetectorConfig(error_hold_ticks=4)])
+def test_sim_backbone_sees_what_the_world_sees(hd_dome, detector):
     from maopose.backbones import make_backend
     people = make_people("mafia", 30, people=5, seed=3)
-    world = World(people, hd_dome, seed=4, cache=False)
-    backend = make_backend("sim")
+    world = World(people, hd_dome, seed=4, detector=detector, cache=False)
+    backend = make_backend("sim", detector=detector)
     viewpoints = [3, 11, 20]
     uv, depth, in_view, seen = world.capture(5, viewpoints)
     for c, vp in enumerate(viewpoints):

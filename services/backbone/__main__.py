@@ -5,7 +5,9 @@ import time
 
 from maopose.backbones import make_backend
 from maopose.bus import Bus, env, run_service, service_parser, stop_event
+from maopose.node import add_detector_arg
 from maopose.schema import joints_to_wire
+from maopose.world.detector import DetectorConfig
 
 
 def main(argv=None):
@@ -13,9 +15,11 @@ def main(argv=None):
     p.add_argument("--camera", type=int, action="append",
                    help="camera id to serve (repeatable; env MAOPOSE_BACKBONE_CAMERAS='0,1,...')")
     p.add_argument("--backend", default=env("BACKEND", "sim"), help="2D backbone backend (sim)")
+    add_detector_arg(p)  # the sim backend's
     args = p.parse_args(argv)
     cameras = args.camera or [int(c) for c in env("BACKBONE_CAMERAS", "0").split(",") if c != ""]
-    backend = make_backend(args.backend)
+    options = {"detector": DetectorConfig.from_overrides(args.detector)} if args.detector else {}
+    backend = make_backend(args.backend, **options)
     # each frame: a feature and a pose2d per camera served, put at once
     bus = Bus("backbone", ",".join(map(str, cameras)), args, tx_queue=min(2 * len(cameras) + 2, 16))
     stop = stop_event()

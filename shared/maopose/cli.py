@@ -7,6 +7,7 @@ import sys
 
 from .errors import InputError
 from .fusion import TRIANGULATION_METHODS
+from .world.detector import DETECTOR_HELP
 from .world.scenes import SCENE_HELP
 
 
@@ -22,6 +23,7 @@ def _add_scene_args(p):
     p.add_argument("--fps", type=float, default=10.0, help="control rate the scene is sampled at")
     p.add_argument("--dome", default="hd", help="hd | vga (from --calibration) | WxH synthetic sphere")
     p.add_argument("--calibration", default=None, help="Panoptic calibration_<seq>.json (default: shipped 160906_band1)")
+    p.add_argument("--detector", default="", metavar="KEY=VALUE,...", help=DETECTOR_HELP)
 
 
 def _cmd_eval(args):
@@ -104,9 +106,12 @@ def _cmd_report(args):
 
 def _stack_options(args):
     from .stack import StackOptions
+    from .world.detector import DetectorConfig
 
+    DetectorConfig.from_overrides(args.detector)  # a bad --detector fails here, not in every service
     return StackOptions(scene=args.scene, people=args.people, cameras=args.cameras, dome=args.dome,
-                        calibration=args.calibration, seed=args.seed, fps=args.fps, policy=args.policy,
+                        calibration=args.calibration, detector=args.detector, seed=args.seed, fps=args.fps,
+                        policy=args.policy,
                         rate=args.rate, frames=args.frames, seconds=args.seconds, log_dir=args.log_dir,
                         ready_deadline_ms=args.ready_deadline_ms, plan_deadline_ms=args.plan_deadline_ms,
                         round_start=args.round_start, fusion_deadline_ms=args.fusion_deadline_ms,
@@ -272,9 +277,6 @@ def build_parser():
                    help="random | anglespread | greedy | greedy-expected | fixed | fixed=V,V,... (a given rig's "
                         "viewpoints) | maopose=PATH | actor=PATH (repeatable)")
     p.add_argument("--triangulation", choices=TRIANGULATION_METHODS, default="dlt")
-    p.add_argument("--detector", default="", metavar="KEY=VALUE,...",
-                   help="change the simulated detector, e.g. hidden_sigma_px=60,hidden_miss_prob=0.2 "
-                        "(a range as LO:HI; the keys are DetectorConfig's)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
     p.add_argument("--json"), p.add_argument("--markdown"), p.add_argument("--plot")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

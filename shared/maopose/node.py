@@ -7,6 +7,7 @@ from . import dome as dome_mod
 from .bus import env, service_parser
 from .evaluate import EvalSettings, make_world
 from .fusion import TRIANGULATION_METHODS
+from .world.detector import DETECTOR_HELP, DetectorConfig
 from .world.scenes import SCENE_HELP
 
 DEFAULT_SCENE_FRAMES = 200
@@ -23,7 +24,12 @@ def add_scene_args(parser):
     g.add_argument("--dome", default=env("DOME", "hd"), help="hd | vga | WxH synthetic")
     g.add_argument("--calibration", default=env("CALIBRATION"), help="Panoptic calibration JSON")
     g.add_argument("--cameras", type=int, default=int(env("CAMERAS", "5")), help="number of moving cameras")
+    add_detector_arg(g)
     return parser
+
+
+def add_detector_arg(parser):
+    parser.add_argument("--detector", default=env("DETECTOR", ""), metavar="KEY=VALUE,...", help=DETECTOR_HELP)
 
 
 def add_fusion_args(parser):
@@ -39,7 +45,8 @@ def parser(description):
 
 def settings_of(args):
     return EvalSettings(scene=args.scene, cameras=(args.cameras,), frames=args.frames, seeds=1, seed_base=args.seed,
-                        fps=args.fps, people=args.people, dome=args.dome, calibration=args.calibration)
+                        fps=args.fps, people=args.people, dome=args.dome, calibration=args.calibration,
+                        detector=DetectorConfig.from_overrides(args.detector))
 
 
 def world_of(args, cache=False):

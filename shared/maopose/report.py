@@ -174,8 +174,10 @@ def _runs_line(training):
 def _detector_line(detector):
     if detector is None:
         return "not recorded in the checkpoint"
+    hold = detector.get("error_hold_ticks", 1)
+    held = f"; mistakes held {hold} ticks on a viewpoint" if hold > 1 else ""
     return (f"simulated; hidden joints {detector['hidden_miss_prob']:.0%} missed, the rest {detector['hidden_sigma_px']:g} "
-            f"px σ off; visible joints {detector['visible_sigma_px']:g} px σ (all figures in the checkpoint)")
+            f"px σ off; visible joints {detector['visible_sigma_px']:g} px σ{held} (all figures in the checkpoint)")
 
 
 def write_model_card(path, results, results_file):

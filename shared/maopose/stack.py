@@ -52,6 +52,7 @@ class StackOptions:
     cameras: int = 5
     dome: str = "hd"
     calibration: str = None
+    detector: str = ""          # DetectorConfig overrides, KEY=VALUE,... (maopose eval --detector)
     seed: int = 0
     fps: float = 10.0
     policy: str = None          # default: the shipped checkpoint for this camera count, else random
@@ -235,6 +236,8 @@ class Stack:
             a += ["--people", str(o.people)]
         if o.calibration:
             a += ["--calibration", o.calibration]
+        if o.detector:
+            a += ["--detector", o.detector]
         return a
 
     def bus_args(self, name):
@@ -266,7 +269,8 @@ class Stack:
         scene = self.scene_args()
         self.spawn("fusion", "fusion", scene + ["--deadline-ms", str(o.fusion_deadline_ms)])
         for name, cams in groups("backbone", o.cameras, o.cameras_per_backbone):
-            self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))])
+            detector = ["--detector", o.detector] if o.detector else []
+            self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))] + detector)
         if learned:
             path = self.policy.split("=", 1)[1]
             for name, ids in groups("agent", o.cameras, o.agents_per_process):
@@ -426,10 +430,11 @@ def check_parity(options, summary):
     compare camera paths and MPJPE with the distributed run."""
     from .cli import make_planner
     from .evaluate import EvalSettings, make_world, run_episode
+    from .world.detector import DetectorConfig
 
     settings = EvalSettings(scene=options.scene, cameras=(options.cameras,), frames=options.frames, seeds=1,
                             seed_base=options.seed, fps=options.fps, people=options.people, dome=options.dome,
-                            calibration=options.calibration)
+                            calibration=options.calibration, detector=DetectorConfig.from_overrides(options.detector))
     world = make_world(settings, options.seed)
     episode = run_episode(world, make_planner(summary["policy"]), options.cameras, options.seed)
     paths = np.array(summary["paths"])

@@ -4,7 +4,7 @@ and occlusion), seeded by (world seed, tick, viewpoint) exactly as the in-proces
 import numpy as np
 
 from ..world import features
-from ..world.detector import DetectorConfig, detect, view_rng
+from ..world.detector import DetectorConfig, detect
 from . import Backend, Inference
 
 
@@ -21,7 +21,7 @@ class SimBackend(Backend):
         resolution = np.array([frame["resolution_px"]], dtype=float)
         seed, tick, vp = frame["seed"], frame["tick"], frame["viewpoint"]
         detections = detect(frame["uv_px"][None], frame["seen"][None], frame["in_view"][None], frame["valid"],
-                            resolution, lambda _, stream=0: view_rng(seed, tick, vp, stream), self.detector)
+                            resolution, seed, tick, [vp], self.detector)
         feature = features.render(detections, frame["depth_cm"][None], tuple(frame["resolution_px"]))
         detected = np.isfinite(detections[0, ..., 0]).any(-1)
         return Inference(detections[0][detected], np.flatnonzero(detected).astype(np.int32), len(detected),

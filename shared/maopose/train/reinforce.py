@@ -23,6 +23,7 @@ from ..evaluate import EvalSettings, make_world
 from ..policy import checkpoint
 from ..policy.agents import Agents
 from ..world import features
+from ..world.detector import DetectorConfig
 from .env import BatchedEnv
 from .imitate import imitate
 
@@ -50,6 +51,9 @@ class Args:
     shift_cm: float = 0.0
     """move each training and validation scene's people together by a seeded floor offset up to this
     far (cm), so that no one rig fits every scene (0: scenes as generated)"""
+    detector: str = ""
+    """change the simulated detector of the training and validation scenes, KEY=VALUE,... as `maopose eval
+    --detector` (e.g. error_hold_ticks=10); the checkpoint records the detector it was trained on"""
     train_scenes: int = 12
     """training scenes (seeds 1000, 1001, ...)"""
     credit: str = "team"
@@ -136,8 +140,9 @@ def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=Fal
     people = args.people or None
     if len(set(scenes)) > 1 and people is None:
         raise InputError(f"--scene {args.scene}: a list of scenes needs --people N (one count for all)")
+    detector = DetectorConfig.from_overrides(args.detector)
     worlds = [make_world(EvalSettings(scene=scenes[k % len(scenes)], frames=args.frames, fps=args.fps,
-                                      people=people), seed=s, dome=dome, shift_cm=args.shift_cm)
+                                      people=people, detector=detector), seed=s, dome=dome, shift_cm=args.shift_cm)
               for k, s in enumerate(seeds)]
     return BatchedEnv(worlds, args.cameras, seed=seeds[0], reward=reward, movement=movement,
                       episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene, credit=credit)
@@ -150,7 +155,7 @@ def policy_meta(args, dome, variant, shared, prophet, command):
             "grid_hw": [dome.grid_h, dome.grid_w], "elevation_span_rad": float(np.ptp(dome.elevation_range)),
             "dome": {"spec": args.dome, "viewpoints": dome.size}, "shared": shared, "hidden": args.hidden,
             "prophet": prophet, "fps": args.fps,
-            "detector": EvalSettings().detector.as_dict(),  # the one make_env's worlds see
+            "detector": DetectorConfig.from_overrides(args.detector).as_dict(),  # the one make_env's worlds see
             "training": {"args": asdict(args), "command": command, "commit": checkpoint.git_commit()}}
 
 

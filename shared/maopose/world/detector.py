@@ -5,6 +5,11 @@ joints, hidden joints guessed far off with lower confidence (or missed), occasio
 mistakes (a left/right swap, a joint snapped to a wrong place), and a person missed altogether when
 most of the body is hidden. Noise is drawn from a generator seeded by (seed, tick, viewpoint), so the
 same viewpoint at the same tick sees the same thing in any process.
+
+By default every mistake is drawn afresh each tick. A real backbone's mistakes come from what the image
+shows, so they last while the view and the pose last: `error_hold_ticks` keeps each joint's mistakes
+(which happen, where they land, a hidden joint's guess) on one viewpoint for that many ticks, each joint
+changing at its own seeded phase, while the few pixels of noise on visible joints stay fresh.
 """
 
 from dataclasses import asdict, dataclass
@@ -19,6 +24,10 @@ JOINT_NOISE_SCALE = np.ones(J)
 JOINT_NOISE_SCALE[[INDEX[n] for n in ("l_wrist", "r_wrist", "l_ankle", "r_ankle")]] = 1.6
 JOINT_NOISE_SCALE[[INDEX[n] for n in ("l_elbow", "r_elbow", "l_knee", "r_knee", "l_ear", "r_ear")]] = 1.25
 JOINT_NOISE_SCALE[[INDEX[n] for n in ("nose", "l_eye", "r_eye")]] = 0.7
+
+
+DETECTOR_HELP = ("change the simulated detector, e.g. hidden_sigma_px=60,hidden_miss_prob=0.2 or error_hold_ticks=10 "
+                 "(a range as LO:HI; the keys are DetectorConfig's)")
 
 
 @dataclass(frozen=True)
@@ -37,6 +46,7 @@ class DetectorConfig:
     swap_prob: float = 0.04              # a person's left and right confused, confidently
     person_miss_hidden_fraction: float = 0.7   # a person whose valid joints are this hidden is missed
     min_visible_joints: int = 4          # and one with fewer joints in the image is missed too
+    error_hold_ticks: int = 1            # ticks a joint's mistakes last on one viewpoint (1: fresh every tick)
 
     def as_dict(self):
         return asdict(self)
@@ -67,6 +77,32 @@ class DetectorConfig:
 def view_rng(seed, tick, viewpoint, stream=0):
     """The generator of what `viewpoint` detects at `tick` in the world of `seed` (any process)."""
     return np.random.default_rng([int(seed), int(tick), int(viewpoint), int(stream)])
+
+
+HELD_DRAWS = slice(1, 7)   # the uniform draws of mistakes: outliers, hidden joints, swaps (not confidence)
+HELD_GAUSS = slice(2, 4)   # a hidden joint's guessed offset (not the visible joints' noise)
+_PHASE_STREAM, _HELD_STREAM = 2, 3
+
+
+def _fresh_draws(seed, tick, viewpoints, shape, stream=0):
+    """Uniform (V, *shape, 8) and normal (V, *shape, 4) draws, one pair of streams per viewpoint."""
+    return (np.stack([view_rng(seed, tick, v, stream).random((*shape, 8)) for v in viewpoints]),
+            np.stack([view_rng(seed, tick, v, stream + 1).standard_normal((*shape, 4)) for v in viewpoints]))
+
+
+def _draws(seed, tick, viewpoints, shape, hold_ticks):
+    """The detector's draws at `tick`; with hold_ticks > 1 the mistakes' draws come from a block of
+    ticks that starts at each joint's seeded phase, so a viewpoint keeps them that long and its joints
+    do not all change at once."""
+    draws, gauss = _fresh_draws(seed, tick, viewpoints, shape)
+    if hold_ticks > 1:
+        block = tick // hold_ticks
+        phase = np.stack([view_rng(seed, 0, v, _PHASE_STREAM).random(shape) for v in viewpoints])
+        later = ((tick % hold_ticks) / hold_ticks + phase >= 1)[..., None]   # this joint's next block began
+        (d0, g0), (d1, g1) = (_fresh_draws(seed, b, viewpoints, shape, _HELD_STREAM) for b in (block, block + 1))
+        draws[..., HELD_DRAWS] = np.where(later, d1, d0)[..., HELD_DRAWS]
+        gauss[..., HELD_GAUSS] = np.where(later, g1, g0)[..., HELD_GAUSS]
+    return draws, gauss
 
 
 def project(points_cm, K, dist, R, t):
@@ -100,12 +136,13 @@ def in_image(uv, z, radius_norm, K, resolution):
             & (radius_norm < 1.15 * corner[:, None]))
 
 
-def detect(uv, seen, in_view, valid, resolution, rng_for, config=DetectorConfig()):
+def detect(uv, seen, in_view, valid, resolution, seed, tick, viewpoints, config=DetectorConfig()):
     """Simulated 2D detections (V, P, J, 3) = (x_px, y_px, confidence); x, y NaN and confidence 0
     where nothing is reported.
 
     uv (V, P, J, 2) true projections; seen (V, P, J) in the image and not occluded; in_view (V, P, J)
-    in the image; valid (P, J) joints that exist; rng_for(v) the generator for viewpoint v.
+    in the image; valid (P, J) joints that exist; the noise is that of `viewpoints` (V,) at `tick` in
+    the world of `seed`.
     """
     V, P, J, _ = uv.shape
     scale = (resolution[:, 1] / 1080.0)[:, None, None]
@@ -113,8 +150,7 @@ def detect(uv, seen, in_view, valid, resolution, rng_for, config=DetectorConfig(
     out[..., 2] = 0.0
     if P == 0:
         return out
-    draws = np.stack([rng_for(v).random((P, J, 8)) for v in range(V)])  # one stream per viewpoint
-    gauss = np.stack([rng_for(v, 1).standard_normal((P, J, 4)) for v in range(V)])
+    draws, gauss = _draws(seed, tick, viewpoints, (P, J), config.error_hold_ticks)
     visible = seen & valid
     hidden = in_view & ~seen & valid
 

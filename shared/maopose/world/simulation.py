@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .detector import DetectorConfig, detect, in_image, project, view_rng
+from .detector import DetectorConfig, detect, in_image, project
 from .sight import occluded
 
 
@@ -32,9 +32,6 @@ class World:
 
     def truth(self, tick):
         return self.people.joints_cm[tick], self.people.valid[tick]
-
-    def rng(self, tick, viewpoint, stream=0):
-        return view_rng(self.seed, tick, viewpoint, stream)
 
     def observe(self, tick, viewpoints=None):
         """What the given viewpoints (default: all) see at `tick`."""
@@ -67,6 +64,6 @@ class World:
 
     def _observe(self, tick, vps):
         uv, z, inside, seen = self.capture(tick, vps)
-        dets = detect(uv, seen, inside, self.truth(tick)[1], self.dome.resolution[vps],
-                      lambda i, stream=0: self.rng(tick, vps[i], stream), self.detector)
+        dets = detect(uv, seen, inside, self.truth(tick)[1], self.dome.resolution[vps], self.seed, tick, vps,
+                      self.detector)
         return Observation(uv, z, inside, seen, dets)
