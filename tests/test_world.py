@@ -107,7 +107,8 @@ def _kept(world, mask_of, ticks=12):
     offset = [o.detections[..., :2] - o.uv_px for o in obs]
     kept = []
     for t in range(ticks - 1):
-        both = mask_of(obs[t]) & mask_of(obs[t + 1]) & np.isfinite(offset[t][..., 0]) & np.isfinite(offset[t + 1][..., 0])
+        both = (mask_of(obs[t]) & mask_of(obs[t + 1])
+                & np.isfinite(offset[t][..., 0]) & np.isfinite(offset[t + 1][..., 0]))
         kept.append(np.all(np.abs(offset[t] - offset[t + 1]) < 1e-6, axis=-1)[both].mean())  # px
     return np.array(kept)
 

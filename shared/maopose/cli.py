@@ -111,8 +111,8 @@ def _stack_options(args):
     DetectorConfig.from_overrides(args.detector)  # a bad --detector fails here, not in every service
     return StackOptions(scene=args.scene, people=args.people, cameras=args.cameras, dome=args.dome,
                         calibration=args.calibration, detector=args.detector, seed=args.seed, fps=args.fps,
-                        policy=args.policy,
-                        rate=args.rate, frames=args.frames, seconds=args.seconds, log_dir=args.log_dir,
+                        policy=args.policy, rate=args.rate, frames=args.frames, seconds=args.seconds,
+                        log_dir=args.log_dir,
                         ready_deadline_ms=args.ready_deadline_ms, plan_deadline_ms=args.plan_deadline_ms,
                         round_start=args.round_start, fusion_deadline_ms=args.fusion_deadline_ms,
                         record=args.record, live=args.live, live_port=args.live_port,

@@ -268,8 +268,8 @@ class Stack:
         o = self.o
         scene = self.scene_args()
         self.spawn("fusion", "fusion", scene + ["--deadline-ms", str(o.fusion_deadline_ms)])
+        detector = ["--detector", o.detector] if o.detector else []
         for name, cams in groups("backbone", o.cameras, o.cameras_per_backbone):
-            detector = ["--detector", o.detector] if o.detector else []
             self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))] + detector)
         if learned:
             path = self.policy.split("=", 1)[1]

@@ -79,7 +79,8 @@ def view_rng(seed, tick, viewpoint, stream=0):
     return np.random.default_rng([int(seed), int(tick), int(viewpoint), int(stream)])
 
 
-HELD_DRAWS = slice(1, 7)   # the uniform draws of mistakes: outliers, hidden joints, swaps (not confidence)
+HELD_DRAWS = slice(1, 7)   # uniform draws of mistakes: outliers, hidden joints' guesses, swaps (not draw 0,
+                           # a visible joint's confidence)
 HELD_GAUSS = slice(2, 4)   # a hidden joint's guessed offset (not the visible joints' noise)
 _PHASE_STREAM, _HELD_STREAM = 2, 3
 
