@@ -85,7 +85,7 @@ HELD_GAUSS = slice(2, 4)   # a hidden joint's guessed offset (not the visible jo
 _PHASE_STREAM, _HELD_STREAM = 2, 3
 
 
-def _fresh_draws(seed, tick, viewpoints, shape, stream=0):
+def _view_draws(seed, tick, viewpoints, shape, stream=0):
     """Uniform (V, *shape, 8) and normal (V, *shape, 4) draws, one pair of streams per viewpoint."""
     return (np.stack([view_rng(seed, tick, v, stream).random((*shape, 8)) for v in viewpoints]),
             np.stack([view_rng(seed, tick, v, stream + 1).standard_normal((*shape, 4)) for v in viewpoints]))
@@ -95,12 +95,12 @@ def _draws(seed, tick, viewpoints, shape, hold_ticks):
     """The detector's draws at `tick`; with hold_ticks > 1 the mistakes' draws come from a block of
     ticks that starts at each joint's seeded phase, so a viewpoint keeps them that long and its joints
     do not all change at once."""
-    draws, gauss = _fresh_draws(seed, tick, viewpoints, shape)
+    draws, gauss = _view_draws(seed, tick, viewpoints, shape)
     if hold_ticks > 1:
         block = tick // hold_ticks
         phase = np.stack([view_rng(seed, 0, v, _PHASE_STREAM).random(shape) for v in viewpoints])
         later = ((tick % hold_ticks) / hold_ticks + phase >= 1)[..., None]   # this joint's next block began
-        (d0, g0), (d1, g1) = (_fresh_draws(seed, b, viewpoints, shape, _HELD_STREAM) for b in (block, block + 1))
+        (d0, g0), (d1, g1) = (_view_draws(seed, b, viewpoints, shape, _HELD_STREAM) for b in (block, block + 1))
         draws[..., HELD_DRAWS] = np.where(later, d1, d0)[..., HELD_DRAWS]
         gauss[..., HELD_GAUSS] = np.where(later, g1, g0)[..., HELD_GAUSS]
     return draws, gauss
