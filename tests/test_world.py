@@ -123,7 +123,8 @@ def test_held_mistakes_last_on_a_viewpoint_and_change_joint_by_joint(hd_dome):
     assert _kept(fresh, hidden).max() < 0.01
     # A tenth of the joints draws new mistakes each tick (each at its own phase), never all at once;
     # swapped people move their joints' offsets with the pose.
-    assert 0.75 < _kept(held, hidden).min() and _kept(held, hidden).max() < 0.97
+    kept = _kept(held, hidden)
+    assert 0.75 < kept.min() and kept.max() < 0.97
     # The few pixels of noise on visible joints stay fresh: only their confident mistakes stay put.
     assert _kept(held, visible).max() < 0.15
     with pytest.raises(InputError, match="error_hold_ticks=x"):
