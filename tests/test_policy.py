@@ -115,17 +115,19 @@ def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet):
     assert planned == expected[0].tolist() and len(set(planned) | set(env.viewpoints[0])) > 3
 
 
-@pytest.mark.parametrize("shape", [(21, 14, 24), (5, 9, 11)])
-def test_the_numpy_encoder_is_the_network_s(shape):
+@pytest.mark.parametrize("shape, activation", [((21, 14, 24), "relu"), ((5, 9, 11), "relu"),
+                                               ((21, 14, 24), "elu"), ((21, 14, 24), "leaky_relu")])
+def test_the_numpy_encoder_is_the_network_s(shape, activation):
     from maopose.policy.camera_agent import Encoder
     from maopose.policy.networks import PolicyNet
 
     torch.manual_seed(0)
-    net = PolicyNet(shape, (9, 5), 1.0)
+    net = PolicyNet(shape, (9, 5), 1.0, activation=activation)
     feature = torch.rand((1, *shape)).half()
     with torch.no_grad():
         expected = net.encode(feature.float()).numpy()
     assert expected.shape == (1, 4 * (shape[1] // 2) * (shape[2] // 2)) and expected.max() > 0
+    assert (expected < 0).any() == (activation != "relu")  # the negative side is what differs
     np.testing.assert_allclose(Encoder(net.encoder)(feature[0].numpy()), expected, rtol=1e-5, atol=1e-6)
 
 
@@ -300,6 +302,25 @@ def test_training_sees_and_records_the_detector_it_is_given(tmp_path):
     assert torch.load(tmp_path / "m.pt", weights_only=False)["meta"]["detector"]["error_hold_ticks"] == 4
     write_model_card(tmp_path / "m.pt", {}, "RESULTS.md")
     assert "mistakes held 4 ticks on a viewpoint" in (tmp_path / "m.md").read_text()
+
+
+def test_training_records_the_encoder_activation_and_the_agent_service_runs_it(tmp_path, hd_dome):
+    from maopose.policy.camera_agent import CameraAgent
+    from maopose.report import write_model_card
+
+    train(_tiny(tmp_path, encoder_activation="elu", iterations=1))
+    agents, doc = checkpoint.load(tmp_path / "m.pt")
+    assert doc["meta"]["encoder_activation"] == "elu" and isinstance(agents.net(0).encoder[1], torch.nn.ELU)
+    feature = np.random.default_rng(0).random(doc["meta"]["feature_shape"], np.float32)
+    with torch.no_grad():
+        z = agents.net(0).encode(torch.from_numpy(feature[None])).numpy()
+    cam = CameraAgent(agents, 0, hd_dome, doc["meta"]["kappa"])
+    cam.ingest(0, feature, 7, 0, first=True)
+    np.testing.assert_allclose(cam.z, z, rtol=1e-5, atol=1e-5)
+    write_model_card(tmp_path / "m.pt", {}, "RESULTS.md")
+    assert "encoder activation elu" in (tmp_path / "m.md").read_text()
+    with pytest.raises(InputError, match="--encoder-activation 'tanh': expected one of relu, elu, leaky_relu"):
+        train(_tiny(tmp_path, encoder_activation="tanh"))
 
 
 def test_training_that_goes_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):

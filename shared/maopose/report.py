@@ -208,7 +208,8 @@ def write_model_card(path, results, results_file):
              f"- data: simulated `{args.get('scene')}` scenes (seeds 1000-{999 + args.get('train_scenes', 0)}, "
              f"{args.get('frames')} frames at {args.get('fps', 10)} fps) on the Panoptic 160906 HD dome; early "
              f"stopping on seeds 2000-{1999 + args.get('val_scenes', 0)} ({best})",
-             f"- features: {tuple(meta['feature_shape'])} (sim backbone); grid {tuple(meta['grid_hw'])}",
+             f"- features: {tuple(meta['feature_shape'])} (sim backbone); grid {tuple(meta['grid_hw'])}"
+             + (f"; encoder activation {meta['encoder_activation']}" if meta.get("encoder_activation", "relu") != "relu" else ""),
              f"- detector: {_detector_line(meta.get('detector'))}", "",
              f"## Results on held-out seeds 0-4 ({results_file})", "", "| scene | MPJPE (mm) | CamDist (cm) |", "|---|---|---|"]
     for scene in SCENES:

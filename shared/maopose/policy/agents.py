@@ -9,10 +9,10 @@ from .networks import PolicyNet, action_distributions
 
 class Agents(nn.Module):
     def __init__(self, n_agents, feature_shape, grid_hw, elevation_span_rad, shared=False, hidden=256,
-                 prophet=False):
+                 prophet=False, activation="relu"):
         super().__init__()
         self.n_agents, self.shared = n_agents, shared
-        make = lambda: PolicyNet(feature_shape, grid_hw, elevation_span_rad, hidden, prophet)  # noqa: E731
+        make = lambda: PolicyNet(feature_shape, grid_hw, elevation_span_rad, hidden, prophet, activation)  # noqa: E731
         self.nets = nn.ModuleList([make()] if shared else [make() for _ in range(n_agents)])
 
     def net(self, i):

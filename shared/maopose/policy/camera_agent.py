@@ -22,25 +22,39 @@ from torch import nn
 from .consensus import heard_c1
 
 
+def _numpy_activation(module):
+    """The numpy form of the encoder's torch activation module (float32 in, float32 out)."""
+    if isinstance(module, nn.ReLU):
+        return lambda x: np.maximum(x, 0.0)
+    if isinstance(module, nn.LeakyReLU):
+        slope = np.float32(module.negative_slope)
+        return lambda x: np.maximum(x, slope * x)
+    if isinstance(module, nn.ELU):
+        alpha = np.float32(module.alpha)
+        return lambda x: np.where(x > 0, x, alpha * np.expm1(np.minimum(x, 0.0)))
+    raise ValueError(f"no numpy form of the encoder activation {type(module).__name__}")
+
+
 class Encoder:
-    """PolicyNet's encoder (Conv 3x3 same, ReLU, max-pool 2x2, Conv 3x3 same, ReLU, flatten) on one
-    feature map, in numpy. Each 3x3 convolution is nine matrix products over one zero-padded copy
-    of the input, flattened so that a tap's shift is an offset into it: BLAS reads every tap in
-    place (an im2col copy of the input, or torch's own, touches ~250 KB more memory, which is what
-    costs in a process whose caches went cold since the last tick)."""
+    """PolicyNet's encoder (Conv 3x3 same, activation, max-pool 2x2, Conv 3x3 same, activation,
+    flatten) on one feature map, in numpy. Each 3x3 convolution is nine matrix products over one
+    zero-padded copy of the input, flattened so that a tap's shift is an offset into it: BLAS reads
+    every tap in place (an im2col copy of the input, or torch's own, touches ~250 KB more memory,
+    which is what costs in a process whose caches went cold since the last tick)."""
 
     def __init__(self, encoder):
-        conv1, _, pool, conv2 = encoder[:4]
+        conv1, act, pool, conv2 = encoder[:4]
         assert all(c.kernel_size == (3, 3) and c.padding == (1, 1) for c in (conv1, conv2)) and pool.kernel_size == 2
         self.layers = [self._taps(conv1), self._taps(conv2)]
+        self.activation = _numpy_activation(act)
 
     @staticmethod
     def _taps(conv):
         w = conv.weight.detach().numpy()                 # (out, in, 3, 3) -> (9, out, in), tap = 3 dy + dx
         return np.ascontiguousarray(w.transpose(2, 3, 0, 1).reshape(9, *w.shape[:2])), conv.bias.detach().numpy()
 
-    @staticmethod
-    def _conv_relu(x, taps, bias):
+    def _conv(self, x, taps, bias):
+        """A 3x3 'same' convolution and the activation."""
         c, h, w = x.shape
         row = w + 2
         padded = np.zeros((c, (h + 3) * row), np.float32)  # a spare row keeps the last tap's slice in bounds
@@ -49,15 +63,15 @@ class Encoder:
         for k in range(1, 9):                              # the kernel's taps, not pixels
             shift = (k // 3) * row + k % 3
             out += taps[k] @ padded[:, shift:shift + h * row]
-        return np.maximum(out.reshape(-1, h, row)[:, :, :w] + bias[:, None, None], 0.0)
+        return self.activation(out.reshape(-1, h, row)[:, :, :w] + bias[:, None, None])
 
     def __call__(self, feature):
         """(C, H, W) -> (1, 4 * (H // 2) * (W // 2)) float32, as PolicyNet.encode."""
-        y = self._conv_relu(feature, *self.layers[0])
+        y = self._conv(feature, *self.layers[0])
         h, w = y.shape[1] // 2 * 2, y.shape[2] // 2 * 2
         y = np.maximum(np.maximum(y[:, 0:h:2, 0:w:2], y[:, 0:h:2, 1:w:2]),
                        np.maximum(y[:, 1:h:2, 0:w:2], y[:, 1:h:2, 1:w:2]))
-        return self._conv_relu(y, *self.layers[1]).reshape(1, -1)
+        return self._conv(y, *self.layers[1]).reshape(1, -1)
 
 
 @dataclass

@@ -34,7 +34,8 @@ def save(path, agents, meta, optimizer=None, iteration=0):
 
 def build_agents(meta):
     return Agents(meta["cameras"], meta["feature_shape"], meta["grid_hw"], meta["elevation_span_rad"],
-                  shared=meta["shared"], hidden=meta["hidden"], prophet=meta.get("prophet", False))
+                  shared=meta["shared"], hidden=meta["hidden"], prophet=meta.get("prophet", False),
+                  activation=meta.get("encoder_activation", "relu"))  # checkpoints before the option: relu
 
 
 def check(path, meta, feature_shape=None, cameras=None):

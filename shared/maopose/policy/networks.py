@@ -10,6 +10,17 @@ from torch import nn
 from torch.distributions import VonMises
 
 
+# The encoder's activation. ReLU is the paper's; with Consensus most ReLU units of a trained encoder
+# never fire again (the agents stop reading their images), which ELU and leaky ReLU cannot do.
+ENCODER_ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
+
+
+def encoder_activation(name):
+    if name not in ENCODER_ACTIVATIONS:
+        raise ValueError(f"encoder activation {name!r}: expected one of {', '.join(ENCODER_ACTIVATIONS)}")
+    return ENCODER_ACTIVATIONS[name]
+
+
 class Prophet(nn.Module):
     """Value, outcome and transition modules (MAO-Pose's Prophet): FC-512-1 heads with ELU for the
     return and the next reward, and a two-layer transition of the state's size with a residual that
@@ -27,15 +38,17 @@ class Prophet(nn.Module):
 
 
 class PolicyNet(nn.Module):
-    def __init__(self, feature_shape, grid_hw, elevation_span_rad, hidden=256, prophet=False):
+    def __init__(self, feature_shape, grid_hw, elevation_span_rad, hidden=256, prophet=False,
+                 activation="relu"):
         super().__init__()
+        act = encoder_activation(activation)
         C, H, W = feature_shape
         h, w = grid_hw
         self.feature_shape, self.grid_hw = tuple(feature_shape), tuple(grid_hw)
         self.elevation_span = float(elevation_span_rad)
         self.encoder = nn.Sequential(
-            nn.Conv2d(C, 8, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
-            nn.Conv2d(8, 4, 3, padding=1), nn.ReLU(), nn.Flatten())
+            nn.Conv2d(C, 8, 3, padding=1), act(), nn.MaxPool2d(2),
+            nn.Conv2d(8, 4, 3, padding=1), act(), nn.Flatten())
         self.state_size = 4 * (H // 2) * (W // 2) + 2 * h * w + 2
         self.prophet = Prophet(self.state_size) if prophet else None
         self.head = nn.Sequential(

@@ -22,6 +22,7 @@ from ..errors import InputError
 from ..evaluate import EvalSettings, make_world
 from ..policy import checkpoint
 from ..policy.agents import Agents
+from ..policy.networks import ENCODER_ACTIVATIONS
 from ..world import features
 from ..world.detector import DetectorConfig
 from .env import BatchedEnv
@@ -93,6 +94,8 @@ class Args:
     """control rate the training scenes are sampled at"""
     hidden: int = 256
     """width of the first fully connected layer"""
+    encoder_activation: str = "relu"
+    """relu (the paper's) | elu | leaky_relu: the activation of the convolutional encoder"""
     seed: int = 0
     """seed of the torch and numpy generators"""
     validate_every: int = 25
@@ -154,7 +157,7 @@ def policy_meta(args, dome, variant, shared, prophet, command):
             "feature_shape": list(features.feature_shape(tuple(dome.resolution[0])).as_tuple()),
             "grid_hw": [dome.grid_h, dome.grid_w], "elevation_span_rad": float(np.ptp(dome.elevation_range)),
             "dome": {"spec": args.dome, "viewpoints": dome.size}, "shared": shared, "hidden": args.hidden,
-            "prophet": prophet, "fps": args.fps,
+            "encoder_activation": args.encoder_activation, "prophet": prophet, "fps": args.fps,
             "detector": DetectorConfig.from_overrides(args.detector).as_dict(),  # the one make_env's worlds see
             "training": {"args": asdict(args), "command": command, "commit": checkpoint.git_commit()}}
 
@@ -178,6 +181,9 @@ def train(args, command=None):
         raise InputError(f"--variant {args.variant!r}: expected one of {', '.join(VARIANTS)}, actor")
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)  # small networks: one thread is fastest, and leaves cores to others
+    if args.encoder_activation not in ENCODER_ACTIVATIONS:
+        raise InputError(f"--encoder-activation {args.encoder_activation!r}: expected one of "
+                         f"{', '.join(ENCODER_ACTIVATIONS)}")
     reward, communicate, movement = VARIANTS[args.variant]
     dome = dome_mod.from_spec(args.dome)
     dome.check_cameras(args.cameras)
@@ -193,7 +199,8 @@ def train(args, command=None):
         args.kappa_az, args.kappa_el = doc["meta"]["kappa"]
     meta = policy_meta(args, dome, args.variant, args.shared, args.prophet, command)
     agents = Agents(args.cameras, meta["feature_shape"], meta["grid_hw"], meta["elevation_span_rad"],
-                    shared=args.shared, hidden=args.hidden, prophet=args.prophet)
+                    shared=args.shared, hidden=args.hidden, prophet=args.prophet,
+                    activation=args.encoder_activation)
     if initial is not None:
         try:
             agents.load_state_dict(initial.state_dict())
