@@ -150,6 +150,9 @@ def test_checkpoints_round_trip_and_refuse_what_does_not_fit(hd_dome, tmp_path):
         checkpoint.load(tmp_path / "bad.pt")
     with pytest.raises(InputError, match="not found"):
         checkpoint.load(tmp_path / "none.pt")
+    checkpoint.save(tmp_path / "new.pt", agents, dict(meta, encoder_activation="gelu"))
+    with pytest.raises(InputError, match="new.pt: encoder activation 'gelu': expected one of relu"):
+        checkpoint.load(tmp_path / "new.pt")
 
 
 def _tiny(tmp_path, **kw):
@@ -304,13 +307,21 @@ def test_training_sees_and_records_the_detector_it_is_given(tmp_path):
     assert "mistakes held 4 ticks on a viewpoint" in (tmp_path / "m.md").read_text()
 
 
-def test_training_records_the_encoder_activation_and_the_agent_service_runs_it(tmp_path, hd_dome):
+@pytest.mark.parametrize("variant", ["maopose", "actor"])
+def test_training_records_the_encoder_activation_and_the_agent_service_runs_it(tmp_path, hd_dome, monkeypatch,
+                                                                                 variant):
+    import maopose.train.actor as actor_mod
+    import maopose.train.reinforce as reinforce_mod
     from maopose.policy.camera_agent import CameraAgent
     from maopose.report import write_model_card
 
-    train(_tiny(tmp_path, encoder_activation="elu", iterations=1))
+    trainer = actor_mod if variant == "actor" else reinforce_mod
+    built = []  # the networks the trainer really trains, against what its checkpoint says
+    monkeypatch.setattr(trainer, "Agents", lambda *a, **kw: built.append(Agents(*a, **kw)) or built[-1])
+    trainer.train(_tiny(tmp_path, variant=variant, encoder_activation="elu", iterations=1))
     agents, doc = checkpoint.load(tmp_path / "m.pt")
-    assert doc["meta"]["encoder_activation"] == "elu" and isinstance(agents.net(0).encoder[1], torch.nn.ELU)
+    assert doc["meta"]["encoder_activation"] == "elu"
+    assert all(isinstance(a.net(0).encoder[1], torch.nn.ELU) for a in built + [agents])
     feature = np.random.default_rng(0).random(doc["meta"]["feature_shape"], np.float32)
     with torch.no_grad():
         z = agents.net(0).encode(torch.from_numpy(feature[None])).numpy()
@@ -319,8 +330,8 @@ def test_training_records_the_encoder_activation_and_the_agent_service_runs_it(t
     np.testing.assert_allclose(cam.z, z, rtol=1e-5, atol=1e-5)
     write_model_card(tmp_path / "m.pt", {}, "RESULTS.md")
     assert "encoder activation elu" in (tmp_path / "m.md").read_text()
-    with pytest.raises(InputError, match="--encoder-activation 'tanh': expected one of relu, elu, leaky_relu"):
-        train(_tiny(tmp_path, encoder_activation="tanh"))
+    with pytest.raises(InputError, match="encoder activation 'tanh': expected one of relu, elu, leaky_relu"):
+        trainer.train(_tiny(tmp_path, variant=variant, encoder_activation="tanh"))
 
 
 def test_training_that_goes_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):

@@ -60,7 +60,10 @@ def load(path, feature_shape=None, cameras=None):
         raise InputError(f"{path}: not a {FORMAT} checkpoint")
     meta = doc["meta"]
     check(path, meta, feature_shape, cameras)
-    agents = build_agents(meta)
+    try:
+        agents = build_agents(meta)
+    except InputError as exc:  # e.g. an encoder activation this version does not have
+        raise InputError(f"{path}: {exc}") from None
     try:
         agents.load_state_dict(doc["state_dict"])
     except (RuntimeError, KeyError) as exc:

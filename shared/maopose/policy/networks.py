@@ -9,6 +9,8 @@ import torch
 from torch import nn
 from torch.distributions import VonMises
 
+from ..errors import InputError
+
 
 # The encoder's activation. ReLU is the paper's; with Consensus most ReLU units of a trained encoder
 # never fire again (the agents stop reading their images), which ELU and leaky ReLU cannot do.
@@ -17,7 +19,7 @@ ENCODER_ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "leaky_relu": nn.LeakyReL
 
 def encoder_activation(name):
     if name not in ENCODER_ACTIVATIONS:
-        raise ValueError(f"encoder activation {name!r}: expected one of {', '.join(ENCODER_ACTIVATIONS)}")
+        raise InputError(f"encoder activation {name!r}: expected one of {', '.join(ENCODER_ACTIVATIONS)}")
     return ENCODER_ACTIVATIONS[name]
 
 

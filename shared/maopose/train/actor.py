@@ -78,7 +78,7 @@ def train(args, command=None):
     val = make_env(args, list(range(2000, 2000 + args.val_scenes)), dome, None).caches
     meta = policy_meta(args, dome, "actor", True, False, command)
     agents = Agents(1, meta["feature_shape"], meta["grid_hw"], meta["elevation_span_rad"], shared=True,
-                    hidden=args.hidden)
+                    hidden=args.hidden, activation=args.encoder_activation)
     optimizer = torch.optim.Adam(agents.parameters(), lr=args.learning_rate)
     batch = 64  # frames per update
 

@@ -22,7 +22,6 @@ from ..errors import InputError
 from ..evaluate import EvalSettings, make_world
 from ..policy import checkpoint
 from ..policy.agents import Agents
-from ..policy.networks import ENCODER_ACTIVATIONS
 from ..world import features
 from ..world.detector import DetectorConfig
 from .env import BatchedEnv
@@ -181,9 +180,6 @@ def train(args, command=None):
         raise InputError(f"--variant {args.variant!r}: expected one of {', '.join(VARIANTS)}, actor")
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)  # small networks: one thread is fastest, and leaves cores to others
-    if args.encoder_activation not in ENCODER_ACTIVATIONS:
-        raise InputError(f"--encoder-activation {args.encoder_activation!r}: expected one of "
-                         f"{', '.join(ENCODER_ACTIVATIONS)}")
     reward, communicate, movement = VARIANTS[args.variant]
     dome = dome_mod.from_spec(args.dome)
     dome.check_cameras(args.cameras)
