@@ -13,7 +13,8 @@ from ..errors import InputError
 
 
 # The encoder's activation. ReLU is the paper's; with Consensus most ReLU units of a trained encoder
-# never fire again (the agents stop reading their images), which ELU and leaky ReLU cannot do.
+# never fire again. ELU and leaky ReLU keep them alive: the agents then read their images, and
+# plan no better (docs/BENCHMARKS.md, "An encoder that cannot die").
 ENCODER_ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
 
 
