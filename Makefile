@@ -6,8 +6,9 @@ STAMP := $(VENV)/.installed
 
 PROMETHEUS := $(VENV)/opt/prometheus/usr/bin/prometheus
 FOXGLOVE_DECODE := $(VENV)/opt/foxglove-decode/node_modules/.package-lock.json
+FOXGLOVE_STUDIO := $(VENV)/opt/foxglove-studio/node_modules/.package-lock.json
 
-.PHONY: up demo test bench clean
+.PHONY: up demo test bench studio chromium clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -40,7 +41,25 @@ $(FOXGLOVE_DECODE): deploy/foxglove/decode/package-lock.json | $(STAMP)
 	    { rm -rf $(VENV)/opt/foxglove-decode/node_modules; echo "npm ci failed: that test will be skipped"; }; }; \
 	else echo "npm not found: the test that reads a session with Foxglove's libraries will be skipped"; fi
 
-test: $(STAMP) $(PROMETHEUS) $(FOXGLOVE_DECODE)
+# `maopose view`: Foxglove Studio 1.48's web bundle (deploy/foxglove/studio), from npm where npm is.
+$(FOXGLOVE_STUDIO): deploy/foxglove/studio/package-lock.json | $(STAMP)
+	@if command -v npm >/dev/null; then mkdir -p $(VENV)/opt/foxglove-studio && \
+	  cp deploy/foxglove/studio/package.json deploy/foxglove/studio/package-lock.json $(VENV)/opt/foxglove-studio/ && \
+	  { npm ci --prefix $(VENV)/opt/foxglove-studio --ignore-scripts --no-audit --no-fund --loglevel=error || \
+	    { rm -rf $(VENV)/opt/foxglove-studio/node_modules; echo "npm ci failed: maopose view and its test are off"; }; }; \
+	else echo "npm not found: maopose view and the test that opens a session in Foxglove Studio are off"; fi
+
+# `maopose view --png` and its test draw the app in headless Chromium: the one on the PATH, or
+# Debian's package, installed where this runs as root with apt (the 3D panel needs its WebGL).
+chromium:
+	@command -v chromium >/dev/null || command -v chromium-browser >/dev/null || \
+	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+	    { apt-get install -y -qq chromium >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium >/dev/null; }; }; } || \
+	  echo "no chromium, and none installable here: the test that opens a session in Foxglove Studio will be skipped"
+
+studio: $(FOXGLOVE_STUDIO) chromium
+
+test: $(STAMP) $(PROMETHEUS) $(FOXGLOVE_DECODE) studio
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)

@@ -1,6 +1,7 @@
 """Sessions on disk: a real stack recorded to a real MCAP file, read back, inspected, replayed onto
 zenoh and fused again; the live Foxglove server; bad files; a recorder killed, and one whose disk fills."""
 
+import importlib.util
 import json
 import os
 import re
@@ -11,6 +12,8 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -18,10 +21,12 @@ import zenoh
 from websockets.sync.client import connect
 
 from maopose.bus import zenoh_config
+from maopose.errors import InputError
 from maopose.record.inspect import inspect_session
 from maopose.record.replay import fusion_only
 from maopose.record.scene import drawn_topics
 from maopose.record.session import Session
+from maopose.record.studio import StudioServer, disagreements, open_in_studio, studio_dir
 from maopose.stack import StackOptions, free_port, run
 
 FRAMES = 30
@@ -108,7 +113,9 @@ def test_the_drawn_channels_decode_with_their_schemas_into_skeletons_cameras_and
               for m in session.messages() if m.topic == "/tf"}
     assert frames == {"dome"} | {f"camera_{i}" for i in range(5)}
     cameras = decode["foxglove.SceneUpdate"].FromString(last["/cameras"].data)
-    assert cameras.entities[0].frame_locked and len(cameras.entities[0].lines[0].points) == 16  # a frustum
+    # every camera's frustum in each update: a player that seeks shows the last one only
+    assert [e.id for e in cameras.entities] == [f"camera_{i}" for i in range(5)]
+    assert all(e.frame_locked and len(e.lines[0].points) == 16 for e in cameras.entities)
     keypoints = decode["foxglove.ImageAnnotations"].FromString(last["/camera_0/keypoints"].data)
     calibration = decode["foxglove.CameraCalibration"].FromString(last["/camera_0/calibration"].data)
     assert calibration.width == 1920 and len(keypoints.points) > 0
@@ -170,6 +177,70 @@ def test_replay_puts_every_message_back_on_the_bus_in_order_and_on_time(recorded
         assert [p for k, p in got if k == key] == [m.data for m in raw if m.topic == key]
 
 
+def studio_or_skip():
+    try:
+        studio_dir()
+    except InputError as exc:
+        pytest.skip(f"needs the Foxglove Studio bundle `make test` installs with npm: {exc}")
+    if importlib.util.find_spec("playwright") is None:
+        pytest.skip("needs playwright (the dev extras)")
+    if not (shutil.which("chromium") or shutil.which("chromium-browser")):
+        pytest.skip("needs chromium (`make test` installs Debian's where it runs as root)")
+
+
+def test_foxglove_studio_opens_the_session_and_draws_it(recorded, tmp_path):
+    """The app itself, in a browser: it lists every drawn channel with the file's message count,
+    reports nothing but the raw bus channels it does not decode, and its 3D panel draws."""
+    studio_or_skip()
+    path, _, _ = recorded
+    summary = inspect_session(path)
+    with StudioServer(path, port=0) as server:
+        shown = open_in_studio(server, tmp_path / "studio.png", summary["start_ns"] + int(summary["duration_s"] * 5e8))
+    assert disagreements(summary, shown) == []
+    assert set(DRAWN) <= set(shown["topics"])
+    raw = [c for c in summary["channels"] if c["encoding"] == "msgpack"]
+    assert len(shown["problems"]) == len(raw)
+    assert shown["drawn_fraction"] > 0.01  # skeletons, frusta and viewpoints over the background
+    assert (tmp_path / "studio.png").stat().st_size > 50_000
+
+
+def test_the_comparison_with_the_app_finds_what_the_app_got_wrong(recorded):
+    summary = inspect_session(recorded[0])
+    drawn = {c["topic"]: c["messages"] for c in summary["channels"] if c["encoding"] != "msgpack"}
+    raw = [f"Error in topic {c['topic']} (channel 1): Unsupported encoding msgpack"
+           for c in summary["channels"] if c["encoding"] == "msgpack"]
+    good = {"topics": drawn, "problems": raw, "drawn_fraction": 0.05}
+    assert disagreements(summary, good) == []
+    assert disagreements(summary, {**good, "topics": {**drawn, "/pose3d": drawn["/pose3d"] - 1}}) == [
+        f"/pose3d: the file holds {drawn['/pose3d']} messages, the app listed {drawn['/pose3d'] - 1}"]
+    broken = "Error in topic /cameras (channel 7): Failed to parse schema"
+    assert disagreements(summary, {**good, "problems": raw + [broken]}) == [f"the app reported: {broken}"]
+    assert disagreements(summary, {**good, "drawn_fraction": 0.0}) == ["the 3D panel drew nothing"]
+
+
+def test_the_studio_server_answers_byte_ranges_and_serves_the_layout(recorded):
+    """Foxglove reads a remote MCAP file by ranges; the layout is today's, in Studio 1.48's form."""
+    path, _, _ = recorded
+    try:
+        server = StudioServer(path, port=0)
+    except InputError as exc:
+        pytest.skip(str(exc))
+    data = path.read_bytes()
+    with server:
+        ranged = urllib.request.Request(f"http://127.0.0.1:{server.port}/session.mcap", headers={"Range": "bytes=8-1031"})
+        with urllib.request.urlopen(ranged) as reply:
+            assert reply.status == 206 and reply.headers["Content-Range"] == f"bytes 8-1031/{len(data)}"
+            assert reply.read() == data[8:1032]
+        with urllib.request.urlopen(f"http://127.0.0.1:{server.port}/layout.json") as reply:
+            layout = json.load(reply)
+        with pytest.raises(urllib.error.HTTPError):  # nothing outside the served folders
+            urllib.request.urlopen(f"http://127.0.0.1:{server.port}/studio/../../../../etc/passwd")
+    three_d, plot = layout["configById"]["3D!0"], layout["configById"]["Plot!1"]
+    assert layout["layout"]["first"] == "3D!0" and layout["layout"]["second"] == "Plot!1"
+    assert all(three_d["topics"][t]["visible"] for t in ("/pose3d", "/truth", "/cameras", "/dome"))
+    assert [p["value"] for p in plot["paths"]] == ["/stats.mpjpe_mm", "/stats.capture_to_commit_ms"]
+
+
 def test_the_live_view_serves_the_drawn_channels(recorded):
     path, _, live = recorded
     assert live.get("data") == 1, live
@@ -190,7 +261,7 @@ def test_bad_files_are_refused_with_what_is_wrong(recorded, tmp_path, damage):
                      "truncated": data[:len(data) // 2]}[damage])
     expected = {"empty": "empty file", "not-mcap": "not an MCAP file", "truncated": "truncated"}[damage]
     for command in (["inspect", str(bad)], ["replay", str(bad), "--as-fast-as-possible"],
-                    ["replay", "--fusion-only", str(bad)]):
+                    ["replay", "--fusion-only", str(bad)], ["view", str(bad), "--port", "0"]):
         out = subprocess.run([sys.executable, "-m", "maopose.cli", *command], capture_output=True, text=True,
                              timeout=60)
         assert out.returncode == 2, out

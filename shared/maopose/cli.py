@@ -263,6 +263,37 @@ def _cmd_replay(args):
     return 0
 
 
+def _cmd_view(args):
+    import signal
+    import threading
+
+    from .record.inspect import inspect_session
+    from .record.studio import StudioServer, disagreements, open_in_studio
+
+    summary = inspect_session(args.file)  # a bad file fails before anything is served
+    if args.at is not None and not 0.0 <= args.at <= summary["duration_s"]:
+        raise InputError(f"--at {args.at}: expected seconds into the session, 0 to {summary['duration_s']:.1f}")
+    time_ns = None if args.at is None else summary["start_ns"] + int(args.at * 1e9)
+    with StudioServer(args.file, args.port) as server:
+        if not args.png:
+            print(f"Foxglove Studio on {args.file}: {server.url()}\n(Ctrl-C to stop)", flush=True)
+            stop = threading.Event()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+            stop.wait()
+            return 0
+        shown = open_in_studio(server, args.png, time_ns)
+    found = disagreements(summary, shown)
+    if args.json:
+        print(json.dumps({**shown, "png": args.png, "disagreements": found}))
+    else:
+        print(f"Foxglove Studio drew {args.file} to {args.png}: {len(shown['topics'])} topics listed, "
+              f"{len(shown['problems'])} problems, {100 * shown['drawn_fraction']:.1f}% of the 3D panel drawn")
+        for line in found:
+            print(f"  disagrees with the file: {line}")
+    return 1 if found else 0
+
+
 def build_parser():
     parser = _Parser(prog="maopose", description="Active multi-camera 3D human pose estimation (MAO-Pose).")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -325,6 +356,15 @@ def build_parser():
     p.add_argument("--render", metavar="PNG", help="also draw one tick (3D) and MPJPE over the session")
     p.add_argument("--tick", type=int, default=None, help="the tick --render draws (default: the middle one)")
     p.set_defaults(func=_cmd_inspect)
+
+    p = sub.add_parser("view", help="an MCAP session in Foxglove Studio, served on this machine (or drawn to a PNG)")
+    p.add_argument("file")
+    p.add_argument("--port", type=int, default=8123, help="serve on 127.0.0.1:PORT (0: any free port)")
+    p.add_argument("--png", metavar="PNG", help="open it in headless Chromium, save what the app shows, and check "
+                   "it against the file (exit 1 where they disagree)")
+    p.add_argument("--at", type=float, default=None, metavar="S", help="seconds into the session to show")
+    p.add_argument("--json", action="store_true", help="with --png: what the app listed, as JSON")
+    p.set_defaults(func=_cmd_view)
 
     p = sub.add_parser("replay", help="publish an MCAP session back onto zenoh, or re-run fusion on it")
     p.add_argument("file")

@@ -46,6 +46,7 @@ def inspect_session(path):
         "path": str(path),
         "bytes": session.size,
         "messages": messages,
+        "start_ns": first_ns,
         "duration_s": (last_ns - first_ns) / 1e9 if messages else 0.0,
         "ticks": len(committed),
         "complete_ticks": complete,

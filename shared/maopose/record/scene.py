@@ -88,6 +88,9 @@ class SceneDrawer:
         # the dome's frame in a z-up world: its `up` becomes +z
         self.dome_in_world, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [dome.up])
         self.camera_in_dome = Rotation.from_matrix(np.transpose(dome.R, (0, 2, 1)))  # camera -> dome axes
+        # Each /cameras update carries every camera's latest frustum: a player that seeks shows a
+        # topic's last message only, and one camera per message would leave the others undrawn.
+        self.frusta = {}
 
     def dome_frame(self, ns):
         return fg.FrameTransform(timestamp=timestamp(ns), parent_frame_id=WORLD, child_frame_id=DOME,
@@ -103,7 +106,7 @@ class SceneDrawer:
         return [(TOPIC_TF, self.dome_frame(ns)), (TOPIC_DOME, fg.SceneUpdate(entities=[entity]))]
 
     def camera(self, frame):
-        """A `frame` message -> the camera's pose, its frustum and its calibration."""
+        """A `frame` message -> the camera's pose, the frusta of every camera so far and its calibration."""
         cam, vp, ns = frame["camera"], frame["viewpoint"], frame["capture_ns"]
         child = camera_frame(cam)
         pose = fg.FrameTransform(timestamp=timestamp(ns), parent_frame_id=DOME, child_frame_id=child,
@@ -127,7 +130,8 @@ class SceneDrawer:
                                            distortion_model="plumb_bob", D=[float(d) for d in self.dome.dist[vp]],
                                            K=[float(k) for k in K.ravel()],
                                            P=[float(p) for p in np.c_[K, np.zeros(3)].ravel()])
-        return [(TOPIC_TF, pose), (TOPIC_CAMERAS, fg.SceneUpdate(entities=[frustum])),
+        self.frusta[cam] = frustum
+        return [(TOPIC_TF, pose), (TOPIC_CAMERAS, fg.SceneUpdate(entities=[self.frusta[c] for c in sorted(self.frusta)])),
                 (calibration_topic(cam), calibration)]
 
     def skeletons(self, topic, ns, joints_cm, ids, colors, lifetime_s=0.5):
