@@ -109,8 +109,10 @@ def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet):
             loc_az, loc_el, _ = net.plan(net.encode(torch.from_numpy(obs.feature[:1, i])),
                                          torch.from_numpy(cam.heard(planned)), *state)
         az, el = hd_dome.to_global(loc_az.numpy(), loc_el.numpy(), env.viewpoints[:1, i])
-        assert plan.azimuth == pytest.approx(float(az[0]), abs=1e-5)
-        assert plan.elevation == pytest.approx(float(el[0]), abs=1e-5)
+        # float32 sums in another order (numpy's BLAS against torch's kernels, which differ by CPU)
+        # move the mode by ~1e-5 rad; a viewpoint is ~0.2 rad from the next
+        assert plan.azimuth == pytest.approx(float(az[0]), abs=1e-4)
+        assert plan.elevation == pytest.approx(float(el[0]), abs=1e-4)
         planned.append(plan.viewpoint)
     assert planned == expected[0].tolist() and len(set(planned) | set(env.viewpoints[0])) > 3
 

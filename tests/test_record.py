@@ -204,6 +204,28 @@ def test_foxglove_studio_opens_the_session_and_draws_it(recorded, tmp_path):
     assert (tmp_path / "studio.png").stat().st_size > 50_000
 
 
+def test_foxglove_studio_shows_a_live_run(tmp_path):
+    """`maopose up --live` watched in the app while it runs: skeletons arrive and are drawn."""
+    studio_or_skip()
+    port, shown = free_port(), {}
+
+    def watch(stack, monitor):
+        def look():
+            try:
+                with StudioServer(live_url=f"ws://127.0.0.1:{port}") as server:
+                    shown.update(open_in_studio(server, tmp_path / "live.png", timeout_s=60))
+            finally:
+                stop.set()
+        threading.Thread(target=look, daemon=True).start()
+
+    stop = threading.Event()
+    summary, _ = run(StackOptions(policy="random", seconds=90, live=True, live_port=port), stop=stop, on_start=watch)
+    assert shown["topics"]["/pose3d"] > 0 and shown["topics"]["/stats"] > 0
+    assert set(DRAWN) <= set(shown["topics"])
+    assert shown["problems"] == [] and disagreements(None, shown) == []
+    assert shown["drawn_fraction"] > 0.01
+
+
 def test_the_comparison_with_the_app_finds_what_the_app_got_wrong(recorded):
     summary = inspect_session(recorded[0])
     drawn = {c["topic"]: c["messages"] for c in summary["channels"] if c["encoding"] != "msgpack"}
@@ -250,6 +272,7 @@ def test_the_live_view_serves_the_drawn_channels(recorded):
     drawn = {m.topic: m.schema for m in Session(path).messages() if m.encoding == "protobuf"}
     assert {t: kind.get_schema().name for t, kind in drawn_topics(5)} == drawn == {
         t: live["topics"][t] for t in drawn}
+    assert live["topics"]["/stats"] == "maopose.stats"  # the per-tick figures, for Plot panels
 
 
 @pytest.mark.parametrize("damage", ["empty", "not-mcap", "truncated"])

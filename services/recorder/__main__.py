@@ -99,7 +99,8 @@ def main(argv=None):
     stop = stop_event()
     session = Recording(session_path(args.out), session_metadata(args), args.chunk_size_kb * 1024, bus.log,
                         recording, written)
-    live = LiveView(args.live_host, args.live_port, drawn_topics(args.cameras)) if args.live else None
+    live = LiveView(args.live_host, args.live_port, drawn_topics(args.cameras),
+                    [(TOPIC_STATS, STATS_SCHEMA)]) if args.live else None
     if live:
         bus.log.info("live Foxglove view on ws://%s:%d", args.live_host, live.port)
     pending = queue.Queue(maxsize=args.queue_limit)
@@ -135,6 +136,8 @@ def main(argv=None):
             for topic, drawn in drawings(drawer, kind, message):
                 if isinstance(drawn, dict):
                     session.write(lambda w: w.json(topic, STATS_SCHEMA, drawn, log_ns))
+                    if live:
+                        live.log_json(topic, STATS_SCHEMA, drawn, log_ns)
                 else:
                     session.write(lambda w: w.drawn(topic, drawn, log_ns))
                     if live:

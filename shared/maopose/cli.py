@@ -149,8 +149,8 @@ def _cmd_up(args):
             if options.record:
                 sys.stderr.write(f"recording to {options.record} (then: maopose inspect {options.record})\n")
             if options.live:
-                sys.stderr.write(f"live Foxglove view: ws://127.0.0.1:{options.live_port} "
-                                 "(Foxglove: Open connection -> Foxglove WebSocket)\n")
+                sys.stderr.write(f"live Foxglove view: ws://127.0.0.1:{options.live_port} (Foxglove: Open connection "
+                                 f"-> Foxglove WebSocket; or maopose view --live ws://127.0.0.1:{options.live_port})\n")
 
     summary, _ = stack.run(options, status, stop, started)
     if tty and not args.quiet:
@@ -270,13 +270,22 @@ def _cmd_view(args):
     from .record.inspect import inspect_session
     from .record.studio import StudioServer, disagreements, open_in_studio
 
-    summary = inspect_session(args.file)  # a bad file fails before anything is served
-    if args.at is not None and not 0.0 <= args.at <= summary["duration_s"]:
-        raise InputError(f"--at {args.at}: expected seconds into the session, 0 to {summary['duration_s']:.1f}")
-    time_ns = None if args.at is None else summary["start_ns"] + int(args.at * 1e9)
-    with StudioServer(args.file, args.port) as server:
+    if (args.file is None) == (args.live is None):
+        raise InputError("view: expected a session file or --live ws://HOST:PORT, one of the two")
+    summary, time_ns = None, None
+    if args.live:
+        if not args.live.startswith(("ws://", "wss://")) or args.at is not None:
+            raise InputError(f"--live {args.live}: expected a Foxglove WebSocket URL, ws://HOST:PORT, and no --at")
+        server = StudioServer(port=args.port, live_url=args.live)
+    else:
+        summary = inspect_session(args.file)  # a bad file fails before anything is served
+        if args.at is not None and not 0.0 <= args.at <= summary["duration_s"]:
+            raise InputError(f"--at {args.at}: expected seconds into the session, 0 to {summary['duration_s']:.1f}")
+        time_ns = None if args.at is None else summary["start_ns"] + int(args.at * 1e9)
+        server = StudioServer(args.file, args.port)
+    with server:
         if not args.png:
-            print(f"Foxglove Studio on {args.file}: {server.url()}\n(Ctrl-C to stop)", flush=True)
+            print(f"Foxglove Studio on {server.source}: {server.url()}\n(Ctrl-C to stop)", flush=True)
             stop = threading.Event()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: stop.set())
@@ -287,10 +296,10 @@ def _cmd_view(args):
     if args.json:
         print(json.dumps({**shown, "png": args.png, "disagreements": found}))
     else:
-        print(f"Foxglove Studio drew {args.file} to {args.png}: {len(shown['topics'])} topics listed, "
+        print(f"Foxglove Studio drew {server.source} to {args.png}: {len(shown['topics'])} topics listed, "
               f"{len(shown['problems'])} problems, {100 * shown['drawn_fraction']:.1f}% of the 3D panel drawn")
         for line in found:
-            print(f"  disagrees with the file: {line}")
+            print(f"  disagrees: {line}")
     return 1 if found else 0
 
 
@@ -357,11 +366,13 @@ def build_parser():
     p.add_argument("--tick", type=int, default=None, help="the tick --render draws (default: the middle one)")
     p.set_defaults(func=_cmd_inspect)
 
-    p = sub.add_parser("view", help="an MCAP session in Foxglove Studio, served on this machine (or drawn to a PNG)")
-    p.add_argument("file")
+    p = sub.add_parser("view", help="an MCAP session, or a live run, in Foxglove Studio served on this machine")
+    p.add_argument("file", nargs="?", help="the session (.mcap)")
+    p.add_argument("--live", metavar="URL", help="a live run's Foxglove WebSocket instead (maopose up --live: "
+                   "ws://127.0.0.1:8765)")
     p.add_argument("--port", type=int, default=8123, help="serve on 127.0.0.1:PORT (0: any free port)")
     p.add_argument("--png", metavar="PNG", help="open it in headless Chromium, save what the app shows, and check "
-                   "it against the file (exit 1 where they disagree)")
+                   "it against the file (exit 1 where they disagree, or where the app reports a problem)")
     p.add_argument("--at", type=float, default=None, metavar="S", help="seconds into the session to show")
     p.add_argument("--json", action="store_true", help="with --png: what the app listed, as JSON")
     p.set_defaults(func=_cmd_view)

@@ -20,6 +20,26 @@ class MemoryAppConfiguration {
   removeChangeListener() {}
 }
 
+// The live view's server (foxglove-sdk) speaks the Foxglove WebSocket protocol under its current
+// name, foxglove.sdk.v1; Studio 1.48 asks for it by its first name, foxglove.websocket.v1, from a
+// worker that holds the socket. The protocol is the same under both names, so the page renames
+// it on the way to that worker and back.
+const OLD_NAME = "foxglove.websocket.v1", NEW_NAME = "foxglove.sdk.v1";
+window.Worker = class extends window.Worker {
+  postMessage(message, ...rest) {
+    if (message?.type === "open" && Array.isArray(message.data?.protocols)) {
+      const protocols = message.data.protocols.map((p) => (p === OLD_NAME ? NEW_NAME : p));
+      message = { ...message, data: { ...message.data, protocols } };
+    }
+    super.postMessage(message, ...rest);
+  }
+  set onmessage(handler) {
+    super.onmessage = (event) => (event.data?.type === "open" && event.data.protocol === NEW_NAME
+      ? handler({ data: { ...event.data, protocol: OLD_NAME } }) : handler(event));
+  }
+  get onmessage() { return super.onmessage; }
+};
+
 async function start() {
   const data = await (await fetch("layout.json")).json();
   const layout = { id: "maopose", name: "MAO-Pose", permission: "CREATOR_WRITE",
@@ -31,9 +51,9 @@ async function start() {
   ReactDOM.render(React.createElement(App, {
     deepLinks: [window.location.href],
     appConfiguration: new MemoryAppConfiguration({ enableNewImagePanel: true }),  // the layout's Image panel
-    // a session by URL, or any other MCAP file from this computer; not the live view: its server
-    // speaks the SDK's protocol (foxglove.sdk.v1), which Studio 1.48 predates
-    dataSources: [new RemoteDataSourceFactory(), new McapLocalDataSourceFactory()],
+    // a session by URL, a live run, or any other MCAP file from this computer
+    dataSources: [new RemoteDataSourceFactory(), new FoxgloveWebSocketDataSourceFactory(),
+      new McapLocalDataSourceFactory()],
     layoutStorage: new MemoryLayoutStorage([layout]),
     extensionLoaders: [],
     enableGlobalCss: true,

@@ -1,17 +1,22 @@
 """A live Foxglove view: a WebSocket server (foxglove-sdk) carrying the drawn channels of a run."""
 
+import json
+
 import foxglove
 
 
 class LiveView:
-    def __init__(self, host="127.0.0.1", port=8765, topics=()):
-        """`topics`: (topic, message type) pairs advertised from the start; others when first logged."""
+    def __init__(self, host="127.0.0.1", port=8765, topics=(), json_topics=()):
+        """`topics`: (topic, message type) pairs, `json_topics`: (topic, JSON schema) pairs,
+        advertised from the start; others when first logged."""
         self.context = foxglove.Context()  # our own: nothing else logs to this server
         self.server = foxglove.start_server(name="maopose", host=host, port=port, context=self.context)
         self.port = self.server.port
         self.channels = {}
         for topic, kind in topics:
             self._channel(topic, kind)
+        for topic, schema_json in json_topics:
+            self._json_channel(topic, schema_json)
 
     def _channel(self, topic, kind):
         channel = self.channels.get(topic)
@@ -21,6 +26,20 @@ class LiveView:
                 topic, schema=foxglove.Schema(name=s.name, encoding=s.encoding, data=bytes(s.data)),
                 message_encoding="protobuf", context=self.context)
         return channel
+
+    def _json_channel(self, topic, schema_json):
+        channel = self.channels.get(topic)
+        if channel is None:
+            channel = self.channels[topic] = foxglove.Channel(
+                topic, schema=foxglove.Schema(name=schema_json["title"], encoding="jsonschema",
+                                              data=json.dumps(schema_json).encode()),
+                message_encoding="json", context=self.context)
+        return channel
+
+    def log_json(self, topic, schema_json, value, log_ns):
+        channel = self._json_channel(topic, schema_json)
+        if channel.has_sinks():
+            channel.log(json.dumps(value).encode(), log_time=log_ns)
 
     def log(self, topic, message, log_ns):
         channel = self._channel(topic, type(message))

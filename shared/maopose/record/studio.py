@@ -152,24 +152,28 @@ class _Server(ThreadingHTTPServer):
 
 
 class StudioServer:
-    """Serves Foxglove Studio and one session on 127.0.0.1:port (0: any free port) from a thread."""
+    """Serves Foxglove Studio on 127.0.0.1:port (0: any free port) from a thread, opening either a
+    session file (served beside the app) or a live run's Foxglove WebSocket (`live_url`)."""
 
-    def __init__(self, session_path, port=0, host="127.0.0.1"):
+    def __init__(self, session_path=None, port=0, host="127.0.0.1", live_url=None):
         modules = studio_dir() / "node_modules"
         routes = {"/": PAGE_DIR / "index.html", "/main.js": PAGE_DIR / "main.js",
                   "/studio/": modules / "@foxglove" / "studio-base" / "assets",
-                  "/react/": modules / "react" / "umd", "/react-dom/": modules / "react-dom" / "umd",
-                  "/session.mcap": Path(session_path).resolve()}
+                  "/react/": modules / "react" / "umd", "/react-dom/": modules / "react-dom" / "umd"}
+        if session_path is not None:
+            routes["/session.mcap"] = Path(session_path).resolve()
         handler = type("Handler", (_Handler,), {
             "routes": routes, "layout_json": json.dumps(legacy_layout(json.loads(maopose_layout().to_json()))).encode()})
         self.httpd = _Server((host, port), handler)
-        self.session = Path(session_path)
+        self.source = live_url or str(session_path)
         self.host, self.port = host, self.httpd.server_address[1]
+        base = f"http://{self.host}:{self.port}"
+        self.data_source = (f"ds=foxglove-websocket&ds.url={quote(live_url, safe='')}" if live_url else
+                            f"ds=remote-file&ds.url={quote(base + '/session.mcap', safe='')}")
         self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
 
     def url(self, time_rfc3339=None):
-        base = f"http://{self.host}:{self.port}"
-        url = f"{base}/?ds=remote-file&ds.url={quote(base + '/session.mcap', safe='')}&layoutId={LAYOUT_ID}"
+        url = f"http://{self.host}:{self.port}/?{self.data_source}&layoutId={LAYOUT_ID}"
         return url + (f"&time={quote(time_rfc3339)}" if time_rfc3339 else "")
 
     def __enter__(self):
@@ -192,11 +196,17 @@ def rfc3339(ns):
 _LIST_ITEMS = "[...document.querySelectorAll('li.MuiListItem-root')].map((li) => li.innerText)"
 
 
-def open_in_studio(server, png=None, time_ns=None, size_px=(1600, 1000), timeout_s=120.0):
-    """Opens the served session in Foxglove Studio in headless Chromium and waits until the app
-    lists its topics and the 3D panel has drawn. Returns what the app shows: {"topics": {topic:
-    message count}, "problems": [text], "drawn_fraction": share of the 3D panel's pixels that are
-    not its background}; saves the window to `png` if given."""
+def _count(text):
+    """A Topics row's message count: "3,005", or "—" before the first message of a live topic."""
+    digits = text.replace(",", "")
+    return int(digits) if digits.isdigit() else None
+
+
+def open_in_studio(server, png=None, time_ns=None, size_px=(1600, 1000), timeout_s=120.0, wait_for="/pose3d"):
+    """Opens what `server` serves in Foxglove Studio in headless Chromium and waits until the app
+    has messages of `wait_for` and the 3D panel has drawn. Returns what the app shows: {"topics":
+    {topic: message count, None before the first}, "problems": [text], "drawn_fraction": share of
+    the 3D panel's pixels that are not its background}; saves the window to `png` if given."""
     import numpy as np
     from PIL import Image
     try:
@@ -219,21 +229,20 @@ def open_in_studio(server, png=None, time_ns=None, size_px=(1600, 1000), timeout
             page.goto(server.url(rfc3339(time_ns) if time_ns else None))
             deadline = time.monotonic() + timeout_s
             topics = {}
-            while not topics and time.monotonic() < deadline:
+            while not topics.get(wait_for) and time.monotonic() < deadline:
                 rows = [item.split("\n") for item in page.evaluate(_LIST_ITEMS)]
-                topics = {row[0]: int(row[2].replace(",", "")) for row in rows  # "3,005"
-                          if len(row) >= 3 and row[0].startswith("/")}
+                topics = {row[0]: _count(row[2]) for row in rows if len(row) >= 3 and row[0].startswith("/")}
                 page.wait_for_timeout(250)
-            if not topics:
-                raise InputError(f"Foxglove Studio listed no topic of {server.session} in {timeout_s:.0f} s"
-                                 + (f"; the page said: {errors[0]}" if errors else ""))
+            if not topics.get(wait_for):
+                raise InputError(f"Foxglove Studio showed no {wait_for} message of {server.source} in "
+                                 f"{timeout_s:.0f} s" + (f"; the page said: {errors[0]}" if errors else ""))
             canvas = page.locator("canvas").first
             drawn = 0.0
             while time.monotonic() < deadline:  # the panel draws once its transforms and entities are in
                 pixels = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB")).reshape(-1, 3)
                 colours, counts = np.unique(pixels, axis=0, return_counts=True)
                 drawn_now = 1.0 - counts.max() / len(pixels)
-                if drawn_now > 0 and abs(drawn_now - drawn) < 1e-4:
+                if drawn_now > 0 and abs(drawn_now - drawn) < 0.1 * drawn:  # settled (a live scene moves)
                     break
                 drawn = drawn_now
                 page.wait_for_timeout(500)
@@ -248,12 +257,14 @@ def open_in_studio(server, png=None, time_ns=None, size_px=(1600, 1000), timeout
 
 
 def disagreements(summary, shown):
-    """What the app showed against what the file holds (`inspect_session`'s summary): every drawn
-    channel listed with its message count, and no problem but the bus channels' encoding (msgpack,
-    which the app does not decode; they are in the file for exact replay). [] when they agree."""
+    """What the app showed against what the file holds (`inspect_session`'s summary; None for a
+    live run): every drawn channel listed with its message count, and no problem but the bus
+    channels' encoding (msgpack, which the app does not decode; they are in the file for exact
+    replay). [] when they agree."""
     found = []
-    raw = {c["topic"] for c in summary["channels"] if c["encoding"] == "msgpack"}
-    for c in summary["channels"]:
+    channels = summary["channels"] if summary else []
+    raw = {c["topic"] for c in channels if c["encoding"] == "msgpack"}
+    for c in channels:
         if c["encoding"] != "msgpack" and shown["topics"].get(c["topic"]) != c["messages"]:
             found.append(f"{c['topic']}: the file holds {c['messages']} messages, the app listed "
                          f"{shown['topics'].get(c['topic'], 'none')}")
