@@ -113,8 +113,8 @@ class _Handler(SimpleHTTPRequestHandler):
             return super().send_head()
         size = os.path.getsize(path)
         start, end = int(byte_range[1]), min(int(byte_range[2] or size - 1), size - 1)
-        if start >= size:
-            self.send_error(416, f"range starts at {start}, the file has {size} bytes")
+        if start >= size or end < start:
+            self.send_error(416, f"range {start}-{end} of a file of {size} bytes")
             return None
         f = open(path, "rb")
         f.seek(start)
@@ -240,7 +240,7 @@ def open_in_studio(server, png=None, time_ns=None, size_px=(1600, 1000), timeout
             drawn = 0.0
             while time.monotonic() < deadline:  # the panel draws once its transforms and entities are in
                 pixels = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB")).reshape(-1, 3)
-                colours, counts = np.unique(pixels, axis=0, return_counts=True)
+                _, counts = np.unique(pixels, axis=0, return_counts=True)  # the commonest is the background
                 drawn_now = 1.0 - counts.max() / len(pixels)
                 if drawn_now > 0 and abs(drawn_now - drawn) < 0.1 * drawn:  # settled (a live scene moves)
                     break
