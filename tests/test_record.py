@@ -283,14 +283,43 @@ def test_bad_files_are_refused_with_what_is_wrong(recorded, tmp_path, damage):
     bad.write_bytes({"empty": b"", "not-mcap": b"PK\x03\x04 a zip, not a session" * 10,
                      "truncated": data[:len(data) // 2]}[damage])
     expected = {"empty": "empty file", "not-mcap": "not an MCAP file", "truncated": "truncated"}[damage]
-    for command in (["inspect", str(bad)], ["replay", str(bad), "--as-fast-as-possible"],
-                    ["replay", "--fusion-only", str(bad)], ["view", str(bad), "--port", "0"]):
+    commands = [["inspect", str(bad)], ["replay", str(bad), "--as-fast-as-possible"], ["replay", "--fusion-only", str(bad)]]
+    if damage != "truncated":  # `view` shows a truncated file (below)
+        commands.append(["view", str(bad), "--port", "0"])
+    for command in commands:
         out = subprocess.run([sys.executable, "-m", "maopose.cli", *command], capture_output=True, text=True,
                              timeout=60)
         assert out.returncode == 2, out
         assert out.stdout == "" and len(out.stderr.strip().splitlines()) == 1 and expected in out.stderr
         if damage == "truncated":
             assert " messages" in out.stderr  # how much could be read
+
+
+def test_view_serves_a_truncated_session_with_a_warning(recorded, tmp_path):
+    """A killed recorder's file is still worth looking at: `maopose view` says how far it reads and
+    serves it; Ctrl-C (SIGINT) or SIGTERM ends it cleanly."""
+    path, _, _ = recorded
+    try:
+        studio_dir()
+    except InputError as exc:
+        pytest.skip(str(exc))
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:path.stat().st_size // 2])
+    whole = inspect_session(cut, truncated_ok=True)
+    assert "truncated" in whole and whole["messages"] == len(Session(cut).read_all()[0]) > 0
+    view = subprocess.Popen([sys.executable, "-m", "maopose.cli", "view", str(cut), "--port", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = re.search(r"http://\S+", view.stdout.readline())[0]
+        with urllib.request.urlopen(url) as reply:
+            assert b"studio/index.js" in reply.read()
+        with urllib.request.urlopen(url.split("?")[0] + "session.mcap") as reply:
+            assert reply.read() == cut.read_bytes()
+    finally:
+        view.send_signal(signal.SIGTERM)
+        assert view.wait(10) == 0
+    warning = view.stderr.read()
+    assert warning.startswith("maopose: warning:") and "truncated" in warning and " messages" in warning
 
 
 def limit_file_size(max_bytes):

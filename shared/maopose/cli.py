@@ -278,7 +278,9 @@ def _cmd_view(args):
             raise InputError(f"--live {args.live}: expected a Foxglove WebSocket URL, ws://HOST:PORT, and no --at")
         server = StudioServer(port=args.port, live_url=args.live)
     else:
-        summary = inspect_session(args.file)  # a bad file fails before anything is served
+        summary = inspect_session(args.file, truncated_ok=True)  # a bad file fails before anything is served
+        if "truncated" in summary:  # a killed recorder's file: the app reads its complete chunks
+            sys.stderr.write(f"maopose: warning: {summary['truncated']}; Foxglove Studio shows those\n")
         if args.at is not None and not 0.0 <= args.at <= summary["duration_s"]:
             raise InputError(f"--at {args.at}: expected seconds into the session, 0 to {summary['duration_s']:.1f}")
         time_ns = None if args.at is None else summary["start_ns"] + int(args.at * 1e9)

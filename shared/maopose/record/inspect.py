@@ -4,37 +4,44 @@ import numpy as np
 
 from ..keys import Keys
 from ..schema import BadMessage, decode
-from .session import SESSION_METADATA, Session
+from .session import SESSION_METADATA, Session, TruncatedSession
 
 
-def inspect_session(path):
-    """A summary of a session; SessionError if the file cannot be read to its end."""
+def inspect_session(path, truncated_ok=False):
+    """A summary of a session; SessionError if the file cannot be read to its end, unless it is
+    only truncated and `truncated_ok`: then it sums up what was read, and "truncated" says how far."""
     session = Session(path)
     channels, ticks_of = {}, {}
     first_ns = last_ns = None
     mpjpe, messages, bad = [], 0, 0
     keys = None
-    for m in session.messages():
-        if keys is None:
-            keys = Keys(session.metadata.get(SESSION_METADATA, {}).get("prefix", "maopose"))
-        messages += 1
-        c = channels.setdefault(m.topic, {"topic": m.topic, "schema": m.schema, "encoding": m.encoding,
-                                          "messages": 0})
-        c["messages"] += 1
-        first_ns = m.log_ns if first_ns is None else min(first_ns, m.log_ns)
-        last_ns = m.log_ns if last_ns is None else max(last_ns, m.log_ns)
-        if m.encoding != "msgpack":
-            continue
-        kind = keys.kind_of(m.topic)
-        try:
-            fields = decode(kind, m.data) if kind else {}
-        except BadMessage:  # recorded as it came; counted, not used
-            bad += 1
-            continue
-        if fields.get("tick", -1) >= 0:
-            ticks_of.setdefault(m.topic, set()).add(fields["tick"])
-        if kind == "eval":
-            mpjpe.append(fields["mpjpe_mm"])
+    truncated = None
+    try:
+        for m in session.messages():
+            if keys is None:
+                keys = Keys(session.metadata.get(SESSION_METADATA, {}).get("prefix", "maopose"))
+            messages += 1
+            c = channels.setdefault(m.topic, {"topic": m.topic, "schema": m.schema, "encoding": m.encoding,
+                                              "messages": 0})
+            c["messages"] += 1
+            first_ns = m.log_ns if first_ns is None else min(first_ns, m.log_ns)
+            last_ns = m.log_ns if last_ns is None else max(last_ns, m.log_ns)
+            if m.encoding != "msgpack":
+                continue
+            kind = keys.kind_of(m.topic)
+            try:
+                fields = decode(kind, m.data) if kind else {}
+            except BadMessage:  # recorded as it came; counted, not used
+                bad += 1
+                continue
+            if fields.get("tick", -1) >= 0:
+                ticks_of.setdefault(m.topic, set()).add(fields["tick"])
+            if kind == "eval":
+                mpjpe.append(fields["mpjpe_mm"])
+    except TruncatedSession as exc:
+        if not truncated_ok:
+            raise
+        truncated = str(exc)
     committed = ticks_of.get(keys.commit, set()) if keys else set()
     captured = ticks_of.get(keys.truth, set()) if keys else set()
     # every tick the coordinator committed should be on every per-tick channel of the session; a
@@ -55,6 +62,7 @@ def inspect_session(path):
         "mpjpe_mm": float(np.mean(mpjpe)) if mpjpe else None,
         "bad_messages": bad,
         "metadata": session.metadata.get(SESSION_METADATA, {}),
+        **({"truncated": truncated} if truncated else {}),
         "channels": sorted(channels.values(), key=lambda c: c["topic"]),
     }
 

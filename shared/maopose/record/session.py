@@ -31,6 +31,10 @@ class SessionError(InputError):
     """A file that cannot be read (empty, not MCAP, truncated, corrupt)."""
 
 
+class TruncatedSession(SessionError):
+    """A file that ends early (a killed recorder, a full disk): what came before is readable."""
+
+
 def kind_schema(kind):
     """A JSON schema of one message kind as it travels (a msgpack map); arrays are
     {"__nd__": true, "dtype", "shape", "data"} maps."""
@@ -165,9 +169,10 @@ class Session:
             except SessionError:
                 raise
             except Exception as exc:  # the reader raises its own and struct/zstd errors on damage
-                raise SessionError(self._damage(exc, count, f.tell())) from None
+                error = TruncatedSession if type(exc).__name__ == "EndOfFile" else SessionError
+                raise error(self._damage(exc, count, f.tell())) from None
         if not complete:
-            raise SessionError(f"{self.path}: truncated (no footer): {count} messages read before the end "
+            raise TruncatedSession(f"{self.path}: truncated (no footer): {count} messages read before the end "
                                f"at byte {self.size} (the open chunk of a killed recorder is lost)")
 
     def _damage(self, exc, count, offset):

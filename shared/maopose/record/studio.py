@@ -260,17 +260,19 @@ def disagreements(summary, shown):
     """What the app showed against what the file holds (`inspect_session`'s summary; None for a
     live run): every drawn channel listed with its message count, and no problem but the bus
     channels' encoding (msgpack, which the app does not decode; they are in the file for exact
-    replay). [] when they agree."""
+    replay) and, for a truncated file, its missing index. [] when they agree."""
     found = []
     channels = summary["channels"] if summary else []
     raw = {c["topic"] for c in channels if c["encoding"] == "msgpack"}
+    expected = {"This file is unindexed. Unindexed files may have degraded performance."} if (
+        summary and "truncated" in summary) else set()  # a truncated file has no index
     for c in channels:
         if c["encoding"] != "msgpack" and shown["topics"].get(c["topic"]) != c["messages"]:
             found.append(f"{c['topic']}: the file holds {c['messages']} messages, the app listed "
                          f"{shown['topics'].get(c['topic'], 'none')}")
     for problem in shown["problems"]:
         topic = re.match(r"Error in topic (\S+) \(channel \d+\): Unsupported encoding msgpack$", problem)
-        if topic is None or topic[1] not in raw:
+        if (topic is None or topic[1] not in raw) and problem not in expected:
             found.append(f"the app reported: {problem}")
     if shown["drawn_fraction"] <= 0.0:
         found.append("the 3D panel drew nothing")
