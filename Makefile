@@ -32,22 +32,15 @@ $(PROMETHEUS): | $(STAMP)
 	  { apt-get download prometheus 2>/dev/null || { apt-get update -qq && apt-get download prometheus; }; } && \
 	  dpkg -x prometheus_*.deb prometheus && rm -f prometheus_*.deb; fi
 
-# A recorded session is also read by the JavaScript libraries the Foxglove app reads MCAP with
-# (deploy/foxglove/decode), installed here where npm is; without npm that test is skipped.
-$(FOXGLOVE_DECODE): deploy/foxglove/decode/package-lock.json | $(STAMP)
-	@if command -v npm >/dev/null; then mkdir -p $(VENV)/opt/foxglove-decode && \
-	  cp deploy/foxglove/decode/package.json deploy/foxglove/decode/package-lock.json $(VENV)/opt/foxglove-decode/ && \
-	  { npm ci --prefix $(VENV)/opt/foxglove-decode --ignore-scripts --no-audit --no-fund --loglevel=error || \
-	    { rm -rf $(VENV)/opt/foxglove-decode/node_modules; echo "npm ci failed: that test will be skipped"; }; }; \
-	else echo "npm not found: the test that reads a session with Foxglove's libraries will be skipped"; fi
-
-# `maopose view`: Foxglove Studio 1.48's web bundle (deploy/foxglove/studio), from npm where npm is.
-$(FOXGLOVE_STUDIO): deploy/foxglove/studio/package-lock.json | $(STAMP)
-	@if command -v npm >/dev/null; then mkdir -p $(VENV)/opt/foxglove-studio && \
-	  cp deploy/foxglove/studio/package.json deploy/foxglove/studio/package-lock.json $(VENV)/opt/foxglove-studio/ && \
-	  { npm ci --prefix $(VENV)/opt/foxglove-studio --ignore-scripts --no-audit --no-fund --loglevel=error || \
-	    { rm -rf $(VENV)/opt/foxglove-studio/node_modules; echo "npm ci failed: maopose view and its test are off"; }; }; \
-	else echo "npm not found: maopose view and the test that opens a session in Foxglove Studio are off"; fi
+# The pinned npm packages of deploy/foxglove/decode (the JavaScript libraries the Foxglove app reads
+# MCAP with, for a test) and deploy/foxglove/studio (Foxglove Studio 1.48's web bundle, for
+# `maopose view` and its tests), installed here where npm is; without npm those tests are skipped.
+$(VENV)/opt/foxglove-%/node_modules/.package-lock.json: deploy/foxglove/%/package-lock.json | $(STAMP)
+	@if command -v npm >/dev/null; then mkdir -p $(VENV)/opt/foxglove-$* && \
+	  cp deploy/foxglove/$*/package.json deploy/foxglove/$*/package-lock.json $(VENV)/opt/foxglove-$*/ && \
+	  { npm ci --prefix $(VENV)/opt/foxglove-$* --ignore-scripts --no-audit --no-fund --loglevel=error || \
+	    { rm -rf $(VENV)/opt/foxglove-$*/node_modules; echo "npm ci failed: the tests that need deploy/foxglove/$* will be skipped"; }; }; \
+	else echo "npm not found: the tests that need deploy/foxglove/$* will be skipped"; fi
 
 # `maopose view --png` and its test draw the app in headless Chromium: the one on the PATH, or
 # Debian's package, installed where this runs as root with apt (the 3D panel needs its WebGL).
