@@ -213,7 +213,7 @@ def test_foxglove_studio_shows_a_live_run(tmp_path):
         def look():
             try:
                 with StudioServer(live_url=f"ws://127.0.0.1:{port}") as server:
-                    shown.update(open_in_studio(server, tmp_path / "live.png", timeout_s=60))
+                    shown.update(open_in_studio(server, tmp_path / "live.png", timeout_s=60, wait_for="/pose3d"))
             finally:
                 stop.set()
         threading.Thread(target=look, daemon=True).start()

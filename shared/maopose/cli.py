@@ -293,7 +293,7 @@ def _cmd_view(args):
                 signal.signal(sig, lambda *_: stop.set())
             stop.wait()
             return 0
-        shown = open_in_studio(server, args.png, time_ns)
+        shown = open_in_studio(server, args.png, time_ns, wait_for="/pose3d" if args.live else None)
     found = disagreements(summary, shown)
     if args.json:
         print(json.dumps({**shown, "png": args.png, "disagreements": found}))

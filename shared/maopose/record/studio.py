@@ -202,9 +202,9 @@ def _count(text):
     return int(digits) if digits.isdigit() else None
 
 
-def open_in_studio(server, png=None, time_ns=None, size_px=(1600, 1000), timeout_s=120.0, wait_for="/pose3d"):
+def open_in_studio(server, png=None, time_ns=None, size_px=(1600, 1000), timeout_s=120.0, wait_for=None):
     """Opens what `server` serves in Foxglove Studio in headless Chromium and waits until the app
-    has messages of `wait_for` and the 3D panel has drawn. Returns what the app shows: {"topics":
+    lists messages (of the topic `wait_for`, if given) and the 3D panel has drawn. Returns what the app shows: {"topics":
     {topic: message count, None before the first}, "problems": [text], "drawn_fraction": share of
     the 3D panel's pixels that are not its background}; saves the window to `png` if given."""
     import numpy as np
@@ -229,12 +229,16 @@ def open_in_studio(server, png=None, time_ns=None, size_px=(1600, 1000), timeout
             page.goto(server.url(rfc3339(time_ns) if time_ns else None))
             deadline = time.monotonic() + timeout_s
             topics = {}
-            while not topics.get(wait_for) and time.monotonic() < deadline:
+
+            def arrived():  # a file's counts come all at once; a live topic's with its first message
+                return topics.get(wait_for) if wait_for else any(topics.values())
+
+            while not arrived() and time.monotonic() < deadline:
                 rows = [item.split("\n") for item in page.evaluate(_LIST_ITEMS)]
                 topics = {row[0]: _count(row[2]) for row in rows if len(row) >= 3 and row[0].startswith("/")}
                 page.wait_for_timeout(250)
-            if not topics.get(wait_for):
-                raise InputError(f"Foxglove Studio showed no {wait_for} message of {server.source} in "
+            if not arrived():
+                raise InputError(f"Foxglove Studio showed no {wait_for or 'message'} of {server.source} in "
                                  f"{timeout_s:.0f} s" + (f"; the page said: {errors[0]}" if errors else ""))
             canvas = page.locator("canvas").first
             drawn = 0.0
