@@ -147,7 +147,8 @@ def _cmd_up(args):
             sys.stderr.write(f"policy {running.policy}; bus {running.endpoint}; logs {running.log_dir}\n")
             sys.stderr.write("metrics: " + "  ".join(f"{n} :{p}" for n, p in running.metrics.items()) + "\n")
             if options.record:
-                sys.stderr.write(f"recording to {options.record} (then: maopose inspect {options.record})\n")
+                sys.stderr.write(f"recording to {options.record} (then: maopose inspect {options.record}, "
+                                 f"maopose view {options.record})\n")
             if options.live:
                 sys.stderr.write(f"live Foxglove view: ws://127.0.0.1:{options.live_port} (Foxglove: Open connection "
                                  f"-> Foxglove WebSocket; or maopose view --live ws://127.0.0.1:{options.live_port})\n")
