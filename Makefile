@@ -47,7 +47,8 @@ $(VENV)/opt/foxglove-%/node_modules/.package-lock.json: deploy/foxglove/%/packag
 chromium:
 	@command -v chromium >/dev/null || command -v chromium-browser >/dev/null || \
 	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
-	    { apt-get install -y -qq chromium >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium >/dev/null; }; }; } || \
+	    { export DEBIAN_FRONTEND=noninteractive; apt-get install -y -qq chromium >/dev/null 2>&1 || \
+	      { apt-get update -qq && apt-get install -y -qq chromium >/dev/null; }; }; } || \
 	  echo "no chromium, and none installable here: the test that opens a session in Foxglove Studio will be skipped"
 
 studio: $(FOXGLOVE_STUDIO) chromium
