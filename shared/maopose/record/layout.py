@@ -14,11 +14,12 @@ from .scene import (TOPIC_CAMERAS, TOPIC_DOME, TOPIC_POSE3D, TOPIC_STATS, TOPIC_
 def maopose_layout(camera=0):
     scene_topics = {t: fl.BaseRendererSceneUpdateTopicSettings(visible=True)
                     for t in (TOPIC_POSE3D, TOPIC_TRUTH, TOPIC_CAMERAS, TOPIC_DOME)}
-    # the whole dome from above its rim, floor at the bottom; the frusta carry the cameras' names
+    # the whole dome from above its rim, floor at the bottom; the frusta carry the cameras' names,
+    # and the app's lines from a frame to its children are grey, not the frusta's yellow
     camera_state = fl.ThreeDeeCameraState(distance=11.0, phi=55.0, theta_offset=30.0, target_offset=(0.0, 0.0, 0.5))
     three_d = fl.ThreeDeePanel(title="dome, cameras, skeletons", config=fl.ThreeDeeConfig(
         topics=scene_topics, follow_tf=WORLD, fixed_frame=WORLD, camera_state=camera_state,
-        scene=fl.BaseRendererSceneSettings(transforms=fl.BaseRendererTransforms(show_label=False))))
+        scene=fl.BaseRendererSceneSettings(transforms=fl.BaseRendererTransforms(show_label=False, line_color="#b0b4bc"))))
     image = fl.ImagePanel(title=f"camera {camera}: 2D keypoints", config=fl.ImageConfig(image_mode=fl.ImageModeConfig(
         calibration_topic=calibration_topic(camera),
         annotations={keypoints_topic(camera): fl.ImageAnnotationSettings(visible=True)})))
