@@ -307,10 +307,12 @@ def test_view_serves_a_truncated_session_with_a_warning(recorded, tmp_path):
     cut.write_bytes(path.read_bytes()[:path.stat().st_size // 2])
     whole = inspect_session(cut, truncated_ok=True)
     assert "truncated" in whole and whole["messages"] == len(Session(cut).read_all()[0]) > 0
-    view = subprocess.Popen([sys.executable, "-m", "maopose.cli", "view", str(cut), "--port", "0"],
+    view = subprocess.Popen([sys.executable, "-m", "maopose.cli", "view", str(cut), "--port", "0", "--host", "0.0.0.0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         url = re.search(r"http://\S+", view.stdout.readline())[0]
+        assert "ds.url=%2Fsession.mcap" in url  # on every interface: the page completes the address
+        url = re.sub(r"//[^/]+:", "//127.0.0.1:", url)
         with urllib.request.urlopen(url) as reply:
             assert b"studio/index.js" in reply.read()
         with urllib.request.urlopen(url.split("?")[0] + "session.mcap") as reply:

@@ -277,7 +277,7 @@ def _cmd_view(args):
     if args.live:
         if not args.live.startswith(("ws://", "wss://")) or args.at is not None:
             raise InputError(f"--live {args.live}: expected a Foxglove WebSocket URL, ws://HOST:PORT, and no --at")
-        server = StudioServer(port=args.port, live_url=args.live)
+        server = StudioServer(port=args.port, host=args.host, live_url=args.live)
     else:
         summary = inspect_session(args.file, truncated_ok=True)  # a bad file fails before anything is served
         if "truncated" in summary:  # a killed recorder's file: the app reads its complete chunks
@@ -285,7 +285,7 @@ def _cmd_view(args):
         if args.at is not None and not 0.0 <= args.at <= summary["duration_s"]:
             raise InputError(f"--at {args.at}: expected seconds into the session, 0 to {summary['duration_s']:.1f}")
         time_ns = None if args.at is None else summary["start_ns"] + int(args.at * 1e9)
-        server = StudioServer(args.file, args.port)
+        server = StudioServer(args.file, args.port, args.host)
     with server:
         if not args.png:
             print(f"Foxglove Studio on {server.source}: {server.url()}\n(Ctrl-C to stop)", flush=True)
@@ -373,7 +373,9 @@ def build_parser():
     p.add_argument("file", nargs="?", help="the session (.mcap)")
     p.add_argument("--live", metavar="URL", help="a live run's Foxglove WebSocket instead (maopose up --live: "
                    "ws://127.0.0.1:8765)")
-    p.add_argument("--port", type=int, default=8123, help="serve on 127.0.0.1:PORT (0: any free port)")
+    p.add_argument("--port", type=int, default=8123, help="serve on this port (0: any free one)")
+    p.add_argument("--host", default="127.0.0.1", help="serve on this address (0.0.0.0: every interface, for a "
+                   "browser on another machine; the live URL must then be one that browser reaches too)")
     p.add_argument("--png", metavar="PNG", help="open it in headless Chromium, save what the app shows, and check "
                    "it against the file (exit 1 where they disagree, or where the app reports a problem)")
     p.add_argument("--at", type=float, default=None, metavar="S", help="seconds into the session to show")

@@ -1,7 +1,7 @@
 // Starts Foxglove Studio (the `App` of @foxglove/studio-base) the way its web build does, with two
 // changes: layouts come from memory, holding the MAO-Pose layout that `maopose view` serves as
 // layout.json, and nothing is kept between visits. The session to open and the layout to show come
-// in the URL (?ds=remote-file&ds.url=...&layoutId=maopose), as in the web app.
+// in the URL (?ds=remote-file&ds.url=/session.mcap&layoutId=maopose), as in the web app.
 
 class MemoryLayoutStorage {
   constructor(layouts) { this.layouts = new Map(layouts.map((layout) => [layout.id, layout])); }
@@ -40,6 +40,15 @@ window.Worker = class extends window.Worker {
   get onmessage() { return super.onmessage; }
 };
 
+// `maopose view` names the session by its path on this server, so that the page works from
+// whatever address the browser reached it by; the app wants the whole URL.
+function deepLink() {
+  const url = new URL(window.location.href);
+  const session = url.searchParams.get("ds.url");
+  if (session?.startsWith("/")) url.searchParams.set("ds.url", window.location.origin + session);
+  return url.href;
+}
+
 async function start() {
   const data = await (await fetch("layout.json")).json();
   const layout = { id: "maopose", name: "MAO-Pose", permission: "CREATOR_WRITE",
@@ -49,7 +58,7 @@ async function start() {
     { onboarding: { settingsTooltipShownForPanelTypes: ["3D", "Image", "Plot"] } }));
   await initI18n();
   ReactDOM.render(React.createElement(App, {
-    deepLinks: [window.location.href],
+    deepLinks: [deepLink()],
     appConfiguration: new MemoryAppConfiguration({ enableNewImagePanel: true }),  // the layout's Image panel
     // a session by URL, a live run, or any other MCAP file from this computer
     dataSources: [new RemoteDataSourceFactory(), new FoxgloveWebSocketDataSourceFactory(),

@@ -11,6 +11,7 @@ import json
 import os
 import re
 import shutil
+import socket
 import sys
 import threading
 import time
@@ -152,8 +153,9 @@ class _Server(ThreadingHTTPServer):
 
 
 class StudioServer:
-    """Serves Foxglove Studio on 127.0.0.1:port (0: any free port) from a thread, opening either a
-    session file (served beside the app) or a live run's Foxglove WebSocket (`live_url`)."""
+    """Serves Foxglove Studio on host:port (port 0: any free one; host 0.0.0.0: every interface)
+    from a thread, opening either a session file (served beside the app) or a live run's Foxglove
+    WebSocket (`live_url`)."""
 
     def __init__(self, session_path=None, port=0, host="127.0.0.1", live_url=None):
         modules = studio_dir() / "node_modules"
@@ -166,14 +168,17 @@ class StudioServer:
             "routes": routes, "layout_json": json.dumps(legacy_layout(json.loads(maopose_layout().to_json()))).encode()})
         self.httpd = _Server((host, port), handler)
         self.source = live_url or str(session_path)
-        self.host, self.port = host, self.httpd.server_address[1]
-        base = f"http://{self.host}:{self.port}"
+        self.port = self.httpd.server_address[1]
+        every_interface = host in ("", "0.0.0.0", "::")
+        self.host = socket.getfqdn() if every_interface else host  # what a browser elsewhere reaches
+        self.local_host = "127.0.0.1" if every_interface else host  # what a browser here reaches
+        # the session by its path on this server: the page completes it with the address it came from
         self.data_source = (f"ds=foxglove-websocket&ds.url={quote(live_url, safe='')}" if live_url else
-                            f"ds=remote-file&ds.url={quote(base + '/session.mcap', safe='')}")
+                            f"ds=remote-file&ds.url={quote('/session.mcap', safe='')}")
         self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
 
-    def url(self, time_rfc3339=None):
-        url = f"http://{self.host}:{self.port}/?{self.data_source}&layoutId={LAYOUT_ID}"
+    def url(self, time_rfc3339=None, host=None):
+        url = f"http://{host or self.host}:{self.port}/?{self.data_source}&layoutId={LAYOUT_ID}"
         return url + (f"&time={quote(time_rfc3339)}" if time_rfc3339 else "")
 
     def __enter__(self):
@@ -226,7 +231,7 @@ def open_in_studio(server, png=None, time_ns=None, size_px=(1600, 1000), timeout
             page = browser.new_page(viewport={"width": size_px[0], "height": size_px[1]})
             errors = []
             page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(server.url(rfc3339(time_ns) if time_ns else None))
+            page.goto(server.url(rfc3339(time_ns) if time_ns else None, host=server.local_host))
             deadline = time.monotonic() + timeout_s
             topics = {}
 
