@@ -170,7 +170,7 @@ class StudioServer:
         self.source = live_url or str(session_path)
         self.port = self.httpd.server_address[1]
         every_interface = host in ("", "0.0.0.0", "::")
-        self.host = socket.getfqdn() if every_interface else host  # what a browser elsewhere reaches
+        self.host = socket.gethostname() if every_interface else host  # what a browser elsewhere reaches
         self.local_host = "127.0.0.1" if every_interface else host  # what a browser here reaches
         # the session by its path on this server: the page completes it with the address it came from
         self.data_source = (f"ds=foxglove-websocket&ds.url={quote(live_url, safe='')}" if live_url else
