@@ -34,8 +34,8 @@ window.Worker = class extends window.Worker {
     super.postMessage(message, ...rest);
   }
   set onmessage(handler) {
-    super.onmessage = (event) => (event.data?.type === "open" && event.data.protocol === NEW_NAME
-      ? handler({ data: { ...event.data, protocol: OLD_NAME } }) : handler(event));
+    super.onmessage = handler && ((event) => (event.data?.type === "open" && event.data.protocol === NEW_NAME
+      ? handler({ data: { ...event.data, protocol: OLD_NAME } }) : handler(event)));
   }
   get onmessage() { return super.onmessage; }
 };
