@@ -226,6 +226,32 @@ def test_foxglove_studio_shows_a_live_run(tmp_path):
     assert shown["drawn_fraction"] > 0.01
 
 
+def test_up_view_serves_foxglove_studio_on_its_live_view():
+    """`maopose up --view`: the live server, and the app pointed at it, from the one command."""
+    try:
+        studio_dir()
+    except InputError as exc:
+        pytest.skip(str(exc))
+    view_port, live_port = free_port(), free_port()
+    up = subprocess.Popen([sys.executable, "-m", "maopose.cli", "up", "--policy", "random", "--frames", "40",
+                           "--view", "--view-port", str(view_port), "--live-port", str(live_port)],
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    url = ""
+    try:
+        for line in up.stderr:
+            if line.startswith("Foxglove Studio on the live view: "):
+                url = line.split(": ", 1)[1].strip()
+                break
+        assert f"ds.url=ws%3A%2F%2F127.0.0.1%3A{live_port}" in url and f":{view_port}/" in url
+        with urllib.request.urlopen(url) as reply:
+            assert b"studio/index.js" in reply.read()
+        with connect(f"ws://127.0.0.1:{live_port}", subprotocols=["foxglove.sdk.v1"], open_timeout=5) as ws:
+            assert json.loads(ws.recv(timeout=5))["op"] == "serverInfo"  # --view turned --live on
+    finally:
+        out, _ = up.communicate(timeout=120)
+    assert up.returncode == 0 and "40 ticks" in out
+
+
 def test_the_comparison_with_the_app_finds_what_the_app_got_wrong(recorded):
     summary = inspect_session(recorded[0])
     drawn = {c["topic"]: c["messages"] for c in summary["channels"] if c["encoding"] != "msgpack"}
@@ -257,6 +283,8 @@ def test_the_studio_server_answers_byte_ranges_and_serves_the_layout(recorded):
             layout = json.load(reply)
         with pytest.raises(urllib.error.HTTPError):  # nothing outside the served folders
             urllib.request.urlopen(f"http://127.0.0.1:{server.port}/studio/../../../../etc/passwd")
+        with pytest.raises(InputError, match="Address already in use"):  # one line, not a traceback
+            StudioServer(path, port=server.port)
     three_d, plot = layout["configById"]["3D!0"], layout["configById"]["Plot!1"]
     assert layout["layout"]["first"] == "3D!0" and layout["layout"]["second"] == "Plot!1"
     assert all(three_d["topics"][t]["visible"] for t in ("/pose3d", "/truth", "/cameras", "/dome"))

@@ -1,6 +1,7 @@
 """The `maopose` command."""
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -127,6 +128,11 @@ def _cmd_up(args):
     from . import stack
 
     options = _stack_options(args)
+    studio = None
+    if args.view:  # the live view, in Foxglove Studio served from here
+        from .record.studio import StudioServer
+        options.live = True
+        studio = StudioServer(port=args.view_port, live_url=f"ws://127.0.0.1:{options.live_port}")
     if args.parity:
         if not args.frames:
             raise InputError("--parity needs --frames N (the in-process run plays the same frames)")
@@ -152,8 +158,11 @@ def _cmd_up(args):
             if options.live:
                 sys.stderr.write(f"live Foxglove view: ws://127.0.0.1:{options.live_port} (Foxglove: Open connection "
                                  f"-> Foxglove WebSocket; or maopose view --live ws://127.0.0.1:{options.live_port})\n")
+            if studio:
+                sys.stderr.write(f"Foxglove Studio on the live view: {studio.url()}\n")
 
-    summary, _ = stack.run(options, status, stop, started)
+    with studio or contextlib.nullcontext():
+        summary, _ = stack.run(options, status, stop, started)
     if tty and not args.quiet:
         sys.stderr.write("\n")
     if args.parity:
@@ -359,6 +368,9 @@ def build_parser():
     p.add_argument("--summary-json", help="write the run's summary here")
     p.add_argument("--parity", action="store_true",
                    help="after the run, play the same frames in process and compare paths and MPJPE")
+    p.add_argument("--view", action="store_true", help="--live, and Foxglove Studio on it served from here "
+                   "(open the URL it prints in a browser; needs `make studio`)")
+    p.add_argument("--view-port", type=int, default=8123, help="the port --view serves Foxglove Studio on")
     p.add_argument("--quiet", action="store_true", help="no status line")
     p.set_defaults(func=_cmd_up)
 

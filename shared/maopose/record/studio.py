@@ -166,7 +166,11 @@ class StudioServer:
             routes["/session.mcap"] = Path(session_path).resolve()
         handler = type("Handler", (_Handler,), {
             "routes": routes, "layout_json": json.dumps(legacy_layout(json.loads(maopose_layout().to_json()))).encode()})
-        self.httpd = _Server((host, port), handler)
+        try:
+            self.httpd = _Server((host, port), handler)
+        except OSError as exc:
+            raise InputError(f"Foxglove Studio: cannot serve on {host}:{port} ({exc.strerror}); "
+                             "expected a free port (0: any)") from None
         self.source = live_url or str(session_path)
         self.port = self.httpd.server_address[1]
         every_interface = host in ("", "0.0.0.0", "::")
