@@ -1,10 +1,12 @@
-"""`maopose view`: a session in Foxglove Studio, on this machine, with no account and no network.
+"""`maopose view`: a session, or a live run, in Foxglove Studio served from this machine, with no
+account and nothing fetched from elsewhere.
 
 Foxglove Studio 1.48 is the last release of the app published open source (MPL-2.0); its npm
 package @foxglove/studio-base carries the app's own web bundle. deploy/foxglove/studio pins it
 (`make studio` installs it into .venv/opt/foxglove-studio) with a page that starts it on the
-MAO-Pose layout. This module serves that page, the bundle and one session file over HTTP; `--png`
-opens it in headless Chromium (playwright) and saves what the app shows."""
+MAO-Pose layout. This module serves that page, the bundle and a session file over HTTP (or points
+the page at a live run's WebSocket); `--png` opens it in headless Chromium (playwright), saves
+what the app shows and reads back what it listed."""
 
 import io
 import json
