@@ -177,11 +177,15 @@ def test_replay_puts_every_message_back_on_the_bus_in_order_and_on_time(recorded
         assert [p for k, p in got if k == key] == [m.data for m in raw if m.topic == key]
 
 
-def studio_or_skip():
+def bundle_or_skip():
     try:
         studio_dir()
     except InputError as exc:
         pytest.skip(f"needs the Foxglove Studio bundle `make test` installs with npm: {exc}")
+
+
+def studio_or_skip():
+    bundle_or_skip()
     if importlib.util.find_spec("playwright") is None:
         pytest.skip("needs playwright (the dev extras)")
     if not (shutil.which("chromium") or shutil.which("chromium-browser")):
@@ -228,10 +232,7 @@ def test_foxglove_studio_shows_a_live_run(tmp_path):
 
 def test_up_view_serves_foxglove_studio_on_its_live_view():
     """`maopose up --view`: the live server, and the app pointed at it, from the one command."""
-    try:
-        studio_dir()
-    except InputError as exc:
-        pytest.skip(str(exc))
+    bundle_or_skip()
     view_port, live_port = free_port(), free_port()
     up = subprocess.Popen([sys.executable, "-m", "maopose.cli", "up", "--policy", "random", "--frames", "40",
                            "--view", "--view-port", str(view_port), "--live-port", str(live_port)],
@@ -269,10 +270,8 @@ def test_the_comparison_with_the_app_finds_what_the_app_got_wrong(recorded):
 def test_the_studio_server_answers_byte_ranges_and_serves_the_layout(recorded):
     """Foxglove reads a remote MCAP file by ranges; the layout is today's, in Studio 1.48's form."""
     path, _, _ = recorded
-    try:
-        server = StudioServer(path, port=0)
-    except InputError as exc:
-        pytest.skip(str(exc))
+    bundle_or_skip()
+    server = StudioServer(path, port=0)
     data = path.read_bytes()
     with server:
         ranged = urllib.request.Request(f"http://127.0.0.1:{server.port}/session.mcap", headers={"Range": "bytes=8-1031"})
@@ -327,10 +326,7 @@ def test_view_serves_a_truncated_session_with_a_warning(recorded, tmp_path):
     """A killed recorder's file is still worth looking at: `maopose view` says how far it reads and
     serves it; Ctrl-C (SIGINT) or SIGTERM ends it cleanly."""
     path, _, _ = recorded
-    try:
-        studio_dir()
-    except InputError as exc:
-        pytest.skip(str(exc))
+    bundle_or_skip()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[:path.stat().st_size // 2])
     whole = inspect_session(cut, truncated_ok=True)

@@ -19,21 +19,21 @@ class LiveView:
             self._json_channel(topic, schema_json)
 
     def _channel(self, topic, kind):
-        channel = self.channels.get(topic)
-        if channel is None:
+        def schema():  # built once, when the channel opens: log() asks for the channel per message
             s = kind.get_schema()
-            channel = self.channels[topic] = foxglove.Channel(
-                topic, schema=foxglove.Schema(name=s.name, encoding=s.encoding, data=bytes(s.data)),
-                message_encoding="protobuf", context=self.context)
-        return channel
+            return foxglove.Schema(name=s.name, encoding=s.encoding, data=bytes(s.data))
+        return self._open(topic, schema, "protobuf")
 
     def _json_channel(self, topic, schema_json):
+        return self._open(topic, lambda: foxglove.Schema(name=schema_json["title"], encoding="jsonschema",
+                                                          data=json.dumps(schema_json).encode()), "json")
+
+    def _open(self, topic, schema, message_encoding):
+        """The topic's channel, opened with schema() on first use."""
         channel = self.channels.get(topic)
         if channel is None:
-            channel = self.channels[topic] = foxglove.Channel(
-                topic, schema=foxglove.Schema(name=schema_json["title"], encoding="jsonschema",
-                                              data=json.dumps(schema_json).encode()),
-                message_encoding="json", context=self.context)
+            channel = self.channels[topic] = foxglove.Channel(topic, schema=schema(), message_encoding=message_encoding,
+                                                              context=self.context)
         return channel
 
     def log_json(self, topic, schema_json, value, log_ns):
