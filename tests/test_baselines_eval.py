@@ -129,6 +129,7 @@ def test_eval_on_real_panoptic_frames(poses_dir, tmp_path):
     (["eval", "--detector", "hidden_sigma=5", "--frames", "2"], "expected KEY=VALUE with KEY one of"),
     (["eval", "--detector", "hidden_confidence=0.3", "--frames", "2"], "expected LO:HI"),
     (["eval", "--detector", "outlier_prob=-1", "--frames", "2"], "expected one number >= 0"),
+    (["up", "--policy", "greedy", "--onboard-backbone"], "--onboard-backbone: policy greedy plans in the coordinator"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle):
     r = _maopose(*args)

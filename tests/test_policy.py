@@ -124,13 +124,16 @@ def test_the_numpy_encoder_is_the_network_s(shape, activation):
     from maopose.policy.networks import PolicyNet
 
     torch.manual_seed(0)
-    net = PolicyNet(shape, (9, 5), 1.0, activation=activation)
-    feature = torch.rand((1, *shape)).half()
+    nets = [PolicyNet(shape, (9, 5), 1.0, activation=activation) for _ in range(3)]  # three agents' own weights
+    features = torch.rand((3, *shape)).half()
     with torch.no_grad():
-        expected = net.encode(feature.float()).numpy()
-    assert expected.shape == (1, 4 * (shape[1] // 2) * (shape[2] // 2)) and expected.max() > 0
+        expected = np.stack([net.encode(f[None].float()).numpy() for net, f in zip(nets, features)])
+    assert expected.shape == (3, 1, 4 * (shape[1] // 2) * (shape[2] // 2)) and expected.max() > 0
     assert (expected < 0).any() == (activation != "relu")  # the negative side is what differs
-    np.testing.assert_allclose(Encoder(net.encoder)(feature[0].numpy()), expected, rtol=1e-5, atol=1e-6)
+    together = Encoder([net.encoder for net in nets])(features.numpy())
+    np.testing.assert_allclose(together, expected, rtol=1e-5, atol=1e-6)
+    for net, f, z in zip(nets, features, together):  # each agent alone: the same values, bit for bit
+        np.testing.assert_array_equal(Encoder([net.encoder])(f[None].numpy())[0], z)
 
 
 def test_checkpoints_round_trip_and_refuse_what_does_not_fit(hd_dome, tmp_path):

@@ -51,6 +51,16 @@ def test_parity_holds_with_every_camera_in_one_backbone_and_one_agent_process_as
     assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
 
 
+def test_parity_holds_with_the_backbones_on_board_the_agent_processes():
+    options = parity_options(SHIPPED, 12)
+    options.agents_per_process, options.onboard_backbone = 2, True
+    summary, stack = run(options)
+    assert set(stack.procs) == {"fusion", "agent-0-1", "agent-2-3", "agent-4", "world", "coordinator"}
+    assert summary["ticks"] == 12 and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
+    parity = check_parity(options, summary)
+    assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
+
+
 def two_agents_with_tick_3_encoded(hd_dome):
     """Agents 0 and 1 of the shipped policy as the agent service runs them (no bus), each with its
     feature of tick 3 in."""

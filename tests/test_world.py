@@ -152,10 +152,23 @@ def test_sim_backbone_sees_what_the_world_sees(hd_dome, detector):
     world = World(people, hd_dome, seed=4, detector=detector, cache=False)
     backend = make_backend("sim", detector=detector)
     viewpoints = [3, 11, 20]
-    uv, depth, in_view, seen = world.capture(5, viewpoints)
-    for c, vp in enumerate(viewpoints):
-        frame = dict(tick=5, camera=c, viewpoint=vp, seed=4, resolution_px=list(hd_dome.resolution[vp]),
-                     uv_px=uv[c], depth_cm=depth[c], in_view=in_view[c], seen=seen[c], valid=people.valid[5])
+
+    def frames_of(tick):
+        uv, depth, in_view, seen = world.capture(tick, viewpoints)
+        return [dict(tick=tick, camera=c, viewpoint=vp, seed=4, resolution_px=list(hd_dome.resolution[vp]),
+                     uv_px=uv[c], depth_cm=depth[c], in_view=in_view[c], seen=seen[c], valid=people.valid[tick])
+                for c, vp in enumerate(viewpoints)]
+
+    frames = frames_of(5)
+    # a worker's cameras inferred together: each camera's output as if alone, bit for bit, a frame of
+    # another tick in the batch included
+    batch = frames + frames_of(6)[:1]
+    for together, frame in zip(backend.infer_batch(batch), batch):
+        alone = backend.infer(frame)
+        for field in ("people", "ids", "feature"):
+            np.testing.assert_array_equal(getattr(together, field), getattr(alone, field))
+        assert (together.n_people, together.id_space) == (alone.n_people, alone.id_space)
+    for c, (vp, frame) in enumerate(zip(viewpoints, frames)):
         out = backend.infer(frame)
         observed = world.observe(5, [vp])
         detected = np.isfinite(observed.detections[0, ..., 0]).any(-1)

@@ -13,9 +13,11 @@ import time
 import numpy as np
 import torch
 
+from maopose.backbones import backend_options, make_backend
+from maopose.backbones.worker import BATCH_WAIT_S, BackboneWorker
 from maopose.bus import Bus, env, run_service, stop_event
 from maopose.node import dome_of, parser
-from maopose.policy.camera_agent import CameraAgent
+from maopose.policy.camera_agent import CameraAgent, Encoder
 from maopose.policy.planner import load_planner
 
 DEFAULT_POLICY = os.path.join("models", "maopose-5cam.pt")
@@ -80,16 +82,24 @@ class AgentService:
         elif self.tell_next is not None:
             self.tell_next(request["tick"], plans)
 
-    def on_feature(self, key, m):
+    def fits(self, key, m):
+        """Whether a feature message fits the policy (else it is counted and dropped)."""
         if m["feature"].shape != self.feature_shape or not 0 <= m["viewpoint"] < self.dome.size:
             self.bus.telemetry.bad_message(key, f"feature {list(m['feature'].shape)} at viewpoint {m['viewpoint']}, "
                                                 f"the policy wants {list(self.feature_shape)} on a "
                                                 f"{self.dome.size}-viewpoint dome")
+            return False
+        return True
+
+    def on_feature(self, key, m, z=None, encoded_s=0.0):
+        """This tick's feature in: encoded here, or already as `z` (in `encoded_s`, with the other
+        agents' of this process)."""
+        if z is None and not self.fits(key, m):
             return
         start = time.perf_counter()
         with self.state:
-            self.agent.ingest(m["tick"], m["feature"], m["n_people"], m["viewpoint"], first=m["tick"] == 0)
-            stage_s = time.perf_counter() - start
+            self.agent.ingest(m["tick"], m["feature"], m["n_people"], m["viewpoint"], first=m["tick"] == 0, z=z)
+            stage_s = encoded_s + time.perf_counter() - start
             self.encoded.update(tick=m["tick"], capture_ns=m["capture_ns"], encode_s=stage_s)
             waiting, self.pending = self.pending, None
             if waiting and waiting[0]["tick"] == m["tick"]:
@@ -124,6 +134,11 @@ def main(argv=None):
     p.add_argument("--agent", type=int, action="append",
                    help="agent id = its camera (repeatable; env MAOPOSE_AGENT='0' or '0,1,...')")
     p.add_argument("--policy", default=env("POLICY", DEFAULT_POLICY), help="trained checkpoint (any agents variant)")
+    p.add_argument("--backbone", default=env("AGENT_BACKBONE", ""),
+                   help="run this 2D backbone (sim) in this process on its cameras' frames and take the features "
+                        "from it directly, as a camera's onboard computer would (it still puts the 2D people and "
+                        "features on the bus); default: the features of the backbone services "
+                        "(env MAOPOSE_AGENT_BACKBONE)")
     args = p.parse_args(argv)
     ids = args.agent or [int(a) for a in env("AGENT", "0").split(",") if a != ""]
     torch.set_num_threads(1)  # many small processes share the cores; one thread each is fastest
@@ -137,8 +152,10 @@ def main(argv=None):
         warm_up(agent, feature_shape)
         agents[i] = agent
 
-    # each tick: a `ready` per agent served
-    bus = Bus("agent", ",".join(map(str, ids)), args, tx_queue=min(len(ids) + 1, 16) if len(ids) > 1 else None)
+    backend = make_backend(args.backbone, **backend_options(args)) if args.backbone else None
+    # each tick: a `ready` per agent served (and with the backbone on board, a pose2d and a feature)
+    burst = len(ids) * (3 if backend else 1)
+    bus = Bus("agent", ",".join(map(str, ids)), args, tx_queue=min(burst + 1, 16) if burst > 1 else None)
     stop = stop_event()
     services = {bus.keys.feature(i): AgentService(bus, agents[i], feature_shape, dome) for i in ids}
     by_id = {service.id: service for service in services.values()}
@@ -150,14 +167,32 @@ def main(argv=None):
         if service.id > 0 and service.id - 1 not in by_id:
             bus.subscribe(bus.keys.planned(service.id - 1), "planned", service.on_planned)
 
-    # Features come through a channel read by a thread of our own, so that encoding never holds up
-    # the session's callbacks (zenoh runs them one after another).
-    def on_feature_bytes(key, payload, received_ns):
-        message = bus.decode(key, "feature", payload)
-        if message is not None:
-            services[key].on_feature(key, message)
+    encoders = {tuple(ids): Encoder([agents[i].net.encoder for i in ids])}  # by the agents a tick's features are for
+    encoders[tuple(ids)](np.zeros((len(ids),) + feature_shape, np.float32))  # warm
 
-    bus.subscribe_raw(list(services), on_feature_bytes)
+    def on_features(items):
+        """A tick's features [(key, fields)], encoded together, then each agent's own work."""
+        fit = [(services[key], m) for key, m in items if services[key].fits(key, m)]
+        if not fit:
+            return
+        these = tuple(service.id for service, _ in fit)
+        if these not in encoders:
+            encoders[these] = Encoder([agents[i].net.encoder for i in these])
+        start = time.perf_counter()
+        z = encoders[these](np.stack([m["feature"] for _, m in fit]))
+        encoded_s = time.perf_counter() - start
+        for (service, m), z_i in zip(fit, z):
+            service.on_feature(bus.keys.feature(service.id), m, z_i, encoded_s)
+
+    def on_feature_bytes(batch):
+        decoded = [(key, bus.decode(key, "feature", payload)) for key, payload, _ in batch]
+        on_features([(key, m) for key, m in decoded if m is not None])
+
+    if backend:
+        BackboneWorker(bus, backend, ids, on_features=lambda items: on_features(
+            [(bus.keys.feature(cam), m) for cam, m in items]))
+    else:  # on a thread of our own, so that encoding never holds up the session's callbacks
+        bus.subscribe_raw(list(services), on_feature_bytes, batch_wait_s=BATCH_WAIT_S)
     for service in services.values():
         bus.queryable(bus.keys.plan(service.id), service.on_plan)
         bus.announce(ident=service.id)

@@ -166,7 +166,8 @@ def bench_pipeline(args):
     summary.update(cameras=options.cameras, people=options.people, requested_rate_hz=options.rate,
                    seconds=options.seconds, cpus=os.cpu_count(), low_latency=options.low_latency,
                    rt_priority=rt_priority(options), round_start=options.round_start,
-                   cameras_per_backbone=options.cameras_per_backbone, agents_per_process=options.agents_per_process)
+                   cameras_per_backbone=options.cameras_per_backbone, agents_per_process=options.agents_per_process,
+                   onboard_backbone=options.onboard_backbone)
     return summary
 
 

@@ -116,12 +116,16 @@ class Bus:
                     self.log.exception("handling a message on %s failed", k)
         self._keep.append(self.session.declare_subscriber(key, on_sample))
 
-    def subscribe_raw(self, keys, handler, capacity=16):
+    def subscribe_raw(self, keys, handler, capacity=16, batch_wait_s=None):
         """handler(key, payload bytes, received_ns) for every sample on `keys` (one or a list),
         undecoded, one at a time on a thread of its own: samples wait in a channel, so slow handling
         never holds up the session's receiving (a held-up session makes the router drop what it
         sends us), and several keys (a backbone's cameras) are handled in turn, not by threads
-        fighting over the GIL."""
+        fighting over the GIL.
+
+        With `batch_wait_s`, handler(list of (key, payload, received_ns)) instead: the samples that
+        came within batch_wait_s of the first, as many as there are keys at most (a tick's frames of
+        the cameras a process serves, handled together)."""
         keys = [keys] if isinstance(keys, str) else list(keys)
         if len(keys) == 1:
             subscriber = self.session.declare_subscriber(keys[0], zenoh.handlers.FifoChannel(capacity))
@@ -134,6 +138,20 @@ class Bus:
             self._keep.append(_Closer(samples))
             receive = samples.get
 
+        def batch_of(first):
+            batch = [first]
+            deadline = time.monotonic() + batch_wait_s
+            while len(batch) < len(keys):
+                try:
+                    sample = samples.get(timeout=max(0.0, deadline - time.monotonic()))
+                except queue.Empty:
+                    break
+                if sample is None:
+                    samples.put(None)  # closing: end after this batch
+                    break
+                batch.append(sample)
+            return batch
+
         def read():
             while True:
                 try:
@@ -142,12 +160,17 @@ class Bus:
                     return
                 if sample is None:  # the queue was closed
                     return
-                k = str(sample.key_expr)
+                batch = [sample] if batch_wait_s is None or len(keys) == 1 else batch_of(sample)
+                received = [(str(s.key_expr), s.payload.to_bytes(), now_ns()) for s in batch]
                 try:
-                    handler(k, sample.payload.to_bytes(), now_ns())
+                    if batch_wait_s is None:
+                        handler(*received[0])
+                    else:
+                        handler(received)
                 except Exception:  # as in subscribe(): one message's failure must not end the reading
-                    self.telemetry.bad_message(k, "handler failed")
-                    self.log.exception("handling a message on %s failed", k)
+                    for k, _, _ in received:
+                        self.telemetry.bad_message(k, "handler failed")
+                    self.log.exception("handling a message on %s failed", received[0][0])
         threading.Thread(target=read, daemon=True).start()
 
     def put_raw(self, key, payload):

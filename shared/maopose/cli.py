@@ -118,7 +118,7 @@ def _stack_options(args):
                         round_start=args.round_start, fusion_deadline_ms=args.fusion_deadline_ms,
                         record=args.record, live=args.live, live_port=args.live_port,
                         cameras_per_backbone=args.cameras_per_backbone, agents_per_process=args.agents_per_process,
-                        low_latency=args.low_latency, rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode)
+                        onboard_backbone=args.onboard_backbone, low_latency=args.low_latency, rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode)
 
 
 def _cmd_up(args):
@@ -203,6 +203,9 @@ def _add_stack_args(p):
     p.add_argument("--log-dir", default=None, help="where the services' logs go (default: a new temp dir)")
     p.add_argument("--cameras-per-backbone", type=int, default=1, help="cameras served by one backbone process")
     p.add_argument("--agents-per-process", type=int, default=1, help="agents served by one agent process")
+    p.add_argument("--onboard-backbone", action="store_true",
+                   help="each agent process runs its cameras' backbone itself, as a camera's onboard computer "
+                        "would, instead of reading their features from backbone processes (learned policies)")
     p.add_argument("--low-latency", action="store_true",
                    help="keep the CPUs out of idle states during the run (Linux PM QoS) and, at a clocked "
                         "rate, run world, backbones, agents and coordinator under SCHED_FIFO (needs root)")

@@ -70,6 +70,7 @@ class StackOptions:
     live_port: int = 8765
     cameras_per_backbone: int = 1  # several cameras in one backbone process
     agents_per_process: int = 1    # several agents in one agent process
+    onboard_backbone: bool = False # each agent process runs its cameras' backbone (learned policies)
     low_latency: bool = False      # keep the CPUs out of idle states during the run (realtime.py)
     rt_priority: int = None        # SCHED_FIFO priority of REALTIME_SERVICES; None: see rt_priority()
     zenoh_mode: str = "peer"       # how the services join the bus: peer or client (of this router)
@@ -269,12 +270,15 @@ class Stack:
         scene = self.scene_args()
         self.spawn("fusion", "fusion", scene + ["--deadline-ms", str(o.fusion_deadline_ms)])
         detector = ["--detector", o.detector] if o.detector else []
-        for name, cams in groups("backbone", o.cameras, o.cameras_per_backbone):
-            self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))] + detector)
+        onboard = o.onboard_backbone  # learned policies only (validate)
+        if not onboard:
+            for name, cams in groups("backbone", o.cameras, o.cameras_per_backbone):
+                self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))] + detector)
         if learned:
             path = self.policy.split("=", 1)[1]
             for name, ids in groups("agent", o.cameras, o.agents_per_process):
-                self.spawn(name, "agent", scene + [a for i in ids for a in ("--agent", str(i))] + ["--policy", path])
+                self.spawn(name, "agent", scene + [a for i in ids for a in ("--agent", str(i))] + ["--policy", path]
+                           + (["--backbone", "sim"] if onboard else []))
         self.spawn("world", "world", scene)
         ticks = ["--ticks", str(o.frames)] if o.frames else []
         self.spawn("coordinator", "coordinator", scene + ticks + [
@@ -357,7 +361,11 @@ def validate(options, policy):
     if hasattr(planner, "check"):
         planner.check(dome, options.cameras)
     from .policy.planner import ActorPlanner, LearnedPlanner
-    return dome, isinstance(planner, LearnedPlanner) and not isinstance(planner, ActorPlanner)
+    learned = isinstance(planner, LearnedPlanner) and not isinstance(planner, ActorPlanner)
+    if options.onboard_backbone and not learned:
+        raise InputError(f"--onboard-backbone: policy {policy} plans in the coordinator, with no agent process to "
+                         "run a backbone in (it takes maopose=PATH)")
+    return dome, learned
 
 
 def run(options, status=None, stop=None, on_start=None):

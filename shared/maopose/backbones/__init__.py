@@ -29,6 +29,17 @@ class Backend:
         """A decoded `frame` message -> Inference."""
         raise NotImplementedError
 
+    def infer_batch(self, frames):
+        """The frames of one tick from the cameras a worker serves -> their Inferences, in order. A
+        backend that batches (a network's forward pass over several images) overrides it."""
+        return [self.infer(frame) for frame in frames]
+
+
+def backend_options(args):
+    """A backend's options from a service's flags: the sim backend's --detector overrides."""
+    from ..world.detector import DetectorConfig
+    return {"detector": DetectorConfig.from_overrides(args.detector)} if args.detector else {}
+
 
 def make_backend(name, **options):
     from . import sim

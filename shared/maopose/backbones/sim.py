@@ -18,11 +18,24 @@ class SimBackend(Backend):
         return features.feature_shape(tuple(resolution_px)).as_tuple()
 
     def infer(self, frame):
-        resolution = np.array([frame["resolution_px"]], dtype=float)
-        seed, tick, vp = frame["seed"], frame["tick"], frame["viewpoint"]
-        detections = detect(frame["uv_px"][None], frame["seen"][None], frame["in_view"][None], frame["valid"],
-                            resolution, seed, tick, [vp], self.detector)
-        feature = features.render(detections, frame["depth_cm"][None], tuple(frame["resolution_px"]))
-        detected = np.isfinite(detections[0, ..., 0]).any(-1)
-        return Inference(detections[0][detected], np.flatnonzero(detected).astype(np.int32), len(detected),
-                         feature[0].astype(features.WIRE_DTYPE), int(features.people_detected(detections[0])))
+        return self.infer_batch([frame])[0]
+
+    def infer_batch(self, frames):
+        """One detect and one render for the cameras of one tick (the same draws and maps as one
+        camera at a time, bit for bit: each view's noise is seeded by its viewpoint, and each map sums
+        its own points in the same order); frames that do not share a tick are run apart."""
+        first = frames[0]
+        if len(frames) > 1 and not all(f["tick"] == first["tick"] and f["seed"] == first["seed"]
+                                       and f["resolution_px"] == first["resolution_px"]
+                                       and np.array_equal(f["valid"], first["valid"]) for f in frames):
+            return [self.infer_batch([f])[0] for f in frames]
+        resolution = np.array([f["resolution_px"] for f in frames], dtype=float)
+        detections = detect(np.stack([f["uv_px"] for f in frames]), np.stack([f["seen"] for f in frames]),
+                            np.stack([f["in_view"] for f in frames]), first["valid"], resolution, first["seed"],
+                            first["tick"], [f["viewpoint"] for f in frames], self.detector)
+        feature = features.render(detections, np.stack([f["depth_cm"] for f in frames]),
+                                  tuple(first["resolution_px"])).astype(features.WIRE_DTYPE)
+        detected = np.isfinite(detections[..., 0]).any(-1)                            # (V, P)
+        n_people = features.people_detected(detections)
+        return [Inference(d[seen], np.flatnonzero(seen).astype(np.int32), len(seen), f, int(n))
+                for d, seen, f, n in zip(detections, detected, feature, n_people)]

@@ -37,41 +37,49 @@ def _numpy_activation(module):
 
 class Encoder:
     """PolicyNet's encoder (Conv 3x3 same, activation, max-pool 2x2, Conv 3x3 same, activation,
-    flatten) on one feature map, in numpy. Each 3x3 convolution is nine matrix products over one
-    zero-padded copy of the input, flattened so that a tap's shift is an offset into it: BLAS reads
-    every tap in place (an im2col copy of the input, or torch's own, touches ~250 KB more memory,
-    which is what costs in a process whose caches went cold since the last tick)."""
+    flatten) in numpy, for one agent or for several at once (each with its own weights: a process
+    serving several agents encodes a tick's features in one pass, as many numpy calls as one). Each
+    3x3 convolution is nine batched matrix products over one zero-padded copy of the input,
+    flattened so that a tap's shift is an offset into it: BLAS reads every tap in place (an im2col
+    copy of the input, or torch's own, touches ~250 KB more memory, which is what costs in a process
+    whose caches went cold since the last tick)."""
 
-    def __init__(self, encoder):
-        conv1, act, pool, conv2 = encoder[:4]
-        assert all(c.kernel_size == (3, 3) and c.padding == (1, 1) for c in (conv1, conv2)) and pool.kernel_size == 2
-        self.layers = [self._taps(conv1), self._taps(conv2)]
-        self.activation = _numpy_activation(act)
+    def __init__(self, encoders):
+        """`encoders`: the torch encoder of each agent (the same activation in all)."""
+        convs = [(e[0], e[3]) for e in encoders]
+        assert all(c.kernel_size == (3, 3) and c.padding == (1, 1) for pair in convs for c in pair)
+        assert all(e[2].kernel_size == 2 for e in encoders)
+        self.layers = [self._taps([pair[k] for pair in convs]) for k in (0, 1)]
+        self.activation = _numpy_activation(encoders[0][1])
 
     @staticmethod
-    def _taps(conv):
-        w = conv.weight.detach().numpy()                 # (out, in, 3, 3) -> (9, out, in), tap = 3 dy + dx
-        return np.ascontiguousarray(w.transpose(2, 3, 0, 1).reshape(9, *w.shape[:2])), conv.bias.detach().numpy()
+    def _taps(convs):
+        """(A, 9, out, in) taps (tap = 3 dy + dx) and (A, out, 1) biases of A agents' convolutions."""
+        w = np.stack([c.weight.detach().numpy() for c in convs])        # (A, out, in, 3, 3)
+        taps = np.ascontiguousarray(w.transpose(0, 3, 4, 1, 2).reshape(len(convs), 9, *w.shape[1:3]))
+        return taps, np.stack([c.bias.detach().numpy() for c in convs])[:, :, None]
 
     def _conv(self, x, taps, bias):
-        """A 3x3 'same' convolution and the activation."""
-        c, h, w = x.shape
+        """A 3x3 'same' convolution and the activation, (A, c, h, w) -> (A, out, h, w)."""
+        a, c, h, w = x.shape
         row = w + 2
-        padded = np.zeros((c, (h + 3) * row), np.float32)  # a spare row keeps the last tap's slice in bounds
-        padded.reshape(c, h + 3, row)[:, 1:h + 1, 1:w + 1] = x
-        out = taps[0] @ padded[:, :h * row]
-        for k in range(1, 9):                              # the kernel's taps, not pixels
+        padded = np.zeros((a, c, (h + 3) * row), np.float32)  # a spare row keeps the last tap's slice in bounds
+        padded.reshape(a, c, h + 3, row)[:, :, 1:h + 1, 1:w + 1] = x
+        out = taps[:, 0] @ padded[:, :, :h * row]
+        for k in range(1, 9):                                    # the kernel's taps, not pixels
             shift = (k // 3) * row + k % 3
-            out += taps[k] @ padded[:, shift:shift + h * row]
-        return self.activation(out.reshape(-1, h, row)[:, :, :w] + bias[:, None, None])
+            out += taps[:, k] @ padded[:, :, shift:shift + h * row]
+        out += bias
+        return self.activation(out.reshape(a, -1, h, row)[..., :w])
 
-    def __call__(self, feature):
-        """(C, H, W) -> (1, 4 * (H // 2) * (W // 2)) float32, as PolicyNet.encode."""
-        y = self._conv(feature, *self.layers[0])
-        h, w = y.shape[1] // 2 * 2, y.shape[2] // 2 * 2
-        y = np.maximum(np.maximum(y[:, 0:h:2, 0:w:2], y[:, 0:h:2, 1:w:2]),
-                       np.maximum(y[:, 1:h:2, 0:w:2], y[:, 1:h:2, 1:w:2]))
-        return self._conv(y, *self.layers[1]).reshape(1, -1)
+    def __call__(self, features):
+        """(A, C, H, W), agent a's feature at a -> (A, 1, 4 * (H // 2) * (W // 2)) float32, each as
+        PolicyNet.encode."""
+        y = self._conv(features, *self.layers[0])
+        h, w = y.shape[2] // 2 * 2, y.shape[3] // 2 * 2
+        y = np.maximum(np.maximum(y[..., 0:h:2, 0:w:2], y[..., 0:h:2, 1:w:2]),
+                       np.maximum(y[..., 1:h:2, 0:w:2], y[..., 1:h:2, 1:w:2]))
+        return self._conv(y, *self.layers[1]).reshape(len(features), 1, -1)
 
 
 @dataclass
@@ -88,7 +96,7 @@ class CameraAgent:
         self.kappa, self.communicate = tuple(kappa), communicate
         self.local_bins, self.local_c2 = dome.local_bins()
         self.tick = None
-        self.encode = Encoder(self.net.encoder)
+        self.encode = Encoder([self.net.encoder])
         linears = [m for m in self.net.head if isinstance(m, nn.Linear)]
         self.head = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linears]
         # the first layer's rows for C1, the only input the earlier agents' plans change
@@ -98,9 +106,10 @@ class CameraAgent:
         # log-density of a von Mises at its mode: -log(2 pi I0(kappa)), I0(k) = i0e(k) e^k
         self.logp_mode = float(sum(-np.log(2 * np.pi) - np.log(i0e(k)) for k in self.kappa))
 
-    def ingest(self, tick, feature, n_people, viewpoint, first):
-        """Encode this tick's feature (C, H, W) seen from `viewpoint`."""
-        self.z = self.encode(feature)
+    def ingest(self, tick, feature, n_people, viewpoint, first, z=None):
+        """Encode this tick's feature (C, H, W) seen from `viewpoint` (or take its encoding `z`, made
+        with other agents' by an Encoder of several)."""
+        self.z = self.encode(feature[None])[0] if z is None else z
         self.viewpoint = int(viewpoint)
         self.c1_own = np.zeros((1, self.dome.grid_h, self.dome.grid_w), np.float32)
         self.c1_own.reshape(1, -1)[0, self.local_bins[viewpoint, viewpoint]] = 1.0
