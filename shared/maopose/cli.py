@@ -118,7 +118,8 @@ def _stack_options(args):
                         round_start=args.round_start, fusion_deadline_ms=args.fusion_deadline_ms,
                         record=args.record, live=args.live, live_port=args.live_port,
                         cameras_per_backbone=args.cameras_per_backbone, agents_per_process=args.agents_per_process,
-                        onboard_backbone=args.onboard_backbone, low_latency=args.low_latency, rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode)
+                        onboard_backbone=args.onboard_backbone, low_latency=args.low_latency,
+                        rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode)
 
 
 def _cmd_up(args):

@@ -70,7 +70,7 @@ class StackOptions:
     live_port: int = 8765
     cameras_per_backbone: int = 1  # several cameras in one backbone process
     agents_per_process: int = 1    # several agents in one agent process
-    onboard_backbone: bool = False # each agent process runs its cameras' backbone (learned policies)
+    onboard_backbone: bool = False  # each agent process runs its cameras' backbone (learned policies)
     low_latency: bool = False      # keep the CPUs out of idle states during the run (realtime.py)
     rt_priority: int = None        # SCHED_FIFO priority of REALTIME_SERVICES; None: see rt_priority()
     zenoh_mode: str = "peer"       # how the services join the bus: peer or client (of this router)
@@ -270,15 +270,14 @@ class Stack:
         scene = self.scene_args()
         self.spawn("fusion", "fusion", scene + ["--deadline-ms", str(o.fusion_deadline_ms)])
         detector = ["--detector", o.detector] if o.detector else []
-        onboard = o.onboard_backbone  # learned policies only (validate)
-        if not onboard:
+        if not o.onboard_backbone:  # on board: learned policies only (validate)
             for name, cams in groups("backbone", o.cameras, o.cameras_per_backbone):
                 self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))] + detector)
         if learned:
             path = self.policy.split("=", 1)[1]
             for name, ids in groups("agent", o.cameras, o.agents_per_process):
                 self.spawn(name, "agent", scene + [a for i in ids for a in ("--agent", str(i))] + ["--policy", path]
-                           + (["--backbone", "sim"] if onboard else []))
+                           + (["--backbone", "sim"] if o.onboard_backbone else []))
         self.spawn("world", "world", scene)
         ticks = ["--ticks", str(o.frames)] if o.frames else []
         self.spawn("coordinator", "coordinator", scene + ticks + [
