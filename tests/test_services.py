@@ -248,6 +248,27 @@ def test_killed_backbone_costs_its_views_not_the_tick():
     assert all(np.isfinite(monitor.evals[t]) for t in after)
 
 
+def test_a_camera_killed_with_its_backbone_on_board_costs_its_views_and_plans_not_the_tick():
+    events = {}
+
+    def script(stack, monitor):
+        while monitor.ticks() < 10:
+            time.sleep(0.02)
+        stack.kill("agent-2", signal.SIGKILL)
+        events["killed_at_tick"] = max(monitor.commits)
+        while monitor.ticks() < 40:
+            time.sleep(0.02)
+
+    summary, monitor = run_scripted(StackOptions(policy=SHIPPED, seconds=60, rate=10, onboard_backbone=True), script)
+    later = [c for t, c in sorted(monitor.commits.items()) if t > events["killed_at_tick"] + 5]
+    assert len(later) >= 20 and all(2 in c["fallbacks"] for c in later)   # camera 2 holds its position
+    assert all(c["targets"][2] == later[0]["targets"][2] for c in later)
+    # the other four still plan (a loaded machine may make one late now and then)
+    assert sum(bool(set(c["fallbacks"]) - {2}) for c in later) <= 0.1 * len(later)
+    after = [t for t in monitor.evals if t > events["killed_at_tick"] + 5]
+    assert len(after) >= 20 and all(np.isfinite(monitor.evals[t]) for t in after)  # fusion goes on without it
+
+
 @pytest.mark.parametrize("args, message", [
     (["--cameras", "99"], "cameras"),
     (["--policy", "maopose=models/missing.pt"], "checkpoint not found"),

@@ -153,6 +153,11 @@ def _cmd_up(args):
         if not args.quiet:
             sys.stderr.write(f"policy {running.policy}; bus {running.endpoint}; logs {running.log_dir}\n")
             sys.stderr.write("metrics: " + "  ".join(f"{n} :{p}" for n, p in running.metrics.items()) + "\n")
+            cpus = os.cpu_count() or 1
+            if len(running.procs) > 2 * cpus and "agent-0" in running.procs and not options.onboard_backbone:
+                sys.stderr.write(f"{len(running.procs)} service processes on {cpus} CPUs: with --agents-per-process "
+                                 f"{options.cameras} --onboard-backbone one process serves every camera, and the "
+                                 "commits come sooner (docs/BENCHMARKS.md)\n")
             if options.record:
                 sys.stderr.write(f"recording to {options.record} (then: maopose inspect {options.record}, "
                                  f"maopose view {options.record})\n")
