@@ -1,10 +1,12 @@
-"""MAO-Pose agents, one per camera, in one process or several: each encodes its camera's feature
-map as soon as it arrives, says it is ready, and answers the coordinator's plan query (Consensus)
-with only the work that depends on the earlier agents' plans. A query that comes before this
-tick's feature is answered when the feature is in (the asker's timeout is its deadline). As soon as
-agent i has answered, agent i+1 plans for the plans so far plus i's, while the answer travels: in
-the same process directly, across processes told by a `planned` message from i. The coordinator's
-next query then finds the plan made (it is used only if that query carries exactly those plans)."""
+"""MAO-Pose agents, one per camera, in one process or several: a process encodes its cameras'
+feature maps as soon as they arrive (a tick's together), each agent says it is ready, and answers
+the coordinator's plan query (Consensus) with only the work that depends on the earlier agents'
+plans. With --backbone the process runs its cameras' 2D backbone itself and encodes what it makes.
+A query that comes before this tick's feature is answered when the feature is in (the asker's
+timeout is its deadline). As soon as agent i has answered, agent i+1 plans for the plans so far
+plus i's, while the answer travels: in the same process directly, across processes told by a
+`planned` message from i. The coordinator's next query then finds the plan made (it is used only
+if that query carries exactly those plans)."""
 
 import os
 import threading
