@@ -230,42 +230,40 @@ def test_agent_killed_keeps_ticking_and_rejoins_within_a_second_and_bad_messages
     assert summary["deadline_misses"] <= 0.1 * summary["ticks"], summary["deadline_misses"]
 
 
-def test_killed_backbone_costs_its_views_not_the_tick():
-    events = {}
+def run_killing(options, name):
+    """Run the stack, SIGKILL service `name` after tick 10, end at tick 40. Returns (summary,
+    monitor, the last tick committed before the kill)."""
+    killed = {}
 
     def script(stack, monitor):
         while monitor.ticks() < 10:
             time.sleep(0.02)
-        stack.kill("backbone-1", signal.SIGKILL)
-        events["killed_at_tick"] = max(monitor.commits)
+        stack.kill(name, signal.SIGKILL)
+        killed["tick"] = max(monitor.commits)
         while monitor.ticks() < 40:
             time.sleep(0.02)
 
-    summary, monitor = run_scripted(StackOptions(policy="random", seconds=60, rate=20), script)
-    after = [t for t in monitor.evals if t > events["killed_at_tick"] + 5]
+    summary, monitor = run_scripted(options, script)
+    return summary, monitor, killed["tick"]
+
+
+def test_killed_backbone_costs_its_views_not_the_tick():
+    summary, monitor, killed_at = run_killing(StackOptions(policy="random", seconds=60, rate=20), "backbone-1")
+    after = [t for t in monitor.evals if t > killed_at + 5]
     assert len(after) >= 20                  # fusion kept producing 3D poses and MPJPE
     assert summary["ticks"] >= 40            # and the clock kept ticking
     assert all(np.isfinite(monitor.evals[t]) for t in after)
 
 
 def test_a_camera_killed_with_its_backbone_on_board_costs_its_views_and_plans_not_the_tick():
-    events = {}
-
-    def script(stack, monitor):
-        while monitor.ticks() < 10:
-            time.sleep(0.02)
-        stack.kill("agent-2", signal.SIGKILL)
-        events["killed_at_tick"] = max(monitor.commits)
-        while monitor.ticks() < 40:
-            time.sleep(0.02)
-
-    summary, monitor = run_scripted(StackOptions(policy=SHIPPED, seconds=60, rate=10, onboard_backbone=True), script)
-    later = [c for t, c in sorted(monitor.commits.items()) if t > events["killed_at_tick"] + 5]
+    options = StackOptions(policy=SHIPPED, seconds=60, rate=10, onboard_backbone=True)
+    _, monitor, killed_at = run_killing(options, "agent-2")
+    later = [c for t, c in sorted(monitor.commits.items()) if t > killed_at + 5]
     assert len(later) >= 20 and all(2 in c["fallbacks"] for c in later)   # camera 2 holds its position
     assert all(c["targets"][2] == later[0]["targets"][2] for c in later)
     # the other four still plan (a loaded machine may make one late now and then)
     assert sum(bool(set(c["fallbacks"]) - {2}) for c in later) <= 0.1 * len(later)
-    after = [t for t in monitor.evals if t > events["killed_at_tick"] + 5]
+    after = [t for t in monitor.evals if t > killed_at + 5]
     assert len(after) >= 20 and all(np.isfinite(monitor.evals[t]) for t in after)  # fusion goes on without it
 
 
