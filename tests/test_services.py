@@ -78,7 +78,8 @@ def two_agents_with_tick_3_encoded(hd_dome):
                      for i in (0, 1))
     feature = np.random.default_rng(0).random(shape).astype(np.float16)
     for service, viewpoint in ((first, 4), (second, 11)):
-        service.on_feature("f", dict(tick=3, capture_ns=1, feature=feature, n_people=7, viewpoint=viewpoint))
+        z = service.agent.encode(feature[None])[0]
+        service.on_feature(dict(tick=3, capture_ns=1, feature=feature, n_people=7, viewpoint=viewpoint), z, 0.0)
     return first, second
 
 

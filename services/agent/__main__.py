@@ -93,11 +93,9 @@ class AgentService:
             return False
         return True
 
-    def on_feature(self, key, m, z=None, encoded_s=0.0):
-        """This tick's feature in: encoded here, or already as `z` (in `encoded_s`, with the other
-        agents' of this process)."""
-        if z is None and not self.fits(key, m):
-            return
+    def on_feature(self, m, z, encoded_s):
+        """This tick's feature in, already encoded as `z` (in `encoded_s`, with the other agents' of
+        this process)."""
         start = time.perf_counter()
         with self.state:
             self.agent.ingest(m["tick"], m["feature"], m["n_people"], m["viewpoint"], first=m["tick"] == 0, z=z)
@@ -151,8 +149,9 @@ def main(argv=None):
     agents = {}
     for i in ids:
         agent = CameraAgent(planner.agents, i, dome, planner.kappa, planner.communicate)
-        warm_up(agent, feature_shape)
         agents[i] = agent
+    encoders = {tuple(ids): Encoder([agents[i].net.encoder for i in ids])}  # by the agents a tick's features are for
+    warm_up(encoders[tuple(ids)], [agents[i] for i in ids], feature_shape)
 
     backend = make_backend(args.backbone, **backend_options(args)) if args.backbone else None
     # each tick: a `ready` per agent served (and with the backbone on board, a pose2d and a feature)
@@ -169,8 +168,6 @@ def main(argv=None):
         if service.id > 0 and service.id - 1 not in by_id:
             bus.subscribe(bus.keys.planned(service.id - 1), "planned", service.on_planned)
 
-    encoders = {tuple(ids): Encoder([agents[i].net.encoder for i in ids])}  # by the agents a tick's features are for
-    encoders[tuple(ids)](np.zeros((len(ids),) + feature_shape, np.float32))  # warm
 
     def on_features(items):
         """A tick's features [(key, fields)], encoded together, then each agent's own work."""
@@ -184,7 +181,7 @@ def main(argv=None):
         z = encoders[these](np.stack([m["feature"] for _, m in fit]))
         encoded_s = time.perf_counter() - start
         for (service, m), z_i in zip(fit, z):
-            service.on_feature(bus.keys.feature(service.id), m, z_i, encoded_s)
+            service.on_feature(m, z_i, encoded_s)
 
     def on_feature_bytes(batch):
         decoded = [(key, bus.decode(key, "feature", payload)) for key, payload, _ in batch]
@@ -203,11 +200,13 @@ def main(argv=None):
     bus.close()  # ends the feature thread's recv() too
 
 
-def warm_up(agent, feature_shape):
-    """First forward passes are slow (allocation, kernel choice): pay for them before joining."""
+def warm_up(encoder, agents, feature_shape):
+    """First passes are slow (allocation, kernel choice): pay for them before joining."""
+    zeros = np.zeros(feature_shape, np.float16)
     for _ in range(3):
-        agent.ingest(-1, np.zeros(feature_shape, np.float16), 0, 0, first=True)
-        agent.plan(agent.heard([]))
+        for agent, z in zip(agents, encoder(np.stack([zeros] * len(agents)))):
+            agent.ingest(-1, zeros, 0, 0, first=True, z=z)
+            agent.plan(agent.heard([]))
 
 
 if __name__ == "__main__":
