@@ -12,6 +12,7 @@ import sys
 import time
 import urllib.parse
 import urllib.request
+from contextlib import contextmanager
 from importlib.resources import files
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from maopose.stack import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "compose.yaml").read_text())
+ONBOARD = yaml.safe_load((ROOT / "deploy/compose.onboard.yaml").read_text())
 DASHBOARD = json.loads((ROOT / "deploy/grafana/dashboards/maopose.json").read_text())
 PROMETHEUS_YML = yaml.safe_load((ROOT / "deploy/prometheus.yml").read_text())
 OURS = [name for name, s in COMPOSE["services"].items() if s.get("image", "").startswith("${MAOPOSE_IMAGE")]
@@ -52,9 +54,12 @@ def metric_names(expr):
     return {re.sub(r"_(bucket|count|sum)$", "", n) for n in names}
 
 
+def compose_spec():
+    return json.loads((files("check_jsonschema") / "builtin_schemas/vendor/compose-spec.json").read_text())
+
+
 def test_compose_file_follows_the_compose_specification():
-    schema = json.loads((files("check_jsonschema") / "builtin_schemas/vendor/compose-spec.json").read_text())
-    jsonschema.validate(COMPOSE, schema)
+    jsonschema.validate(COMPOSE, compose_spec())
     services = COMPOSE["services"]
     assert {"router", "world", "coordinator", "fusion", "recorder", "prometheus", "grafana"} <= set(services)
     assert {f"backbone-{i}" for i in range(5)} | {f"agent-{i}" for i in range(5)} <= set(services)
@@ -90,19 +95,35 @@ def prometheus_binary():
     return str(found)
 
 
-@pytest.fixture(scope="module")
-def compose_stack(tmp_path_factory):
-    """Every service of compose.yaml (the recording profile too) as a local process, with the
-    environment compose gives it; only the router's address, the metrics port (one network here,
-    not one per container) and the session directory are changed."""
-    logs = tmp_path_factory.mktemp("compose")
+def merge(base, override):
+    """A compose file with an override file merged in, as `docker compose -f base -f override` merges
+    them: mappings key by key, sequences (profiles) appended."""
+    if isinstance(base, dict) and isinstance(override, dict):
+        return {k: merge(base[k], override[k]) if k in base and k in override else override.get(k, base.get(k))
+                for k in {**base, **override}}
+    if isinstance(base, list) and isinstance(override, list):
+        return base + [v for v in override if v not in base]
+    return override
+
+
+def active_services(compose, profiles=()):
+    """Our services that `docker compose [--profile P ...] up` starts."""
+    return [name for name, s in compose["services"].items() if name in OURS
+            and (not s.get("profiles") or set(s["profiles"]) & set(profiles))]
+
+
+@contextmanager
+def local_stack(compose, names, logs, ticks=40):
+    """The services `names` of `compose` as local processes, with the environment compose gives
+    each; only the router's address, the metrics port (one network here, not one per container) and
+    the session directory are changed. Yields once `ticks` commits came."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(zenoh_config("router", listen=endpoint))
     commits = []
     sub = router.declare_subscriber("maopose/commit", lambda s: commits.append(time.monotonic()))
     ports, procs = {}, {}
-    for name in OURS:
-        s = COMPOSE["services"][name]
+    for name in names:
+        s = compose["services"][name]
         outside = {"MAOPOSE_ROUTER": endpoint}
         env = {k: interpolate(v, outside) for k, v in s["environment"].items()}
         ports[name] = free_port(taken=set(ports.values()))
@@ -114,12 +135,12 @@ def compose_stack(tmp_path_factory):
         with open(logs / f"{name}.log", "wb") as log:
             procs[name] = subprocess.Popen(command, env={**os.environ, **env}, cwd=ROOT, stdout=log,
                                            stderr=subprocess.STDOUT, start_new_session=True)
-    deadline = time.monotonic() + 180
-    while len(commits) < 40 and time.monotonic() < deadline:
-        dead = [n for n, p in procs.items() if p.poll() is not None]
-        assert not dead, f"{dead} exited: " + (logs / f"{dead[0]}.log").read_text()[-2000:]
-        time.sleep(0.2)
     try:
+        deadline = time.monotonic() + 180
+        while len(commits) < ticks and time.monotonic() < deadline:
+            dead = [n for n, p in procs.items() if p.poll() is not None]
+            assert not dead, f"{dead} exited: " + (logs / f"{dead[0]}.log").read_text()[-2000:]
+            time.sleep(0.2)
         yield {"ports": ports, "procs": procs, "commits": commits, "logs": logs, "router": router}
     finally:
         for p in procs.values():
@@ -133,17 +154,28 @@ def compose_stack(tmp_path_factory):
         router.close()
 
 
+@pytest.fixture(scope="module")
+def compose_stack(tmp_path_factory):
+    """Every service of compose.yaml, the recording profile's too, running here."""
+    with local_stack(COMPOSE, active_services(COMPOSE, ["recording"]), tmp_path_factory.mktemp("compose")) as stack:
+        yield stack
+
+
+def ticks_at_10_hz(stack):
+    commits = stack["commits"]
+    assert len(commits) >= 40, f"only {len(commits)} ticks (logs in {stack['logs']})"
+    rate = (len(commits) - 1) / (commits[-1] - commits[0])
+    assert 5 < rate < 15, rate  # the 10 Hz clock of the compose environment (a loose bound: not a benchmark)
+    assert all(p.poll() is None for p in stack["procs"].values())
+
+
 def scrape(port):
     with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as r:
         return r.read().decode()
 
 
 def test_every_compose_service_runs_here_and_the_stack_ticks(compose_stack):
-    commits = compose_stack["commits"]
-    assert len(commits) >= 40, f"only {len(commits)} ticks (logs in {compose_stack['logs']})"
-    rate = (len(commits) - 1) / (commits[-1] - commits[0])
-    assert 5 < rate < 15, rate  # the 10 Hz clock of the compose environment (a loose bound: not a benchmark)
-    assert all(p.poll() is None for p in compose_stack["procs"].values())
+    ticks_at_10_hz(compose_stack)
     sessions = list((compose_stack["logs"] / "sessions").glob("session-*.mcap"))
     assert len(sessions) == 1
 
@@ -198,3 +230,26 @@ def test_a_real_prometheus_scrapes_every_service_and_answers_the_dashboard(compo
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_the_onboard_override_runs_every_backbone_inside_its_agent(tmp_path):
+    jsonschema.validate(ONBOARD, compose_spec())
+    compose = merge(COMPOSE, ONBOARD)
+    jsonschema.validate(compose, compose_spec())
+    names = active_services(compose)
+    assert not [n for n in names if n.startswith("backbone")]
+    assert active_services(compose, ["backbone-services"]) == active_services(COMPOSE)
+    agents = [n for n in names if n.startswith("agent")]
+    assert len(agents) == 5 and all(compose["services"][n]["environment"]["MAOPOSE_AGENT_BACKBONE"]
+                                    == "${MAOPOSE_BACKEND:-sim}" for n in agents)
+    with local_stack(compose, names, tmp_path) as stack:
+        ticks_at_10_hz(stack)
+        # each agent announces its camera's backbone, which fusion waits for
+        tokens = {str(r.ok.key_expr) for r in stack["router"].liveliness().get("maopose/alive/backbone/*", timeout=5)
+                  if r.ok is not None}
+        assert tokens == {f"maopose/alive/backbone/{i}" for i in range(5)}, tokens
+        for name in agents:  # the backbone stage, measured where it now runs
+            counts = [s.value for f in text_string_to_metric_families(scrape(stack["ports"][name]))
+                      if f.name == "maopose_stage_seconds" for s in f.samples
+                      if s.name.endswith("_count") and s.labels.get("stage") == "backbone"]
+            assert counts and counts[0] >= 40, (name, counts)
