@@ -145,13 +145,16 @@ def local_stack(compose, names, logs, ticks=40):
     finally:
         for p in procs.values():
             p.send_signal(signal.SIGTERM)
-        for p in procs.values():
+        killed = []
+        for name, p in procs.items():
             try:
                 p.wait(15)
             except subprocess.TimeoutExpired:
                 p.kill()
+                killed.append(name)
         sub.undeclare()
         router.close()
+    assert not killed, f"{killed} did not end within 15 s of SIGTERM (logs in {logs})"
 
 
 @pytest.fixture(scope="module")

@@ -32,8 +32,9 @@ def parity_options(policy, frames):
 @pytest.mark.parametrize("policy, frames", [("random", 15), ("greedy", 8), (SHIPPED, 12)])
 def test_distributed_run_has_the_paths_and_mpjpe_of_maopose_eval(policy, frames):
     options = parity_options(policy, frames)
-    summary, _ = run(options)
+    summary, stack = run(options)
     assert summary["ticks"] == frames and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
+    assert not stack.killed, f"{stack.killed} did not end on SIGTERM"
     parity = check_parity(options, summary)
     assert parity["paths_equal"], (summary["paths"], parity)
     assert parity["max_abs_mpjpe_diff_mm"] <= 1e-6
@@ -46,6 +47,7 @@ def test_parity_holds_with_every_camera_in_one_backbone_and_one_agent_process_as
     summary, stack = run(options)
     assert {"backbone-0-4", "agent-0-4"} <= set(stack.procs)
     assert not any(n in stack.procs for n in ("backbone-1", "agent-1"))
+    assert not stack.killed, f"{stack.killed} did not end on SIGTERM"
     assert summary["ticks"] == 12 and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
     parity = check_parity(options, summary)
     assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
@@ -56,6 +58,7 @@ def test_parity_holds_with_the_backbones_on_board_the_agent_processes():
     options.agents_per_process, options.onboard_backbone = 2, True
     summary, stack = run(options)
     assert set(stack.procs) == {"fusion", "agent-0-1", "agent-2-3", "agent-4", "world", "coordinator"}
+    assert not stack.killed, f"{stack.killed} did not end on SIGTERM"
     assert summary["ticks"] == 12 and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
     parity = check_parity(options, summary)
     assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity

@@ -241,9 +241,23 @@ class _Closer:
         self.samples.put(None)
 
 
+class StopEvent(threading.Event):
+    """Set by SIGINT or SIGTERM. Waiting for it without a timeout wakes twice a second: the kernel
+    may hand the process's signal to any of its threads (zenoh's among them), and Python runs its
+    handler only in the main thread, when that thread next runs; one asleep in an untimed wait could
+    sleep through the signal for ever."""
+
+    def wait(self, timeout=None):
+        if timeout is not None:
+            return super().wait(timeout)
+        while not super().wait(0.5):
+            pass
+        return True
+
+
 def stop_event():
-    """An Event set by SIGINT or SIGTERM: a service's main loop runs until it is set."""
-    stop = threading.Event()
+    """A StopEvent: a service's main loop runs until SIGINT or SIGTERM sets it."""
+    stop = StopEvent()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     return stop

@@ -123,10 +123,8 @@ def _stack_options(args):
 
 
 def _cmd_up(args):
-    import signal
-    import threading
-
     from . import stack
+    from .bus import stop_event
 
     options = _stack_options(args)
     studio = None
@@ -139,9 +137,7 @@ def _cmd_up(args):
             raise InputError("--parity needs --frames N (the in-process run plays the same frames)")
         # every agent must plan every tick for the paths to match: deadlines far past any delay
         options.ready_deadline_ms = options.plan_deadline_ms = options.fusion_deadline_ms = 5000.0
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_event()
     tty = sys.stderr.isatty()
 
     def status(line):
@@ -263,14 +259,10 @@ def _cmd_replay(args):
             print(f"fusion on the recorded 2D poses of {result['ticks']} ticks: max |difference| from the "
                   f"recorded 3D poses {result['max_abs_diff_mm']:.3g} mm")
         return 0
-    import signal
-    import threading
-
-    from .bus import Bus
+    from .bus import Bus, stop_event
 
     _, meta = replay.read_whole(args.file, lambda m: False)  # a bad file fails before the bus opens
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_event()
     bus = Bus("replay", 0, args, tx_queue=16, block=True)  # a replay loses nothing
     try:
         result = replay.publish(args.file, meta, bus, args.speed, args.as_fast_as_possible, stop,
@@ -283,9 +275,7 @@ def _cmd_replay(args):
 
 
 def _cmd_view(args):
-    import signal
-    import threading
-
+    from .bus import stop_event
     from .record.inspect import inspect_session
     from .record.studio import StudioServer, disagreements, open_in_studio
 
@@ -307,10 +297,7 @@ def _cmd_view(args):
     with server:
         if not args.png:
             print(f"Foxglove Studio on {server.source}: {server.url()}\n(Ctrl-C to stop)", flush=True)
-            stop = threading.Event()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: stop.set())
-            stop.wait()
+            stop_event().wait()
             return 0
         shown = open_in_studio(server, args.png, time_ns, wait_for="/pose3d" if args.live else None)
     found = disagreements(summary, shown)

@@ -226,6 +226,7 @@ class Stack:
         self.router_port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.router_port}"
         self.procs = {}      # name -> Popen
+        self.killed = []     # services that did not end on SIGTERM when the stack stopped
         self.metrics = {}    # name -> port
         self.commands = {}   # name -> argv (to restart one)
 
@@ -314,9 +315,12 @@ class Stack:
             for name in names:
                 try:
                     self.procs[name].wait(max(0.1, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
+                except subprocess.TimeoutExpired:  # a service must end on SIGTERM: say so when it did not
                     self.procs[name].kill()
                     self.procs[name].wait()
+                    self.killed.append(name)
+                    sys.stderr.write(f"maopose: warning: service {name} did not stop within 10 s of SIGTERM and "
+                                     f"was killed (log in {self.log_dir})\n")
 
 
 def bad_messages(text):
