@@ -160,14 +160,14 @@ def test_sim_backbone_sees_what_the_world_sees(hd_dome, detector):
                 for c, vp in enumerate(viewpoints)]
 
     frames = frames_of(5)
-    # a worker's cameras inferred together: each camera's output as if alone, bit for bit, a frame of
-    # another tick in the batch included
-    batch = frames + frames_of(6)[:1]
-    for together, frame in zip(backend.infer_batch(batch), batch):
-        alone = backend.infer(frame)
-        for field in ("people", "ids", "feature"):
-            np.testing.assert_array_equal(getattr(together, field), getattr(alone, field))
-        assert (together.n_people, together.id_space) == (alone.n_people, alone.id_space)
+    # a worker's cameras inferred together (one tick's, in one pass; and with a frame of another
+    # tick in the batch, run apart): each camera's output as if alone, bit for bit
+    for batch in (frames, frames + frames_of(6)[:1]):
+        for together, frame in zip(backend.infer_batch(batch), batch):
+            alone = backend.infer(frame)
+            for field in ("people", "ids", "feature"):
+                np.testing.assert_array_equal(getattr(together, field), getattr(alone, field))
+            assert (together.n_people, together.id_space) == (alone.n_people, alone.id_space)
     for c, (vp, frame) in enumerate(zip(viewpoints, frames)):
         out = backend.infer(frame)
         observed = world.observe(5, [vp])
