@@ -1,11 +1,13 @@
 """compose.yaml without a Docker engine: the file against the compose specification, every
 service's command started here with its environment, the dashboard's metrics in the services'
-/metrics, and a real Prometheus server (Debian's package) scraping them with deploy/prometheus.yml."""
+/metrics, a real Prometheus server (Debian's package) scraping them with deploy/prometheus.yml, and
+docs/DEPLOY.md's two hosts as two network namespaces, one of them cut off mid-run."""
 
 import json
 import os
 import re
 import shutil
+import shlex
 import signal
 import subprocess
 import sys
@@ -112,46 +114,64 @@ def active_services(compose, profiles=()):
             and (not s.get("profiles") or set(s["profiles"]) & set(profiles))]
 
 
+def start_service(compose, name, outside, logs, prefix=(), **changes):
+    """One of our services of `compose` as a local process (behind `prefix`, such as `ip netns exec
+    NS`), with the environment compose gives it, `outside` standing for the host's environment.
+    Changed: the variables in `changes` (the metrics port: one network here, not one per container)
+    and the session directory."""
+    s = compose["services"][name]
+    env = {k: interpolate(v, outside) for k, v in s["environment"].items()}
+    env.update(changes)
+    if name == "recorder":
+        env.update(MAOPOSE_RECORD=str(logs / "sessions") + "/")
+    command = [sys.executable if c == "python" else interpolate(c, outside) for c in s["command"]]
+    with open(logs / f"{name}.log", "wb") as log:
+        return subprocess.Popen([*prefix, *command], env={**os.environ, **env}, cwd=ROOT, stdout=log,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def wait_for(commits, ticks, procs, logs, until=lambda: True, timeout=180):
+    """Until `ticks` commits came (and `until()`), failing at once if a service exited."""
+    deadline = time.monotonic() + timeout
+    while (len(commits) < ticks or not until()) and time.monotonic() < deadline:
+        dead = [n for n, p in procs.items() if p.poll() is not None]
+        assert not dead, f"{dead} exited: " + (logs / f"{dead[0]}.log").read_text()[-2000:]
+        time.sleep(0.2)
+
+
+def stop_all(procs):
+    """SIGTERM to every process; the names of those that had to be killed 15 s later."""
+    for p in procs.values():
+        p.send_signal(signal.SIGTERM)
+    killed = []
+    for name, p in procs.items():
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            killed.append(name)
+    return killed
+
+
 @contextmanager
 def local_stack(compose, names, logs, ticks=40):
-    """The services `names` of `compose` as local processes, with the environment compose gives
-    each; only the router's address, the metrics port (one network here, not one per container) and
-    the session directory are changed. Yields once `ticks` commits came."""
+    """The services `names` of `compose` as local processes on one loopback router. Yields once
+    `ticks` commits came."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(zenoh_config("router", listen=endpoint))
     commits = []
     sub = router.declare_subscriber("maopose/commit", lambda s: commits.append(time.monotonic()))
     ports, procs = {}, {}
     for name in names:
-        s = compose["services"][name]
-        outside = {"MAOPOSE_ROUTER": endpoint}
-        env = {k: interpolate(v, outside) for k, v in s["environment"].items()}
         ports[name] = free_port(taken=set(ports.values()))
-        env.update(MAOPOSE_METRICS_PORT=str(ports[name]))
-        if name == "recorder":
-            env.update(MAOPOSE_RECORD=str(logs / "sessions") + "/", MAOPOSE_LIVE_HOST="127.0.0.1",
-                       MAOPOSE_LIVE_PORT=str(free_port(taken=set(ports.values()))))
-        command = [sys.executable if c == "python" else interpolate(c, outside) for c in s["command"]]
-        with open(logs / f"{name}.log", "wb") as log:
-            procs[name] = subprocess.Popen(command, env={**os.environ, **env}, cwd=ROOT, stdout=log,
-                                           stderr=subprocess.STDOUT, start_new_session=True)
+        live = {"MAOPOSE_LIVE_HOST": "127.0.0.1", "MAOPOSE_LIVE_PORT": str(free_port(taken=set(ports.values())))}
+        procs[name] = start_service(compose, name, {"MAOPOSE_ROUTER": endpoint}, logs,
+                                    MAOPOSE_METRICS_PORT=str(ports[name]), **(live if name == "recorder" else {}))
     try:
-        deadline = time.monotonic() + 180
-        while len(commits) < ticks and time.monotonic() < deadline:
-            dead = [n for n, p in procs.items() if p.poll() is not None]
-            assert not dead, f"{dead} exited: " + (logs / f"{dead[0]}.log").read_text()[-2000:]
-            time.sleep(0.2)
+        wait_for(commits, ticks, procs, logs)
         yield {"ports": ports, "procs": procs, "commits": commits, "logs": logs, "router": router}
     finally:
-        for p in procs.values():
-            p.send_signal(signal.SIGTERM)
-        killed = []
-        for name, p in procs.items():
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                killed.append(name)
+        killed = stop_all(procs)
         sub.undeclare()
         router.close()
     assert not killed, f"{killed} did not end within 15 s of SIGTERM (logs in {logs})"
@@ -192,10 +212,25 @@ def test_every_metric_the_dashboard_reads_is_served(compose_stack):
     assert wanted and wanted <= served, wanted - served
 
 
-def query(port, expr):
-    url = f"http://127.0.0.1:{port}/api/v1/query?" + urllib.parse.urlencode({"query": expr})
+def query(port, expr, host="127.0.0.1"):
+    url = f"http://{host}:{port}/api/v1/query?" + urllib.parse.urlencode({"query": expr})
     with urllib.request.urlopen(url, timeout=5) as r:
         return json.loads(r.read())
+
+
+def targets_up(port, count, host="127.0.0.1", timeout=60):
+    """Prometheus' `up` per target, once `count` targets are up (or as it was at the timeout)."""
+    up = {}
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            up = {r["metric"]["instance"]: r["value"][1] for r in query(port, "up", host)["data"]["result"]}
+            if len(up) == count and set(up.values()) == {"1"}:
+                break
+        except OSError:
+            pass
+        time.sleep(0.5)
+    return up
 
 
 def test_a_real_prometheus_scrapes_every_service_and_answers_the_dashboard(compose_stack, tmp_path):
@@ -213,17 +248,7 @@ def test_a_real_prometheus_scrapes_every_service_and_answers_the_dashboard(compo
                              f"--storage.tsdb.path={tmp_path / 'data'}", f"--web.listen-address=127.0.0.1:{web}"],
                             stdout=open(tmp_path / "prometheus.log", "wb"), stderr=subprocess.STDOUT)
     try:
-        up = {}
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                result = query(web, "up")["data"]["result"]
-                up = {r["metric"]["instance"]: r["value"][1] for r in result}
-                if len(up) == len(ports) and set(up.values()) == {"1"}:
-                    break
-            except OSError:
-                pass
-            time.sleep(0.5)
+        up = targets_up(web, len(ports))
         assert len(up) == len(ports) and set(up.values()) == {"1"}, up
         time.sleep(12)  # rates need a few scrapes
         for expr in dashboard_queries():
@@ -258,3 +283,158 @@ def test_the_onboard_override_runs_every_backbone_inside_its_agent(tmp_path):
                       if f.name == "maopose_stage_seconds" for s in f.samples
                       if s.name.endswith("_count") and s.labels.get("stage") == "backbone"]
             assert counts and counts[0] >= 30, (name, counts)
+
+
+def documented_hosts():
+    """The hosts of docs/DEPLOY.md's "Several hosts", as its commands start them: per host, the
+    environment set before `docker compose`, the profiles and the services named after `up`."""
+    section = (ROOT / "docs/DEPLOY.md").read_text().split("## Several hosts")[1].split("\n## ")[0]
+    hosts = []
+    for line in section.split("```")[1].replace("\\\n", " ").splitlines():
+        words = shlex.split(line, comments=True)
+        if "docker" in words:
+            up = words.index("up")
+            hosts.append({"env": dict(w.split("=", 1) for w in words[:words.index("docker")]),
+                          "profiles": [words[i + 1] for i in range(up) if words[i] == "--profile"],
+                          "services": words[up + 1:]})
+    return hosts
+
+
+def published_port(service):
+    """The host port compose publishes a service's first container port on."""
+    return int(service["ports"][0].split(":")[0])
+
+
+@contextmanager
+def network_namespaces(count):
+    """`count` hosts as network namespaces on one bridge (a LAN that this process is on too, as an
+    operator's machine would be). In each, `router` names its own router and HOST_A, HOST_B ... the
+    hosts, as compose's network and the docs' placeholders do (`ip netns exec` mounts
+    /etc/netns/NS/hosts over /etc/hosts)."""
+    if os.geteuid() != 0 or not shutil.which("ip"):
+        pytest.skip("network namespaces need root and iproute2 (`ip netns`)")
+    tag = f"mp{os.getpid() % 100000}"
+    subnet = f"10.{200 + os.getpid() % 50}.{os.getpid() % 250}"
+    names = [f"{tag}{chr(ord('a') + i)}" for i in range(count)]
+    addresses = [f"{subnet}.{i + 1}" for i in range(count)]
+    hosts = "127.0.0.1 localhost router\n" + "".join(f"{a} HOST_{chr(ord('A') + i)}\n" for i, a in enumerate(addresses))
+
+    def ip(*args):
+        subprocess.run(["ip", *args], check=True, capture_output=True)
+
+    try:
+        ip("link", "add", tag, "type", "bridge")
+        ip("addr", "add", f"{subnet}.254/24", "dev", tag)
+        ip("link", "set", tag, "up")
+        for name, address in zip(names, addresses):
+            ip("netns", "add", name)
+            ip("link", "add", name, "type", "veth", "peer", "name", "eth0", "netns", name)
+            ip("link", "set", name, "master", tag, "up")
+            ip("-n", name, "addr", "add", f"{address}/24", "dev", "eth0")
+            ip("-n", name, "link", "set", "eth0", "up")
+            ip("-n", name, "link", "set", "lo", "up")
+            Path(f"/etc/netns/{name}").mkdir(parents=True, exist_ok=True)
+            Path(f"/etc/netns/{name}/hosts").write_text(hosts)
+        yield [{"netns": n, "address": a, "cable": n, "prefix": ["ip", "netns", "exec", n]}
+               for n, a in zip(names, addresses)]
+    finally:
+        for name in names:
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+            shutil.rmtree(f"/etc/netns/{name}", ignore_errors=True)
+        subprocess.run(["ip", "link", "del", tag], capture_output=True)
+
+
+def open_when_up(config, timeout=30):
+    """A zenoh session to a router that may still be starting."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
+# the eclipse/zenoh router container's stand-in: a zenoh session in router mode with its config file
+ROUTER_STAND_IN = "import signal, sys, zenoh; s = zenoh.open(zenoh.Config.from_file(sys.argv[1])); signal.sigwait({signal.SIGTERM})"
+
+
+CUTS_S = [float(c) for c in os.environ.get("MAOPOSE_TEST_CUTS_S", "1,5").split(",")]
+
+
+def test_the_documented_two_host_deployment_ticks_and_survives_a_cut_cable(tmp_path):
+    """docs/DEPLOY.md's two hosts, each a network namespace with its own router (the docs' configs),
+    its services placed as the docs' commands place them (Grafana, not here, aside), Prometheus on A
+    scraping B as the docs say. Then B's cable is pulled for 1 s and for 5 s (within and past the
+    routers' 3-s lease): A's clock goes on with every camera holding, and B's agents plan again."""
+    hosts = documented_hosts()
+    assert len(hosts) == 2 and all(h["services"][0] == "router" for h in hosts)
+    placed = [n for h in hosts for n in h["services"][1:]]
+    wanted = active_services(COMPOSE, hosts[0]["profiles"]) + ["prometheus", "grafana"]
+    assert sorted(placed) == sorted(wanted), "DEPLOY.md's hosts should place every service once"
+    with network_namespaces(2) as machines:
+        procs, a, watcher = {}, machines[0], None
+        try:
+            for host, machine in zip(hosts, machines):
+                config = ROOT / "deploy/zenoh" / host["env"].get("MAOPOSE_ROUTER_CONFIG", "router.json5")
+                procs[f"router@{machine['netns']}"] = subprocess.Popen(
+                    [*machine["prefix"], sys.executable, "-c", ROUTER_STAND_IN, str(config)],
+                    stdout=open(tmp_path / f"router@{machine['netns']}.log", "wb"), stderr=subprocess.STDOUT)
+                for name in host["services"][1:]:
+                    if name in OURS:  # the metrics port: the one compose publishes on the host
+                        procs[name] = start_service(COMPOSE, name, host["env"], tmp_path, machine["prefix"],
+                                                    MAOPOSE_METRICS_PORT=str(published_port(COMPOSE["services"][name])))
+            # Prometheus on A, its targets as the docs say: A's services on A, B's on HOST_B
+            config = json.loads(json.dumps(PROMETHEUS_YML))
+            config["global"]["scrape_interval"] = "1s"
+            on_b = set(hosts[1]["services"])
+            for job in config["scrape_configs"]:
+                for sc in job["static_configs"]:
+                    sc["targets"] = [f"{'HOST_B' if t.split(':')[0] in on_b else '127.0.0.1'}:"
+                                     f"{published_port(COMPOSE['services'][t.split(':')[0]])}" for t in sc["targets"]]
+            (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(config))
+            prometheus_port = published_port(COMPOSE["services"]["prometheus"])
+            procs["prometheus"] = subprocess.Popen(
+                [*a["prefix"], prometheus_binary(), f"--config.file={tmp_path / 'prometheus.yml'}",
+                 f"--storage.tsdb.path={tmp_path / 'data'}", f"--web.listen-address=0.0.0.0:{prometheus_port}"],
+                stdout=open(tmp_path / "prometheus.log", "wb"), stderr=subprocess.STDOUT)
+
+            # this process watches the commits from the LAN, as a client of A's router
+            watcher = open_when_up(zenoh_config("client", connect=f"tcp/{a['address']}:7447"))
+            ticks = {}  # tick -> (when its first commit came, the agents that held); a repeat is not a tick
+
+            def on_commit(sample):
+                m = msgpack.unpackb(sample.payload.to_bytes())
+                ticks.setdefault(m["tick"], (time.monotonic(), m["fallbacks"]))
+            watcher.declare_subscriber("maopose/commit", on_commit)
+            commits = lambda: [ticks[k] for k in sorted(ticks) if k >= 0]  # noqa: E731
+            planning = lambda: len(ticks) > 10 and not any(f for _, f in commits()[-10:])  # noqa: E731
+            wait_for(ticks, 41, procs, tmp_path, until=planning)  # tick -1 opens the run
+            assert planning(), f"B's agents never planned for A's coordinator: {commits()[-10:]} (logs in {tmp_path})"
+            ticks_at_10_hz({"commits": [t for t, _ in commits()], "procs": procs, "logs": tmp_path})
+
+            up = targets_up(prometheus_port, len(OURS), host=a["address"])
+            assert len(up) == len(OURS) and set(up.values()) == {"1"}, f"Prometheus on A: {up}"
+
+            for cut_s in CUTS_S:
+                subprocess.run(["ip", "link", "set", machines[1]["cable"], "down"], check=True)
+                cut = time.monotonic()
+                time.sleep(cut_s)
+                subprocess.run(["ip", "link", "set", machines[1]["cable"], "up"], check=True)
+                back = time.monotonic()
+                wait_for(ticks, 0, procs, tmp_path, until=lambda: commits()[-1][0] > back + 1 and planning(),
+                         timeout=30)
+                during = [f for t, f in commits() if cut + 1 < t < back]  # a tick already in flight may end well
+                assert len(during) >= 2 * (cut_s - 1), f"A's clock stopped while B was cut off: {len(during)} ticks"
+                assert all(f == list(range(5)) for f in during), during
+                assert planning(), f"B's agents did not plan again after the cable was back: {commits()[-10:]}"
+                replanned = next(t for t, f in commits() if t > back and not f)
+                print(f"cut {cut_s} s: {len(during)} ticks during, planning again {replanned - back:.2f} s after")
+        finally:
+            killed = stop_all(procs)
+            if watcher is not None:
+                watcher.close()
+    assert not killed, f"{killed} did not end within 15 s of SIGTERM (logs in {tmp_path})"
+    session = list((tmp_path / "sessions").glob("session-*.mcap"))
+    assert len(session) == 1

@@ -128,7 +128,7 @@ def main(argv=None):
                        next_capture_ns=slot0, commit_ns=now_ns(), consensus_s=0.0, plan_s=np.zeros(N),
                        encode_s=np.zeros(N), deadline_missed=False, last=False)
     bus.put(bus.keys.commit, "commit", **last_commit)
-    tick = 0
+    tick, repeated = 0, False
     while not stop.is_set():
         slot_ns = slot0 + int(tick * period_s * 1e9) if period_s else last_commit["commit_ns"]
         if stop.wait(max(0.0, (slot_ns - now_ns()) / 1e9)):
@@ -158,14 +158,23 @@ def main(argv=None):
                 world.forget()
         if stop.is_set():
             break
-        if capture_ns is None:  # nothing came for this tick (the world missed the commit?): say it again
-            bus.telemetry.deadline_miss.inc()
-            bus.log.warning("nothing arrived for tick %d; repeating the commit", tick)
+        lost = capture_ns is None
+        # nothing came for this tick (the world missed the commit?): say it again; for the first tick
+        # until it comes (a run starts with its first frame), for a later one once
+        if lost and (not repeated or tick == 0):
+            warn_at_most_every_10_s(bus.log, "repeat", "nothing arrived for tick %d; repeating the commit", tick)
             bus.put(bus.keys.commit, "commit", **{**last_commit, "next_capture_ns": 0})
+            repeated = True
             continue
+        if lost:  # nothing again (every camera cut off): the tick is lost, every camera holds, the clock goes on
+            warn_at_most_every_10_s(bus.log, "lost", "nothing arrived for tick %d again; every camera holds", tick)
+            targets, fallbacks, capture_ns = current, list(range(N)), slot_ns  # when it was due
+            if period_s:  # the next slot a period from now, not a burst of the slots missed
+                slot0 = now_ns() + int(period_s * 1e9) - int((tick + 1) * period_s * 1e9)
         consensus_s = time.perf_counter() - start
         commit_ns = now_ns()
-        missed = (commit_ns - capture_ns) / 1e9 > budget_s
+        missed = repeated or (commit_ns - capture_ns) / 1e9 > budget_s
+        repeated = False
         if missed:
             bus.telemetry.deadline_miss.inc()
         for i in fallbacks:
@@ -187,15 +196,18 @@ def main(argv=None):
     bus.close()
 
 
-_fallback_log = {}
+_last_warned = {}
+
+
+def warn_at_most_every_10_s(log, what, message, *args):
+    """One line per `what` every 10 s at most (a dead agent or a cut-off host must not flood the log)."""
+    if time.monotonic() - _last_warned.get(what, -1e9) >= 10.0:
+        log.warning(message, *args)
+        _last_warned[what] = time.monotonic()
 
 
 def log_fallback(log, tick, agent, why):
-    """One line per agent and reason every 10 s at most (a dead agent must not flood the log)."""
-    last = _fallback_log.get((agent, why), -1e9)
-    if time.monotonic() - last >= 10.0:
-        log.warning("tick %d: agent %d holds its position: %s", tick, agent, why)
-        _fallback_log[(agent, why)] = time.monotonic()
+    warn_at_most_every_10_s(log, (agent, why), "tick %d: agent %d holds its position: %s", tick, agent, why)
 
 
 MIN_QUERY_TIMEOUT_S = 0.001
