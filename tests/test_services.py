@@ -271,6 +271,35 @@ def test_a_camera_killed_with_its_backbone_on_board_costs_its_views_and_plans_no
     assert len(after) >= 20 and all(np.isfinite(monitor.evals[t]) for t in after)  # fusion goes on without it
 
 
+def test_every_camera_cut_off_keeps_the_clock_going_and_planning_comes_back():
+    """Every agent and backbone in one process, killed: no answer comes for any tick, yet the clock
+    goes on, every camera holding; restarted, the agents plan again."""
+    events = {}
+
+    def script(stack, monitor):
+        while monitor.ticks() < 10:
+            time.sleep(0.02)
+        stack.kill("agent-0-4", signal.SIGKILL)
+        events["killed"] = time.monotonic()
+        time.sleep(2.0)
+        events["restarted"] = time.monotonic()
+        stack.start("agent-0-4")
+        while len(monitor.joined.get(("agent", "0"), [])) < 2:
+            time.sleep(0.02)
+        events["rejoined"] = monitor.joined[("agent", "0")][-1]
+        time.sleep(1.5)
+
+    options = StackOptions(policy=SHIPPED, seconds=60, rate=10, agents_per_process=5, onboard_backbone=True)
+    summary, monitor = run_scripted(options, script)
+    commits = [c for _, c in sorted(monitor.commits.items()) if c["tick"] >= 0]
+    cut_off = [c for c in commits if events["killed"] + 0.5 < c["received_at"] < events["restarted"]]
+    assert len(cut_off) >= 10, f"the clock stopped: {len(cut_off)} ticks in 1.5 s"  # 10 Hz, no token to wait for
+    assert all(c["fallbacks"] == list(range(5)) and c["deadline_missed"] for c in cut_off)
+    assert all(c["targets"] == cut_off[0]["targets"] for c in cut_off)
+    planning = [c for c in commits if c["received_at"] > events["rejoined"] and not c["fallbacks"]]
+    assert planning and planning[0]["received_at"] - events["rejoined"] < 1.0
+
+
 @pytest.mark.parametrize("args, message", [
     (["--cameras", "99"], "cameras"),
     (["--policy", "maopose=models/missing.pt"], "checkpoint not found"),
