@@ -5,7 +5,8 @@
 #   docker compose -f compose.yaml -f deploy/compose.onboard.yaml up   each backbone on board its agent
 # Configuration by environment (or a .env file beside this one): MAOPOSE_SCENE, MAOPOSE_SEED,
 # MAOPOSE_PEOPLE, MAOPOSE_DETECTOR, MAOPOSE_RATE, MAOPOSE_POLICY_CHECKPOINT, MAOPOSE_ROUTER, MAOPOSE_ROUTER_CONFIG,
-# MAOPOSE_RT_PRIORITY (SCHED_FIFO for world, coordinator, backbones and agents; 0: off).
+# MAOPOSE_ZENOH_MODE, MAOPOSE_ZENOH_CONFIG (TLS: docs/DEPLOY.md), MAOPOSE_RT_PRIORITY (SCHED_FIFO for world,
+# coordinator, backbones and agents; 0: off).
 # Several hosts: docs/DEPLOY.md. The file is checked by tests/test_compose.py, which also starts
 # every service's command below, with its environment, on this machine.
 name: maopose
@@ -26,8 +27,9 @@ x-service: &service
     start_period: 60s
 
 x-environment: &environment
-  MAOPOSE_ZENOH_MODE: peer
+  MAOPOSE_ZENOH_MODE: ${MAOPOSE_ZENOH_MODE:-peer}
   MAOPOSE_ZENOH_CONNECT: ${MAOPOSE_ROUTER:-tcp/router:7447}
+  MAOPOSE_ZENOH_CONFIG: ${MAOPOSE_ZENOH_CONFIG:-}
   MAOPOSE_METRICS_PORT: "9100"
   MAOPOSE_LOG_LEVEL: ${MAOPOSE_LOG_LEVEL:-INFO}
   MAOPOSE_SCENE: ${MAOPOSE_SCENE:-mafia}

@@ -438,3 +438,73 @@ def test_the_documented_two_host_deployment_ticks_and_survives_a_cut_cable(tmp_p
     assert not killed, f"{killed} did not end within 15 s of SIGTERM (logs in {tmp_path})"
     session = list((tmp_path / "sessions").glob("session-*.mcap"))
     assert len(session) == 1
+
+
+def certificates(folder):
+    """What deploy/zenoh's TLS configs read from /certs: a CA, the routers' certificate (for the
+    names the services and the second router dial) and the users' dictionary."""
+    def openssl(*args):
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=folder)
+    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.crt", "-days", "2",
+            "-subj", "/CN=maopose-ca")
+    openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=router")
+    (folder / "ext.cnf").write_text("subjectAltName=DNS:router,DNS:localhost\nextendedKeyUsage=serverAuth,clientAuth\n")
+    openssl("x509", "-req", "-in", "router.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
+            "-out", "router.crt", "-days", "2", "-extfile", "ext.cnf")
+    (folder / "users.txt").write_text("maopose:change-me\n")
+
+
+def test_the_tls_configs_carry_the_bus_between_two_hosts_routers_and_keep_strangers_out(tmp_path):
+    """router-tls.json5 (host A) and router-remote-tls.json5 (host B) on loopback, with certificates
+    made here where the configs read /certs: services as zenoh clients with client-tls.json5 reach
+    each other across the two routers (puts, queries, liveliness); a wrong password is refused, and a
+    key outside maopose/** does not cross A's access-control list."""
+    if not shutil.which("openssl"):
+        pytest.fail("no openssl: apt-get install openssl")
+    certificates(tmp_path)
+    port_a, port_b = free_port(), free_port()
+    port_b = port_b if port_b != port_a else free_port(taken={port_a})
+
+    def config(name, **replace):
+        text = (ROOT / "deploy/zenoh" / name).read_text().replace("/certs/", f"{tmp_path}/")
+        for old, new in replace.items():
+            text = text.replace(old, new)
+        (tmp_path / name).write_text(text)
+        return zenoh.Config.from_file(str(tmp_path / name))
+
+    router_a = zenoh.open(config("router-tls.json5", **{"0.0.0.0:7447": f"127.0.0.1:{port_a}"}))
+    router_b = zenoh.open(config("router-remote-tls.json5", **{"0.0.0.0:7447": f"127.0.0.1:{port_b}",
+                                                               "HOST_A:7447": f"localhost:{port_a}"}))
+    config("client-tls.json5")
+    client = lambda port, path=tmp_path / "client-tls.json5": zenoh.open(  # noqa: E731
+        zenoh_config("client", connect=f"tls/localhost:{port}", path=str(path)))
+    on_a, on_b = client(port_a), client(port_b)
+    try:
+        got = []
+        for key in ("maopose/**", "elsewhere/**"):
+            on_a.declare_subscriber(key, lambda s: got.append(str(s.key_expr)))
+        on_a.declare_queryable("maopose/agent/0/plan", lambda q: q.reply("maopose/agent/0/plan", b"plan"))
+        deadline = time.monotonic() + 20
+        replies = []
+        while not replies and time.monotonic() < deadline:  # until the routers have met
+            replies = [r.ok.payload.to_bytes() for r in on_b.get("maopose/agent/0/plan", timeout=1) if r.ok]
+            time.sleep(0.2)
+        assert replies == [b"plan"], "no reply across the two TLS routers"
+        # declared once the routers have met: one declared before was not seen across them here
+        token = on_b.liveliness().declare_token("maopose/alive/agent/0")
+        time.sleep(0.5)
+        alive = [str(r.ok.key_expr) for r in on_a.liveliness().get("maopose/alive/**", timeout=2) if r.ok]
+        assert alive == ["maopose/alive/agent/0"], alive
+        token.undeclare()
+        on_b.put("maopose/commit", b"1")
+        on_b.put("elsewhere/commit", b"1")
+        time.sleep(1.0)
+        assert got == ["maopose/commit"], got  # A's access-control list lets maopose/** through, only
+
+        stranger = tmp_path / "stranger.json5"
+        stranger.write_text((tmp_path / "client-tls.json5").read_text().replace("change-me", "guess"))
+        with pytest.raises(zenoh.ZError):
+            client(port_a, stranger).close()
+    finally:
+        for session in (on_a, on_b, router_b, router_a):
+            session.close()
