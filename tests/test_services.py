@@ -184,6 +184,19 @@ def run_scripted(options, script):
     return summary, seen["monitor"]
 
 
+def kill_for_2_s_and_restart(stack, monitor, process, agent, events):
+    """SIGKILL `process`, start it again 2 s later, return once agent `agent`'s token is back;
+    `events` gets when it was killed, restarted and had rejoined."""
+    stack.kill(process, signal.SIGKILL)
+    events["killed"] = time.monotonic()
+    time.sleep(2.0)
+    events["restarted"] = time.monotonic()
+    stack.start(process)
+    while len(monitor.joined.get(("agent", agent), [])) < 2:
+        time.sleep(0.02)
+    events["rejoined"] = monitor.joined[("agent", agent)][-1]
+
+
 def test_agent_killed_keeps_ticking_and_rejoins_within_a_second_and_bad_messages_are_dropped():
     events = {}
 
@@ -191,14 +204,7 @@ def test_agent_killed_keeps_ticking_and_rejoins_within_a_second_and_bad_messages
         while monitor.ticks() < 15:
             time.sleep(0.02)
         events["bad"] = send_bad_messages(stack)
-        stack.kill("agent-2", signal.SIGKILL)
-        events["killed"] = time.monotonic()
-        time.sleep(2.0)
-        events["restarted"] = time.monotonic()
-        stack.start("agent-2")
-        while len(monitor.joined.get(("agent", "2"), [])) < 2:
-            time.sleep(0.02)
-        events["rejoined"] = monitor.joined[("agent", "2")][-1]
+        kill_for_2_s_and_restart(stack, monitor, "agent-2", "2", events)
         time.sleep(2.0)
         events["metrics"] = {n: stack.scrape(n) for n in ("agent-0", "backbone-1", "fusion", "world",
                                                           "agent-3", "coordinator")}
@@ -279,14 +285,7 @@ def test_every_camera_cut_off_keeps_the_clock_going_and_planning_comes_back():
     def script(stack, monitor):
         while monitor.ticks() < 10:
             time.sleep(0.02)
-        stack.kill("agent-0-4", signal.SIGKILL)
-        events["killed"] = time.monotonic()
-        time.sleep(2.0)
-        events["restarted"] = time.monotonic()
-        stack.start("agent-0-4")
-        while len(monitor.joined.get(("agent", "0"), [])) < 2:
-            time.sleep(0.02)
-        events["rejoined"] = monitor.joined[("agent", "0")][-1]
+        kill_for_2_s_and_restart(stack, monitor, "agent-0-4", "0", events)
         time.sleep(1.5)
 
     options = StackOptions(policy=SHIPPED, seconds=60, rate=10, agents_per_process=5, onboard_backbone=True)
