@@ -3,6 +3,7 @@
 #   docker compose --profile recording up                      + the recorder (sessions/, live Foxglove :8765)
 #   docker compose --profile monitoring up                     + Prometheus :9090 and Grafana :3000
 #   docker compose -f compose.yaml -f deploy/compose.onboard.yaml up   each backbone on board its agent
+#   docker compose -f compose.yaml -f deploy/compose.tls.yaml up       the bus over TLS, with passwords
 # Configuration by environment (or a .env file beside this one): MAOPOSE_SCENE, MAOPOSE_SEED,
 # MAOPOSE_PEOPLE, MAOPOSE_DETECTOR, MAOPOSE_RATE, MAOPOSE_POLICY_CHECKPOINT, MAOPOSE_ROUTER, MAOPOSE_ROUTER_CONFIG,
 # MAOPOSE_ZENOH_MODE, MAOPOSE_ZENOH_CONFIG (TLS: docs/DEPLOY.md), MAOPOSE_RT_PRIORITY (SCHED_FIFO for world,

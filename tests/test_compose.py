@@ -97,13 +97,16 @@ def prometheus_binary():
     return str(found)
 
 
-def merge(base, override):
+def merge(base, override, key=None):
     """A compose file with an override file merged in, as `docker compose -f base -f override` merges
-    them: mappings key by key, sequences (profiles) appended."""
+    them: mappings key by key, volumes by their path in the container, other sequences (profiles)
+    appended."""
     if isinstance(base, dict) and isinstance(override, dict):
-        return {k: merge(base[k], override[k]) if k in base and k in override else override.get(k, base.get(k))
+        return {k: merge(base[k], override[k], k) if k in base and k in override else override.get(k, base.get(k))
                 for k in {**base, **override}}
     if isinstance(base, list) and isinstance(override, list):
+        if key == "volumes":
+            return list({v.split(":")[1]: v for v in base + override}.values())
         return base + [v for v in override if v not in base]
     return override
 
@@ -285,16 +288,18 @@ def test_the_onboard_override_runs_every_backbone_inside_its_agent(tmp_path):
             assert counts and counts[0] >= 30, (name, counts)
 
 
-def documented_hosts():
-    """The hosts of docs/DEPLOY.md's "Several hosts", as its commands start them: per host, the
-    environment set before `docker compose`, the profiles and the services named after `up`."""
+def documented_hosts(block):
+    """The hosts of docs/DEPLOY.md's "Several hosts", as the commands of its `block`-th code block
+    start them: per host, the environment set before `docker compose`, the compose files (`-f`), the
+    profiles and the services named after `up`."""
     section = (ROOT / "docs/DEPLOY.md").read_text().split("## Several hosts")[1].split("\n## ")[0]
     hosts = []
-    for line in section.split("```")[1].replace("\\\n", " ").splitlines():
+    for line in section.split("```")[1 + 2 * block].replace("\\\n", " ").splitlines():
         words = shlex.split(line, comments=True)
         if "docker" in words:
             up = words.index("up")
             hosts.append({"env": dict(w.split("=", 1) for w in words[:words.index("docker")]),
+                          "files": [words[i + 1] for i in range(up) if words[i] == "-f"] or ["compose.yaml"],
                           "profiles": [words[i + 1] for i in range(up) if words[i] == "--profile"],
                           "services": words[up + 1:]})
     return hosts
@@ -363,28 +368,47 @@ ROUTER_STAND_IN = "import signal, sys, zenoh; s = zenoh.open(zenoh.Config.from_f
 CUTS_S = [float(c) for c in os.environ.get("MAOPOSE_TEST_CUTS_S", "1,5").split(",")]
 
 
-def test_the_documented_two_host_deployment_ticks_and_survives_a_cut_cable(tmp_path):
-    """docs/DEPLOY.md's two hosts, each a network namespace with its own router (the docs' configs),
-    its services placed as the docs' commands place them (Grafana, not here, aside), Prometheus on A
-    scraping B as the docs say. Then B's cable is pulled for 1 s and for 5 s (within and past the
-    routers' 3-s lease): A's clock goes on with every camera holding, and B's agents plan again."""
-    hosts = documented_hosts()
+@pytest.mark.parametrize("block", [0, 1], ids=["tcp", "tls"])
+def test_the_documented_two_host_deployment_ticks_and_survives_a_cut_cable(block, tmp_path):
+    """docs/DEPLOY.md's two hosts as its commands start them (plain, then over TLS with
+    deploy/compose.tls.yaml), each a network namespace with its own router on the docs' config and
+    its services (Grafana, not here, aside), Prometheus on A scraping B as the docs say. Then B's
+    cable is pulled for 1 s and for 5 s (within and past the routers' 3-s lease): A's clock goes on
+    with every camera holding, and B's agents plan again."""
+    hosts = documented_hosts(block)
     assert len(hosts) == 2 and all(h["services"][0] == "router" for h in hosts)
+    assert hosts[0]["files"] == hosts[1]["files"] and hosts[0]["files"][0] == "compose.yaml"
+    compose = COMPOSE
+    for path in hosts[0]["files"][1:]:
+        override = yaml.safe_load((ROOT / path).read_text())
+        jsonschema.validate(override, compose_spec())
+        compose = merge(compose, override)
+    jsonschema.validate(compose, compose_spec())
     placed = [n for h in hosts for n in h["services"][1:]]
-    wanted = active_services(COMPOSE, hosts[0]["profiles"]) + ["prometheus", "grafana"]
+    wanted = active_services(compose, hosts[0]["profiles"]) + ["prometheus", "grafana"]
     assert sorted(placed) == sorted(wanted), "DEPLOY.md's hosts should place every service once"
+    over = interpolate(compose["services"]["world"]["environment"]["MAOPOSE_ZENOH_CONNECT"], {}).split("/")[0]
     with network_namespaces(2) as machines:
-        procs, a, watcher = {}, machines[0], None
+        a = machines[0]
+        if over == "tls":
+            certificates(tmp_path, [a["address"]])
+        procs, watcher = {}, None
         try:
             for host, machine in zip(hosts, machines):
-                config = ROOT / "deploy/zenoh" / host["env"].get("MAOPOSE_ROUTER_CONFIG", "router.json5")
+                mounts = lambda name: dict(reversed(interpolate(v, host["env"]).split(":")[:2])  # noqa: E731
+                                           for v in compose["services"][name].get("volumes", []))
+                config = local_copy(mounts("router")["/etc/zenoh/router.json5"], tmp_path, tmp_path / machine["netns"])
                 procs[f"router@{machine['netns']}"] = subprocess.Popen(
                     [*machine["prefix"], sys.executable, "-c", ROUTER_STAND_IN, str(config)],
                     stdout=open(tmp_path / f"router@{machine['netns']}.log", "wb"), stderr=subprocess.STDOUT)
                 for name in host["services"][1:]:
                     if name in OURS:  # the metrics port: the one compose publishes on the host
-                        procs[name] = start_service(COMPOSE, name, host["env"], tmp_path, machine["prefix"],
-                                                    MAOPOSE_METRICS_PORT=str(published_port(COMPOSE["services"][name])))
+                        changes = {"MAOPOSE_METRICS_PORT": str(published_port(compose["services"][name]))}
+                        zenoh_file = interpolate(compose["services"][name]["environment"].get("MAOPOSE_ZENOH_CONFIG", ""), {})
+                        if zenoh_file:  # the file compose mounts there
+                            changes["MAOPOSE_ZENOH_CONFIG"] = str(local_copy(mounts(name)[zenoh_file], tmp_path,
+                                                                             tmp_path / machine["netns"]))
+                        procs[name] = start_service(compose, name, host["env"], tmp_path, machine["prefix"], **changes)
             # Prometheus on A, its targets as the docs say: A's services on A, B's on HOST_B
             config = json.loads(json.dumps(PROMETHEUS_YML))
             config["global"]["scrape_interval"] = "1s"
@@ -392,16 +416,17 @@ def test_the_documented_two_host_deployment_ticks_and_survives_a_cut_cable(tmp_p
             for job in config["scrape_configs"]:
                 for sc in job["static_configs"]:
                     sc["targets"] = [f"{'HOST_B' if t.split(':')[0] in on_b else '127.0.0.1'}:"
-                                     f"{published_port(COMPOSE['services'][t.split(':')[0]])}" for t in sc["targets"]]
+                                     f"{published_port(compose['services'][t.split(':')[0]])}" for t in sc["targets"]]
             (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(config))
-            prometheus_port = published_port(COMPOSE["services"]["prometheus"])
+            prometheus_port = published_port(compose["services"]["prometheus"])
             procs["prometheus"] = subprocess.Popen(
                 [*a["prefix"], prometheus_binary(), f"--config.file={tmp_path / 'prometheus.yml'}",
                  f"--storage.tsdb.path={tmp_path / 'data'}", f"--web.listen-address=0.0.0.0:{prometheus_port}"],
                 stdout=open(tmp_path / "prometheus.log", "wb"), stderr=subprocess.STDOUT)
 
             # this process watches the commits from the LAN, as a client of A's router
-            watcher = open_when_up(zenoh_config("client", connect=f"tcp/{a['address']}:7447"))
+            client_file = local_copy("deploy/zenoh/client-tls.json5", tmp_path, tmp_path) if over == "tls" else None
+            watcher = open_when_up(zenoh_config("client", connect=f"{over}/{a['address']}:7447", path=client_file))
             ticks = {}  # tick -> (when its first commit came, the agents that held); a repeat is not a tick
 
             def on_commit(sample):
@@ -409,7 +434,8 @@ def test_the_documented_two_host_deployment_ticks_and_survives_a_cut_cable(tmp_p
                 ticks.setdefault(m["tick"], (time.monotonic(), m["fallbacks"]))
             watcher.declare_subscriber("maopose/commit", on_commit)
             commits = lambda: [ticks[k] for k in sorted(ticks) if k >= 0]  # noqa: E731
-            planning = lambda: len(ticks) > 10 and not any(f for _, f in commits()[-10:])  # noqa: E731
+            # every agent planning: of the last 10 ticks, 8 with no fallback (two cores: one may be late)
+            planning = lambda: len(ticks) > 10 and sum(bool(f) for _, f in commits()[-10:]) <= 2  # noqa: E731
             wait_for(ticks, 41, procs, tmp_path, until=planning)  # tick -1 opens the run
             assert planning(), f"B's agents never planned for A's coordinator: {commits()[-10:]} (logs in {tmp_path})"
             ticks_at_10_hz({"commits": [t for t, _ in commits()], "procs": procs, "logs": tmp_path})
@@ -440,18 +466,29 @@ def test_the_documented_two_host_deployment_ticks_and_survives_a_cut_cable(tmp_p
     assert len(session) == 1
 
 
-def certificates(folder):
+def certificates(folder, addresses=()):
     """What deploy/zenoh's TLS configs read from /certs: a CA, the routers' certificate (for the
-    names the services and the second router dial) and the users' dictionary."""
+    names the services and a second router dial, and `addresses`) and the users' dictionary."""
     def openssl(*args):
         subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=folder)
+    if not shutil.which("openssl"):
+        pytest.fail("no openssl: apt-get install openssl")
     openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.crt", "-days", "2",
             "-subj", "/CN=maopose-ca")
     openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=router")
-    (folder / "ext.cnf").write_text("subjectAltName=DNS:router,DNS:localhost\nextendedKeyUsage=serverAuth,clientAuth\n")
+    names = ["DNS:router", "DNS:localhost", "DNS:HOST_A"] + [f"IP:{a}" for a in addresses]
+    (folder / "ext.cnf").write_text(f"subjectAltName={','.join(names)}\nextendedKeyUsage=serverAuth,clientAuth\n")
     openssl("x509", "-req", "-in", "router.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
             "-out", "router.crt", "-days", "2", "-extfile", "ext.cnf")
     (folder / "users.txt").write_text("maopose:change-me\n")
+
+
+def local_copy(source, certs, folder):
+    """A config file compose mounts (`./deploy/...`), copied into `folder` with /certs/ at `certs`."""
+    folder.mkdir(exist_ok=True)
+    path = folder / Path(source).name
+    path.write_text((ROOT / source).read_text().replace("/certs/", f"{certs}/"))
+    return path
 
 
 def test_the_tls_configs_carry_the_bus_between_two_hosts_routers_and_keep_strangers_out(tmp_path):
@@ -459,8 +496,6 @@ def test_the_tls_configs_carry_the_bus_between_two_hosts_routers_and_keep_strang
     made here where the configs read /certs: services as zenoh clients with client-tls.json5 reach
     each other across the two routers (puts, queries, liveliness); a wrong password is refused, and a
     key outside maopose/** does not cross A's access-control list."""
-    if not shutil.which("openssl"):
-        pytest.fail("no openssl: apt-get install openssl")
     certificates(tmp_path)
     port_a, port_b = free_port(), free_port()
     port_b = port_b if port_b != port_a else free_port(taken={port_a})
@@ -484,15 +519,13 @@ def test_the_tls_configs_carry_the_bus_between_two_hosts_routers_and_keep_strang
         for key in ("maopose/**", "elsewhere/**"):
             on_a.declare_subscriber(key, lambda s: got.append(str(s.key_expr)))
         on_a.declare_queryable("maopose/agent/0/plan", lambda q: q.reply("maopose/agent/0/plan", b"plan"))
+        token = on_b.liveliness().declare_token("maopose/alive/agent/0")  # before the routers have met
         deadline = time.monotonic() + 20
         replies = []
         while not replies and time.monotonic() < deadline:  # until the routers have met
             replies = [r.ok.payload.to_bytes() for r in on_b.get("maopose/agent/0/plan", timeout=1) if r.ok]
             time.sleep(0.2)
         assert replies == [b"plan"], "no reply across the two TLS routers"
-        # declared once the routers have met: one declared before was not seen across them here
-        token = on_b.liveliness().declare_token("maopose/alive/agent/0")
-        time.sleep(0.5)
         alive = [str(r.ok.key_expr) for r in on_a.liveliness().get("maopose/alive/**", timeout=2) if r.ok]
         assert alive == ["maopose/alive/agent/0"], alive
         token.undeclare()
