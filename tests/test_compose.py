@@ -362,7 +362,73 @@ def open_when_up(config, timeout=30):
 
 
 # the eclipse/zenoh router container's stand-in: a zenoh session in router mode with its config file
-ROUTER_STAND_IN = "import signal, sys, zenoh; s = zenoh.open(zenoh.Config.from_file(sys.argv[1])); signal.sigwait({signal.SIGTERM})"
+ROUTER_STAND_IN = ("import signal, sys, zenoh; signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM}); "
+                   "s = zenoh.open(zenoh.Config.from_file(sys.argv[1])); signal.sigwait({signal.SIGTERM}); s.close()")
+
+
+def certificates(folder, addresses=()):
+    """What deploy/zenoh's TLS configs read from /certs: a CA, the routers' certificate (for the
+    names the services and a second router dial, and `addresses`) and the users' dictionary."""
+    def openssl(*args):
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=folder)
+    if not shutil.which("openssl"):
+        pytest.fail("no openssl: apt-get install openssl")
+    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.crt", "-days", "2",
+            "-subj", "/CN=maopose-ca")
+    openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=router")
+    names = ["DNS:router", "DNS:localhost", "DNS:HOST_A"] + [f"IP:{a}" for a in addresses]
+    (folder / "ext.cnf").write_text(f"subjectAltName={','.join(names)}\nextendedKeyUsage=serverAuth,clientAuth\n")
+    openssl("x509", "-req", "-in", "router.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
+            "-out", "router.crt", "-days", "2", "-extfile", "ext.cnf")
+    (folder / "users.txt").write_text("maopose:change-me\n")
+
+
+def local_copy(source, certs, folder):
+    """A config file compose mounts (`./deploy/...`), copied into `folder` with /certs/ at `certs`."""
+    folder.mkdir(exist_ok=True)
+    path = folder / Path(source).name
+    path.write_text((ROOT / source).read_text().replace("/certs/", f"{certs}/"))
+    return path
+
+
+def start_host(compose, host, machine, folder):
+    """A host's router and services in its namespace, as its `docker compose up` starts them: the
+    config files compose mounts copied (certificates in `folder`), metrics on the ports compose
+    publishes (one network per host here, not one per container)."""
+    copies = folder / machine["netns"]
+
+    def mounted(name, path):
+        volumes = [interpolate(v, host["env"]).split(":") for v in compose["services"][name].get("volumes", [])]
+        return local_copy({target: source for source, target, *_ in volumes}[path], folder, copies)
+
+    procs = {f"router@{machine['netns']}": subprocess.Popen(
+        [*machine["prefix"], sys.executable, "-c", ROUTER_STAND_IN, str(mounted("router", "/etc/zenoh/router.json5"))],
+        stdout=open(folder / f"router@{machine['netns']}.log", "wb"), stderr=subprocess.STDOUT)}
+    for name in host["services"][1:]:
+        if name in OURS:
+            changes = {"MAOPOSE_METRICS_PORT": str(published_port(compose["services"][name]))}
+            zenoh_file = interpolate(compose["services"][name]["environment"].get("MAOPOSE_ZENOH_CONFIG", ""), {})
+            if zenoh_file:
+                changes["MAOPOSE_ZENOH_CONFIG"] = str(mounted(name, zenoh_file))
+            procs[name] = start_service(compose, name, host["env"], folder, machine["prefix"], **changes)
+    return procs
+
+
+def start_prometheus(compose, machine, elsewhere, folder):
+    """Prometheus on `machine` with deploy/prometheus.yml's targets as DEPLOY.md says: the services
+    of this host on it, those in `elsewhere` at HOST_B. Returns the process and its port."""
+    config = json.loads(json.dumps(PROMETHEUS_YML))
+    config["global"]["scrape_interval"] = "1s"
+    for job in config["scrape_configs"]:
+        for sc in job["static_configs"]:
+            sc["targets"] = [f"{'HOST_B' if t.split(':')[0] in elsewhere else '127.0.0.1'}:"
+                             f"{published_port(compose['services'][t.split(':')[0]])}" for t in sc["targets"]]
+    (folder / "prometheus.yml").write_text(yaml.safe_dump(config))
+    port = published_port(compose["services"]["prometheus"])
+    proc = subprocess.Popen([*machine["prefix"], prometheus_binary(), f"--config.file={folder / 'prometheus.yml'}",
+                             f"--storage.tsdb.path={folder / 'data'}", f"--web.listen-address=0.0.0.0:{port}"],
+                            stdout=open(folder / "prometheus.log", "wb"), stderr=subprocess.STDOUT)
+    return proc, port
 
 
 CUTS_S = [float(c) for c in os.environ.get("MAOPOSE_TEST_CUTS_S", "1,5").split(",")]
@@ -395,35 +461,8 @@ def test_the_documented_two_host_deployment_ticks_and_survives_a_cut_cable(block
         procs, watcher = {}, None
         try:
             for host, machine in zip(hosts, machines):
-                mounts = lambda name: dict(reversed(interpolate(v, host["env"]).split(":")[:2])  # noqa: E731
-                                           for v in compose["services"][name].get("volumes", []))
-                config = local_copy(mounts("router")["/etc/zenoh/router.json5"], tmp_path, tmp_path / machine["netns"])
-                procs[f"router@{machine['netns']}"] = subprocess.Popen(
-                    [*machine["prefix"], sys.executable, "-c", ROUTER_STAND_IN, str(config)],
-                    stdout=open(tmp_path / f"router@{machine['netns']}.log", "wb"), stderr=subprocess.STDOUT)
-                for name in host["services"][1:]:
-                    if name in OURS:  # the metrics port: the one compose publishes on the host
-                        changes = {"MAOPOSE_METRICS_PORT": str(published_port(compose["services"][name]))}
-                        zenoh_file = interpolate(compose["services"][name]["environment"].get("MAOPOSE_ZENOH_CONFIG", ""), {})
-                        if zenoh_file:  # the file compose mounts there
-                            changes["MAOPOSE_ZENOH_CONFIG"] = str(local_copy(mounts(name)[zenoh_file], tmp_path,
-                                                                             tmp_path / machine["netns"]))
-                        procs[name] = start_service(compose, name, host["env"], tmp_path, machine["prefix"], **changes)
-            # Prometheus on A, its targets as the docs say: A's services on A, B's on HOST_B
-            config = json.loads(json.dumps(PROMETHEUS_YML))
-            config["global"]["scrape_interval"] = "1s"
-            on_b = set(hosts[1]["services"])
-            for job in config["scrape_configs"]:
-                for sc in job["static_configs"]:
-                    sc["targets"] = [f"{'HOST_B' if t.split(':')[0] in on_b else '127.0.0.1'}:"
-                                     f"{published_port(compose['services'][t.split(':')[0]])}" for t in sc["targets"]]
-            (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(config))
-            prometheus_port = published_port(compose["services"]["prometheus"])
-            procs["prometheus"] = subprocess.Popen(
-                [*a["prefix"], prometheus_binary(), f"--config.file={tmp_path / 'prometheus.yml'}",
-                 f"--storage.tsdb.path={tmp_path / 'data'}", f"--web.listen-address=0.0.0.0:{prometheus_port}"],
-                stdout=open(tmp_path / "prometheus.log", "wb"), stderr=subprocess.STDOUT)
-
+                procs.update(start_host(compose, host, machine, tmp_path))
+            procs["prometheus"], prometheus_port = start_prometheus(compose, a, set(hosts[1]["services"]), tmp_path)
             # this process watches the commits from the LAN, as a client of A's router
             client_file = local_copy("deploy/zenoh/client-tls.json5", tmp_path, tmp_path) if over == "tls" else None
             watcher = open_when_up(zenoh_config("client", connect=f"{over}/{a['address']}:7447", path=client_file))
@@ -464,31 +503,6 @@ def test_the_documented_two_host_deployment_ticks_and_survives_a_cut_cable(block
     assert not killed, f"{killed} did not end within 15 s of SIGTERM (logs in {tmp_path})"
     session = list((tmp_path / "sessions").glob("session-*.mcap"))
     assert len(session) == 1
-
-
-def certificates(folder, addresses=()):
-    """What deploy/zenoh's TLS configs read from /certs: a CA, the routers' certificate (for the
-    names the services and a second router dial, and `addresses`) and the users' dictionary."""
-    def openssl(*args):
-        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=folder)
-    if not shutil.which("openssl"):
-        pytest.fail("no openssl: apt-get install openssl")
-    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.crt", "-days", "2",
-            "-subj", "/CN=maopose-ca")
-    openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=router")
-    names = ["DNS:router", "DNS:localhost", "DNS:HOST_A"] + [f"IP:{a}" for a in addresses]
-    (folder / "ext.cnf").write_text(f"subjectAltName={','.join(names)}\nextendedKeyUsage=serverAuth,clientAuth\n")
-    openssl("x509", "-req", "-in", "router.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
-            "-out", "router.crt", "-days", "2", "-extfile", "ext.cnf")
-    (folder / "users.txt").write_text("maopose:change-me\n")
-
-
-def local_copy(source, certs, folder):
-    """A config file compose mounts (`./deploy/...`), copied into `folder` with /certs/ at `certs`."""
-    folder.mkdir(exist_ok=True)
-    path = folder / Path(source).name
-    path.write_text((ROOT / source).read_text().replace("/certs/", f"{certs}/"))
-    return path
 
 
 def test_the_tls_configs_carry_the_bus_between_two_hosts_routers_and_keep_strangers_out(tmp_path):
