@@ -180,13 +180,6 @@ def local_stack(compose, names, logs, ticks=40):
     assert not killed, f"{killed} did not end within 15 s of SIGTERM (logs in {logs})"
 
 
-@pytest.fixture(scope="module")
-def compose_stack(tmp_path_factory):
-    """Every service of compose.yaml, the recording profile's too, running here."""
-    with local_stack(COMPOSE, active_services(COMPOSE, ["recording"]), tmp_path_factory.mktemp("compose")) as stack:
-        yield stack
-
-
 def ticks_at_10_hz(stack):
     commits = stack["commits"]
     assert len(commits) >= 40, f"only {len(commits)} ticks (logs in {stack['logs']})"
@@ -198,21 +191,6 @@ def ticks_at_10_hz(stack):
 def scrape(port):
     with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as r:
         return r.read().decode()
-
-
-def test_every_compose_service_runs_here_and_the_stack_ticks(compose_stack):
-    ticks_at_10_hz(compose_stack)
-    sessions = list((compose_stack["logs"] / "sessions").glob("session-*.mcap"))
-    assert len(sessions) == 1
-
-
-def test_every_metric_the_dashboard_reads_is_served(compose_stack):
-    served = set()
-    for port in compose_stack["ports"].values():
-        served |= {f.name for f in text_string_to_metric_families(scrape(port))}
-    served |= {n + "_total" for n in served}  # the parser names counters without their _total
-    wanted = set().union(*map(metric_names, dashboard_queries()))
-    assert wanted and wanted <= served, wanted - served
 
 
 def query(port, expr, host="127.0.0.1"):
@@ -234,33 +212,6 @@ def targets_up(port, count, host="127.0.0.1", timeout=60):
             pass
         time.sleep(0.5)
     return up
-
-
-def test_a_real_prometheus_scrapes_every_service_and_answers_the_dashboard(compose_stack, tmp_path):
-    ports = compose_stack["ports"]
-    config = json.loads(json.dumps(PROMETHEUS_YML))
-    config["global"]["scrape_interval"] = "1s"
-    for job in config["scrape_configs"]:
-        for sc in job["static_configs"]:
-            sc["targets"] = [f"127.0.0.1:{ports[t.split(':')[0]]}" for t in sc["targets"]]
-    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(config))
-    web = free_port(taken=set(ports.values()))
-    # a bad message, so that the dashboard's bad-message panel has a series to show
-    compose_stack["router"].put("maopose/commit", msgpack.packb({"v": 99}))
-    proc = subprocess.Popen([prometheus_binary(), f"--config.file={tmp_path / 'prometheus.yml'}",
-                             f"--storage.tsdb.path={tmp_path / 'data'}", f"--web.listen-address=127.0.0.1:{web}"],
-                            stdout=open(tmp_path / "prometheus.log", "wb"), stderr=subprocess.STDOUT)
-    try:
-        up = targets_up(web, len(ports))
-        assert len(up) == len(ports) and set(up.values()) == {"1"}, up
-        time.sleep(12)  # rates need a few scrapes
-        for expr in dashboard_queries():
-            answer = query(web, expr.replace("$__rate_interval", "10s"))
-            assert answer["status"] == "success", (expr, answer)
-            assert answer["data"]["result"], f"no series for the dashboard query {expr}"
-    finally:
-        proc.terminate()
-        proc.wait(10)
 
 
 def test_the_onboard_override_runs_every_backbone_inside_its_agent(tmp_path):
@@ -555,3 +506,54 @@ def test_the_tls_configs_carry_the_bus_between_two_hosts_routers_and_keep_strang
     finally:
         for session in (on_a, on_b, router_b, router_a):
             session.close()
+
+
+@pytest.fixture(scope="module")
+def compose_stack(tmp_path_factory):
+    """Every service of compose.yaml, the recording profile's too, running here. Its tests come
+    last in this file: the stack runs from its first test to the module's end, and must not load
+    the two cores under the other stacks' tests."""
+    with local_stack(COMPOSE, active_services(COMPOSE, ["recording"]), tmp_path_factory.mktemp("compose")) as stack:
+        yield stack
+
+
+def test_every_compose_service_runs_here_and_the_stack_ticks(compose_stack):
+    ticks_at_10_hz(compose_stack)
+    sessions = list((compose_stack["logs"] / "sessions").glob("session-*.mcap"))
+    assert len(sessions) == 1
+
+
+def test_every_metric_the_dashboard_reads_is_served(compose_stack):
+    served = set()
+    for port in compose_stack["ports"].values():
+        served |= {f.name for f in text_string_to_metric_families(scrape(port))}
+    served |= {n + "_total" for n in served}  # the parser names counters without their _total
+    wanted = set().union(*map(metric_names, dashboard_queries()))
+    assert wanted and wanted <= served, wanted - served
+
+
+def test_a_real_prometheus_scrapes_every_service_and_answers_the_dashboard(compose_stack, tmp_path):
+    ports = compose_stack["ports"]
+    config = json.loads(json.dumps(PROMETHEUS_YML))
+    config["global"]["scrape_interval"] = "1s"
+    for job in config["scrape_configs"]:
+        for sc in job["static_configs"]:
+            sc["targets"] = [f"127.0.0.1:{ports[t.split(':')[0]]}" for t in sc["targets"]]
+    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(config))
+    web = free_port(taken=set(ports.values()))
+    # a bad message, so that the dashboard's bad-message panel has a series to show
+    compose_stack["router"].put("maopose/commit", msgpack.packb({"v": 99}))
+    proc = subprocess.Popen([prometheus_binary(), f"--config.file={tmp_path / 'prometheus.yml'}",
+                             f"--storage.tsdb.path={tmp_path / 'data'}", f"--web.listen-address=127.0.0.1:{web}"],
+                            stdout=open(tmp_path / "prometheus.log", "wb"), stderr=subprocess.STDOUT)
+    try:
+        up = targets_up(web, len(ports))
+        assert len(up) == len(ports) and set(up.values()) == {"1"}, up
+        time.sleep(12)  # rates need a few scrapes
+        for expr in dashboard_queries():
+            answer = query(web, expr.replace("$__rate_interval", "10s"))
+            assert answer["status"] == "success", (expr, answer)
+            assert answer["data"]["result"], f"no series for the dashboard query {expr}"
+    finally:
+        proc.terminate()
+        proc.wait(10)
