@@ -2,10 +2,11 @@
 
 Learned agents plan in their own services: the coordinator asks each in turn, with the plans so far
 and a deadline; an agent that is late, dead (no liveliness token) or answers garbage holds its
-position, which is counted. By default the round starts once every live agent has encoded its
-feature (its `ready` is in): on two cores, a round run beside the last encodings waits for a core
-at every hop. Policies that plan jointly (the baselines, ACTOR) run here, through the
-same Planner the in-process `maopose eval` uses.
+position, which is counted; a tick nothing answers (every camera cut off) is committed again once,
+then as lost, every camera holding, and the clock goes on. By default the round starts once every
+live agent has encoded its feature (its `ready` is in): on two cores, a round run beside the last
+encodings waits for a core at every hop. Policies that plan jointly (the baselines, ACTOR) run
+here, through the same Planner the in-process `maopose eval` uses.
 """
 
 import threading
