@@ -334,11 +334,15 @@ def certificates(folder, addresses=()):
     (folder / "users.txt").write_text("maopose:change-me\n")
 
 
-def local_copy(source, certs, folder):
-    """A config file compose mounts (`./deploy/...`), copied into `folder` with /certs/ at `certs`."""
+def local_copy(source, certs, folder, replace=None):
+    """A config file compose mounts (`./deploy/...`), copied into `folder` with /certs/ at `certs`
+    (and each key of `replace` by its value)."""
     folder.mkdir(exist_ok=True)
+    text = (ROOT / source).read_text().replace("/certs/", f"{certs}/")
+    for old, new in (replace or {}).items():
+        text = text.replace(old, new)
     path = folder / Path(source).name
-    path.write_text((ROOT / source).read_text().replace("/certs/", f"{certs}/"))
+    path.write_text(text)
     return path
 
 
@@ -462,21 +466,17 @@ def test_the_tls_configs_carry_the_bus_between_two_hosts_routers_and_keep_strang
     each other across the two routers (puts, queries, liveliness); a wrong password is refused, and a
     key outside maopose/** does not cross A's access-control list."""
     certificates(tmp_path)
-    port_a, port_b = free_port(), free_port()
-    port_b = port_b if port_b != port_a else free_port(taken={port_a})
+    port_a = free_port()
+    port_b = free_port(taken={port_a})
 
-    def config(name, **replace):
-        text = (ROOT / "deploy/zenoh" / name).read_text().replace("/certs/", f"{tmp_path}/")
-        for old, new in replace.items():
-            text = text.replace(old, new)
-        (tmp_path / name).write_text(text)
-        return zenoh.Config.from_file(str(tmp_path / name))
+    def config(name, replace=None):
+        return zenoh.Config.from_file(str(local_copy(f"deploy/zenoh/{name}", tmp_path, tmp_path, replace)))
 
-    router_a = zenoh.open(config("router-tls.json5", **{"0.0.0.0:7447": f"127.0.0.1:{port_a}"}))
-    router_b = zenoh.open(config("router-remote-tls.json5", **{"0.0.0.0:7447": f"127.0.0.1:{port_b}",
-                                                               "HOST_A:7447": f"localhost:{port_a}"}))
-    config("client-tls.json5")
-    client = lambda port, path=tmp_path / "client-tls.json5": zenoh.open(  # noqa: E731
+    router_a = zenoh.open(config("router-tls.json5", {"0.0.0.0:7447": f"127.0.0.1:{port_a}"}))
+    router_b = zenoh.open(config("router-remote-tls.json5", {"0.0.0.0:7447": f"127.0.0.1:{port_b}",
+                                                             "HOST_A:7447": f"localhost:{port_a}"}))
+    client_file = local_copy("deploy/zenoh/client-tls.json5", tmp_path, tmp_path)
+    client = lambda port, path=client_file: zenoh.open(  # noqa: E731
         zenoh_config("client", connect=f"tls/localhost:{port}", path=str(path)))
     on_a, on_b = client(port_a), client(port_b)
     try:
@@ -500,7 +500,7 @@ def test_the_tls_configs_carry_the_bus_between_two_hosts_routers_and_keep_strang
         assert got == ["maopose/commit"], got  # A's access-control list lets maopose/** through, only
 
         stranger = tmp_path / "stranger.json5"
-        stranger.write_text((tmp_path / "client-tls.json5").read_text().replace("change-me", "guess"))
+        stranger.write_text(client_file.read_text().replace("change-me", "guess"))
         with pytest.raises(zenoh.ZError):
             client(port_a, stranger).close()
     finally:
