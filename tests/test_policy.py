@@ -11,7 +11,8 @@ from maopose.policy import checkpoint
 from maopose.policy.agents import Agents
 from maopose.policy.consensus import consensus_round
 from maopose.train import rewards
-from maopose.train.reinforce import Args, kappa_at, train
+from maopose.train.args import Args
+from maopose.train.reinforce import kappa_at, train
 from maopose.world import features
 
 

@@ -79,15 +79,16 @@ def _cmd_train(args):
     from dataclasses import fields
 
     from .train import actor, reinforce
+    from .train.args import Args, command_line
 
-    values = {f.name: getattr(args, f.name) for f in fields(reinforce.Args)}
+    values = {f.name: getattr(args, f.name) for f in fields(Args)}
     if args.out is None:
         values["out"] = f"models/{args.variant}-{args.cameras}cam.pt"
     if args.variant == "actor":
-        best = actor.train(reinforce.Args(**values), command=reinforce.command_line())
+        best = actor.train(Args(**values), command=command_line())
         print(f"best validation return {best:.3f}; checkpoint {values['out']}")
         return 0
-    best = reinforce.train(reinforce.Args(**values), command=reinforce.command_line())
+    best = reinforce.train(Args(**values), command=command_line())
     print(f"best validation MPJPE {best:.2f} mm; checkpoint {values['out']}")
     return 0
 
@@ -96,7 +97,7 @@ def _cmd_report(args):
     from tqdm import tqdm
 
     from . import report
-    from .train.reinforce import command_line
+    from .train.args import command_line
 
     with tqdm(desc="episodes", file=sys.stderr, disable=args.quiet or None) as bar:
         report.build(make_planner, args.models, args.out, args.plots, args.cameras, args.frames, args.seeds,
@@ -332,7 +333,7 @@ def build_parser():
 
     from dataclasses import fields
 
-    from .train.reinforce import Args, field_help
+    from .train.args import Args, field_help
 
     p = sub.add_parser("train", help="train MAO-Pose camera agents (REINFORCE) -> checkpoint")
     helps = field_help(Args)

@@ -254,9 +254,9 @@ def open_in_studio(server, png=None, time_ns=None, size_px=(1600, 1000), timeout
             canvas = page.locator("canvas").first
             drawn = 0.0
             while time.monotonic() < deadline:  # the panel draws once its transforms and entities are in
-                pixels = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB")).reshape(-1, 3)
-                _, counts = np.unique(pixels, axis=0, return_counts=True)  # the commonest is the background
-                drawn_now = 1.0 - counts.max() / len(pixels)
+                rgb = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB")).astype(np.uint32)
+                colours = rgb[..., 0] << 16 | rgb[..., 1] << 8 | rgb[..., 2]  # one integer a pixel: 15x faster
+                drawn_now = 1.0 - np.bincount(colours.ravel()).max() / colours.size  # the commonest: background
                 if drawn_now > 0 and abs(drawn_now - drawn) < 0.1 * drawn:  # settled (a live scene moves)
                     break
                 drawn = drawn_now

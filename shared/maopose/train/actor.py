@@ -57,7 +57,7 @@ def choose_views(agents, dome, look, start, n_views, kappa, sample):
 
 
 def train(args, command=None):
-    """Train ACTOR for `args.cameras` views on `args.scene` (Args of reinforce.py; variant 'actor')."""
+    """Train ACTOR for `args.cameras` views on `args.scene` (train/args.py's Args; variant 'actor')."""
     if args.init:
         raise InputError(f"--init {args.init}: ACTOR trains from scratch; --init is for the camera-agent variants")
     if args.imitate_rounds:
