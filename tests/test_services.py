@@ -5,6 +5,7 @@ kind of bad message sent to running services.
 """
 
 import json
+import os
 import signal
 import struct
 import threading
@@ -375,6 +376,7 @@ def test_bench_host_measures_how_late_a_thread_wakes(capsys):
     assert result["wakeups"] > 100 and 0 <= late["p50"] <= late["p99"] <= late["p999"] <= late["max"]
     assert result["stalls_over_20ms"] <= result["stalls_over_5ms"] <= result["wakeups"]
     assert result["steal_s"] >= 0
+    assert result["machine"]["cpu"] and result["machine"]["cpus"] == os.cpu_count()  # what the figures came from
 
 
 def test_bench_bus_times_rounds_of_five_real_queries(capsys):

@@ -3,6 +3,7 @@ Consensus in process, the bare zenoh round trips under a Consensus round, and th
 pipeline on loopback zenoh."""
 
 import os
+import platform
 import time
 import warnings
 
@@ -278,10 +279,22 @@ def bench_host(args):
             "steal_s": steal_s}
 
 
+def machine():
+    """The CPU a result was measured on: the same commit runs 2-3 times slower on one 2-core host
+    than on another (docs/BENCHMARKS.md), so a figure without it cannot be compared."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        model = ""
+    return {"cpu": model or platform.processor() or platform.machine(), "cpus": os.cpu_count()}
+
+
 def run(what, args):
-    return {"fusion": bench_fusion, "env": bench_env, "consensus": bench_consensus,
-            "pipeline": bench_pipeline, "bus": bench_bus,
-            "host": bench_host}[what](args)
+    result = {"fusion": bench_fusion, "env": bench_env, "consensus": bench_consensus,
+              "pipeline": bench_pipeline, "bus": bench_bus,
+              "host": bench_host}[what](args)
+    return dict(result, machine=machine())
 
 
 def describe(what, result):
