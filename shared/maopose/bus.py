@@ -264,10 +264,18 @@ def stop_event():
 
 
 def run_service(main):
-    """A service's entry point: main(), and on an uncaught error a logged traceback and an immediate
-    exit with code 1 (zenoh's threads would otherwise keep a broken service half alive)."""
+    """A service's entry point: main(), then an immediate exit with code 0; on an uncaught error a
+    logged traceback and an immediate exit with code 1 (zenoh's threads would otherwise keep a
+    broken service half alive)."""
     try:
         main()
+        # main() has closed what it opened (the session, a file) and every other thread is a daemon:
+        # skip the interpreter's teardown, whose last garbage collection took 4 s in the agent and
+        # coordinator processes here (0.6-1.4 s in the others), and which a stop would wait for
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     except InputError as exc:  # bad flags or environment: one line, as the CLI says it
         sys.stderr.write(f"{Path(sys.argv[0]).parent.name}: error: {exc}\n")
         sys.stderr.flush()

@@ -5,7 +5,6 @@ import numpy as np
 
 from . import dome as dome_mod
 from .bus import env, service_parser
-from .evaluate import EvalSettings, make_world
 from .fusion import TRIANGULATION_METHODS
 from .world.detector import DETECTOR_HELP, DetectorConfig
 from .world.scenes import SCENE_HELP
@@ -44,6 +43,10 @@ def parser(description):
 
 
 def settings_of(args):
+    # here, not at the top: the evaluation pulls in fusion and scipy.optimize (0.7 s), which the
+    # backbone and agent processes, that never build a world, would import at every start
+    from .evaluate import EvalSettings
+
     return EvalSettings(scene=args.scene, cameras=(args.cameras,), frames=args.frames, seeds=1, seed_base=args.seed,
                         fps=args.fps, people=args.people, dome=args.dome, calibration=args.calibration,
                         detector=DetectorConfig.from_overrides(args.detector))
@@ -52,6 +55,8 @@ def settings_of(args):
 def world_of(args, cache=False):
     """The same World `maopose eval` builds for this scene and seed (no cache by default: a service
     looks at a few viewpoints per tick)."""
+    from .evaluate import make_world
+
     return make_world(settings_of(args), args.seed, cache=cache)
 
 
