@@ -280,7 +280,7 @@ def bench_host(args):
 
 
 def machine():
-    """The CPU a result was measured on: the same commit runs 2-3 times slower on one 2-core host
+    """The CPU a result was measured on: the same commit runs 1.5-3 times slower on one 2-core host
     than on another (docs/BENCHMARKS.md), so a figure without it cannot be compared."""
     try:
         with open("/proc/cpuinfo") as f:

@@ -271,7 +271,7 @@ def run_service(main):
         main()
         # main() has closed what it opened (the session, a file) and every other thread is a daemon:
         # skip the interpreter's teardown, whose last garbage collection took 4 s in the agent and
-        # coordinator processes here (0.6-1.4 s in the others), and which a stop would wait for
+        # coordinator processes here (0.8-1.6 s in the others), and which a stop would wait for
         logging.shutdown()
         sys.stdout.flush()
         sys.stderr.flush()
