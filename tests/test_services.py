@@ -65,6 +65,18 @@ def test_parity_holds_with_the_backbones_on_board_the_agent_processes():
     assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
 
 
+def test_real_panoptic_frames_run_on_the_stack_past_their_end_with_parity_over_them(poses_dir):
+    """The 20 shipped Panoptic frames are 7 at 10 fps: the stack plays them back and forth for as
+    many ticks as asked, and matches `maopose eval`, which plays them once, over those 7."""
+    options = parity_options(SHIPPED, 10)
+    options.scene, options.agents_per_process, options.onboard_backbone = f"panoptic:{poses_dir}", 5, True
+    summary, stack = run(options)
+    assert summary["ticks"] == 10 and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
+    assert not stack.killed, f"{stack.killed} did not end on SIGTERM"
+    parity = check_parity(options, summary)
+    assert parity["frames"] == 7 and parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
+
+
 def two_agents_with_tick_3_encoded(hd_dome):
     """Agents 0 and 1 of the shipped policy as the agent service runs them (no bus), each with its
     feature of tick 3 in."""

@@ -153,9 +153,9 @@ def main(argv=None):
             start = time.perf_counter()
             if capture_ns is not None:
                 if planner.uses_truth:  # the oracle's own reconstruction, as `maopose eval` keeps it
-                    obs = world.observe(scene_frame(tick, args.frames), current)
+                    obs = world.observe(scene_frame(tick, world.frames), current)
                     recon.update(Cameras.from_dome(world.dome, current), obs.detections)
-                targets = np.asarray(planner.select(scene_frame(tick + 1, args.frames), current, recon))
+                targets = np.asarray(planner.select(scene_frame(tick + 1, world.frames), current, recon))
                 world.forget()
         if stop.is_set():
             break

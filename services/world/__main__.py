@@ -57,7 +57,7 @@ def main(argv=None):
         wait_s = (commit["next_capture_ns"] - now_ns()) / 1e9
         if wait_s > 0 and stop.wait(wait_s):
             break
-        capture(bus, world, exposures, tick, np.asarray(commit["targets"]), args.frames)
+        capture(bus, world, exposures, tick, np.asarray(commit["targets"]), world.frames)
         captured = tick
     bus.close()
 

@@ -448,12 +448,15 @@ def check_parity(options, summary):
                             calibration=options.calibration, detector=DetectorConfig.from_overrides(options.detector))
     world = make_world(settings, options.seed)
     episode = run_episode(world, make_planner(summary["policy"]), options.cameras, options.seed)
-    paths = np.array(summary["paths"])
-    distributed = np.array(summary["mpjpe_mm_per_tick"])
+    # a recorded scene may be shorter than --frames: the stack then plays it back and forth, the
+    # in-process run once, and the ticks they share are its frames
+    frames = len(episode.viewpoints)
+    paths = np.array(summary["paths"])[:frames]
+    distributed = np.array(summary["mpjpe_mm_per_tick"])[:frames]
     same_paths = paths.shape == episode.viewpoints.shape and bool((paths == episode.viewpoints).all())
     diff = float(np.max(np.abs(distributed - episode.mpjpe_mm))) if distributed.shape == episode.mpjpe_mm.shape \
         else float("inf")
-    return {"frames": options.frames, "paths_equal": same_paths, "max_abs_mpjpe_diff_mm": diff,
+    return {"frames": frames, "paths_equal": same_paths, "max_abs_mpjpe_diff_mm": diff,
             "mpjpe_mm_in_process": float(episode.mpjpe_mm.mean()),
             "mpjpe_mm_distributed": summary["mpjpe_mm"]}
 
