@@ -312,6 +312,14 @@ def test_every_camera_cut_off_keeps_the_clock_going_and_planning_comes_back():
     assert planning and planning[0]["received_at"] - events["rejoined"] < 1.0
 
 
+def test_the_default_policy_is_the_shipped_checkpoint_only_where_its_features_fit(hd_dome):
+    from maopose.dome import from_spec
+    from maopose.stack import default_policy
+    assert default_policy(5, hd_dome).endswith("models/maopose-5cam.pt")
+    assert default_policy(5, from_spec("vga")) == "random"  # 640x480 images: feature maps of another height
+    assert default_policy(3, hd_dome) == "random"  # none shipped for 3 cameras
+
+
 @pytest.mark.parametrize("args, message", [
     (["--cameras", "99"], "cameras"),
     (["--policy", "maopose=models/missing.pt"], "checkpoint not found"),

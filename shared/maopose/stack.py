@@ -76,9 +76,18 @@ class StackOptions:
     zenoh_mode: str = "peer"       # how the services join the bus: peer or client (of this router)
 
 
-def default_policy(cameras):
+def default_policy(cameras, dome):
+    """The shipped checkpoint for this camera count, where the dome's images give the features it
+    was trained on (the HD dome's); otherwise random."""
+    from .policy import checkpoint
+    from .world import features
+
     shipped = SHIPPED_MODELS / f"maopose-{cameras}cam.pt"
-    return f"maopose={shipped}" if shipped.is_file() else "random"
+    if not shipped.is_file():
+        return "random"
+    trained_on = tuple(checkpoint.load(shipped)[1]["meta"]["feature_shape"])
+    fits = trained_on == features.feature_shape(tuple(dome.resolution[0])).as_tuple()
+    return f"maopose={shipped}" if fits else "random"
 
 
 def free_port(taken=(), low=20000, high=32000):
@@ -374,7 +383,9 @@ def validate(options, policy):
 def run(options, status=None, stop=None, on_start=None):
     """Run the stack until --frames ticks, --seconds after the first tick, or `stop` is set.
     Returns (summary, stack); `on_start(stack, monitor)` is called once the processes are up."""
-    policy = options.policy or default_policy(options.cameras)
+    from .dome import from_spec
+
+    policy = options.policy or default_policy(options.cameras, from_spec(options.dome, options.calibration))
     dome, learned = validate(options, policy)
     with cpus_awake(options.low_latency):
         return _run(options, policy, dome, learned, status, stop, on_start)
