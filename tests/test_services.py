@@ -8,6 +8,8 @@ import json
 import os
 import signal
 import struct
+import subprocess
+import sys
 import threading
 import time
 
@@ -354,11 +356,20 @@ def test_low_latency_holds_the_pm_qos_request_for_the_run_and_says_when_it_canno
         pass
 
 
-def test_a_service_runs_every_thread_under_sched_fifo_at_its_rt_priority_and_refuses_a_bad_one(tmp_path):
-    import os
-    import subprocess
-    import sys
+@pytest.mark.parametrize("service, variable, expected", [
+    ("world", "MAOPOSE_CAMERAS=five", "world: error: MAOPOSE_CAMERAS='five': expected an integer"),
+    ("backbone", "MAOPOSE_BACKBONE_CAMERAS=0;1", "backbone: error: MAOPOSE_BACKBONE_CAMERAS='0;1': expected "
+                                                 "integers separated by commas, e.g. 0,1,2"),
+    ("fusion", "MAOPOSE_FUSION_DEADLINE_MS=80ms", "fusion: error: MAOPOSE_FUSION_DEADLINE_MS='80ms': expected a number"),
+])
+def test_a_service_refuses_a_bad_environment_variable_in_one_line(service, variable, expected):
+    name, value = variable.split("=", 1)
+    bad = subprocess.run([sys.executable, "-m", f"services.{service}"], capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, **{name: value}))
+    assert bad.returncode == 2 and bad.stderr.strip().splitlines() == [expected]
 
+
+def test_a_service_runs_every_thread_under_sched_fifo_at_its_rt_priority_and_refuses_a_bad_one(tmp_path):
     from maopose.errors import InputError
     from maopose.realtime import check_realtime
 

@@ -17,7 +17,7 @@ import torch
 
 from maopose.backbones import backend_options, make_backend
 from maopose.backbones.worker import BATCH_WAIT_S, BackboneWorker
-from maopose.bus import Bus, env, run_service, stop_event
+from maopose.bus import Bus, env, id_list, run_service, stop_event
 from maopose.node import dome_of, parser
 from maopose.policy.camera_agent import CameraAgent, Encoder
 from maopose.policy.planner import load_planner
@@ -140,7 +140,7 @@ def main(argv=None):
                         "features on the bus); default: the features of the backbone services "
                         "(env MAOPOSE_AGENT_BACKBONE)")
     args = p.parse_args(argv)
-    ids = args.agent or [int(a) for a in env("AGENT", "0").split(",") if a != ""]
+    ids = args.agent or env("AGENT", [0], id_list)
     torch.set_num_threads(1)  # many small processes share the cores; one thread each is fastest
     dome = dome_of(args)
     planner = load_planner(args.policy)

@@ -3,7 +3,7 @@ feature map (to the camera's agent)."""
 
 from maopose.backbones import backend_options, make_backend
 from maopose.backbones.worker import BackboneWorker
-from maopose.bus import Bus, env, run_service, service_parser, stop_event
+from maopose.bus import Bus, env, id_list, run_service, service_parser, stop_event
 from maopose.node import add_detector_arg
 
 
@@ -14,7 +14,7 @@ def main(argv=None):
     p.add_argument("--backend", default=env("BACKEND", "sim"), help="2D backbone backend (sim)")
     add_detector_arg(p)  # the sim backend's
     args = p.parse_args(argv)
-    cameras = args.camera or [int(c) for c in env("BACKBONE_CAMERAS", "0").split(",") if c != ""]
+    cameras = args.camera or env("BACKBONE_CAMERAS", [0], id_list)
     backend = make_backend(args.backend, **backend_options(args))
     # each frame: a feature and a pose2d per camera served, put at once
     bus = Bus("backbone", ",".join(map(str, cameras)), args, tx_queue=min(2 * len(cameras) + 2, 16))

@@ -61,17 +61,17 @@ def main(argv=None):
     p.add_argument("--policy", default=env("POLICY", "random"),
                    help="random | anglespread | greedy | greedy-expected | fixed | fixed=V,V,... | "
                         "actor=PATH (planned here) | maopose=PATH (agents)")
-    p.add_argument("--rate", type=float, default=float(env("RATE", "10")), help="ticks per second; 0 free-running")
-    p.add_argument("--ticks", type=int, default=int(env("TICKS", "0")), help="stop after this many ticks (0: never)")
-    p.add_argument("--ready-deadline-ms", type=float, default=float(env("READY_DEADLINE_MS", "60")),
+    p.add_argument("--rate", type=float, default=env("RATE", 10.0, float), help="ticks per second; 0 free-running")
+    p.add_argument("--ticks", type=int, default=env("TICKS", 0, int), help="stop after this many ticks (0: never)")
+    p.add_argument("--ready-deadline-ms", type=float, default=env("READY_DEADLINE_MS", 60.0, float),
                    help="how long after capture to wait for the agents' features")
-    p.add_argument("--plan-deadline-ms", type=float, default=float(env("PLAN_DEADLINE_MS", "10")),
+    p.add_argument("--plan-deadline-ms", type=float, default=env("PLAN_DEADLINE_MS", 10.0, float),
                    help="how long one agent may take to answer its plan query")
     p.add_argument("--round-start", default=env("ROUND_START", "ready"), choices=("ready", "slot"),
                    help="ready: start Consensus when every live agent's `ready` is in (a shorter round); slot: "
                         "ask agent 0 at the clock's slot, each agent answering once its feature is in (the "
                         "round overlaps the encodings: a sooner commit, a longer round)")
-    p.add_argument("--startup-timeout-s", type=float, default=float(env("STARTUP_TIMEOUT_S", "60")),
+    p.add_argument("--startup-timeout-s", type=float, default=env("STARTUP_TIMEOUT_S", 60.0, float),
                    help="how long to wait for every service before the first tick")
     args = p.parse_args(argv)
 

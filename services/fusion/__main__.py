@@ -35,7 +35,7 @@ class TickViews:
 
 def main(argv=None):
     p = parser(__doc__)
-    p.add_argument("--deadline-ms", type=float, default=float(env("FUSION_DEADLINE_MS", "80")),
+    p.add_argument("--deadline-ms", type=float, default=env("FUSION_DEADLINE_MS", 80.0, float),
                    help="fuse a tick this long after its capture even if some views are missing")
     args = add_fusion_args(p).parse_args(argv)
     dome = dome_of(args)

@@ -79,10 +79,10 @@ def main(argv=None):
     p.add_argument("--live", action="store_true", default=env("LIVE", "") == "1",
                    help="serve a live Foxglove WebSocket view (env MAOPOSE_LIVE=1)")
     p.add_argument("--live-host", default=env("LIVE_HOST", "127.0.0.1"))
-    p.add_argument("--live-port", type=int, default=int(env("LIVE_PORT", "8765")))
-    p.add_argument("--chunk-size-kb", type=int, default=int(env("RECORD_CHUNK_KB", "1024")),
+    p.add_argument("--live-port", type=int, default=env("LIVE_PORT", 8765, int))
+    p.add_argument("--chunk-size-kb", type=int, default=env("RECORD_CHUNK_KB", 1024, int),
                    help="MCAP chunk size: what a killed recorder can lose at most")
-    p.add_argument("--nice", type=int, default=int(env("RECORDER_NICE", "10")),
+    p.add_argument("--nice", type=int, default=env("RECORDER_NICE", 10, int),
                    help="lower this process's CPU priority: the pipeline's deadlines come first, the recorder has a queue")
     p.add_argument("--queue-limit", type=int, default=50000, help="messages waiting to be written before drops")
     args = p.parse_args(argv)

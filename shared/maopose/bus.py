@@ -25,8 +25,24 @@ from .realtime import run_realtime
 from .telemetry import Telemetry
 
 
-def env(name, default=None):
-    return os.environ.get(f"MAOPOSE_{name}", default)
+def id_list(text):
+    """'0,1,2' -> [0, 1, 2]: the cameras or agents one process serves."""
+    return [int(a) for a in text.split(",") if a.strip()]
+
+
+_EXPECTED = {int: "an integer", float: "a number", id_list: "integers separated by commas, e.g. 0,1,2"}
+
+
+def env(name, default=None, convert=None):
+    """MAOPOSE_<name>, or `default` where it is unset; `convert` (int, float, id_list) reads the text,
+    and text it cannot read is refused in one line that names the variable."""
+    text = os.environ.get(f"MAOPOSE_{name}")
+    if text is None or convert is None:
+        return default if text is None else text
+    try:
+        return convert(text)
+    except ValueError:
+        raise InputError(f"MAOPOSE_{name}={text!r}: expected {_EXPECTED[convert]}") from None
 
 
 def add_bus_args(parser):
@@ -40,10 +56,10 @@ def add_bus_args(parser):
                    help="comma-separated endpoints to listen on (env MAOPOSE_ZENOH_LISTEN)")
     g.add_argument("--zenoh-config", default=env("ZENOH_CONFIG"), help="a zenoh JSON5 config file (env MAOPOSE_ZENOH_CONFIG)")
     g.add_argument("--prefix", default=env("PREFIX", DEFAULT_PREFIX), help="key prefix (env MAOPOSE_PREFIX)")
-    g.add_argument("--metrics-port", type=int, default=int(env("METRICS_PORT", "-1")),
+    g.add_argument("--metrics-port", type=int, default=env("METRICS_PORT", -1, int),
                    help="serve Prometheus metrics on this port; 0 picks one, -1 none (env MAOPOSE_METRICS_PORT)")
     g.add_argument("--log-level", default=env("LOG_LEVEL", "INFO"))
-    g.add_argument("--rt-priority", type=int, default=int(env("RT_PRIORITY", "0")),
+    g.add_argument("--rt-priority", type=int, default=env("RT_PRIORITY", 0, int),
                    help="run under SCHED_FIFO at this priority, 1-99 (needs CAP_SYS_NICE); 0: the normal "
                         "scheduler (env MAOPOSE_RT_PRIORITY)")
     return parser

@@ -413,8 +413,8 @@ def build_parser():
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
-    try:
+    try:  # the parser too: a flag's default may come from a bad MAOPOSE_* variable
+        args = build_parser().parse_args(argv)
         return args.func(args)
     except InputError as exc:
         sys.stderr.write(f"maopose: error: {exc}\n")

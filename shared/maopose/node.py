@@ -15,14 +15,14 @@ DEFAULT_SCENE_FRAMES = 200
 def add_scene_args(parser):
     g = parser.add_argument_group("scene")
     g.add_argument("--scene", default=env("SCENE", "mafia"), help=SCENE_HELP)
-    g.add_argument("--people", type=int, default=int(env("PEOPLE", "0")) or None, help="override the scene's people")
-    g.add_argument("--frames", type=int, default=int(env("FRAMES", str(DEFAULT_SCENE_FRAMES))),
+    g.add_argument("--people", type=int, default=env("PEOPLE", 0, int) or None, help="override the scene's people")
+    g.add_argument("--frames", type=int, default=env("FRAMES", DEFAULT_SCENE_FRAMES, int),
                    help="frames of the scene (ticks past the end play it backwards and forwards again)")
-    g.add_argument("--seed", type=int, default=int(env("SEED", "0")), help="the scene `maopose eval --seed-base N` runs")
-    g.add_argument("--fps", type=float, default=float(env("FPS", "10")), help="rate the scene is sampled at")
+    g.add_argument("--seed", type=int, default=env("SEED", 0, int), help="the scene `maopose eval --seed-base N` runs")
+    g.add_argument("--fps", type=float, default=env("FPS", 10.0, float), help="rate the scene is sampled at")
     g.add_argument("--dome", default=env("DOME", "hd"), help="hd | vga | WxH synthetic")
     g.add_argument("--calibration", default=env("CALIBRATION"), help="Panoptic calibration JSON")
-    g.add_argument("--cameras", type=int, default=int(env("CAMERAS", "5")), help="number of moving cameras")
+    g.add_argument("--cameras", type=int, default=env("CAMERAS", 5, int), help="number of moving cameras")
     add_detector_arg(g)
     return parser
 
