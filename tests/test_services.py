@@ -356,16 +356,20 @@ def test_low_latency_holds_the_pm_qos_request_for_the_run_and_says_when_it_canno
         pass
 
 
-@pytest.mark.parametrize("service, variable, expected", [
+@pytest.mark.parametrize("command, variable, expected", [
     ("world", "MAOPOSE_CAMERAS=five", "world: error: MAOPOSE_CAMERAS='five': expected an integer"),
     ("backbone", "MAOPOSE_BACKBONE_CAMERAS=0;1", "backbone: error: MAOPOSE_BACKBONE_CAMERAS='0;1': expected "
                                                  "integers separated by commas, e.g. 0,1,2"),
     ("fusion", "MAOPOSE_FUSION_DEADLINE_MS=80ms", "fusion: error: MAOPOSE_FUSION_DEADLINE_MS='80ms': expected a number"),
+    ("agent --agent 7", "", "agent: error: --agent 7: expected an agent id from 0 to 4 (--cameras 5)"),
+    ("recorder --out /proc/session.mcap", "", "recorder: error: /proc/session.mcap: cannot write the session there "
+                                              "(No such file or directory); expected a path in a writable directory"),
 ])
-def test_a_service_refuses_a_bad_environment_variable_in_one_line(service, variable, expected):
-    name, value = variable.split("=", 1)
-    bad = subprocess.run([sys.executable, "-m", f"services.{service}"], capture_output=True, text=True, timeout=60,
-                         env=dict(os.environ, **{name: value}))
+def test_a_service_refuses_bad_input_in_one_line(command, variable, expected):
+    service, *args = command.split()
+    name, _, value = variable.partition("=")
+    bad = subprocess.run([sys.executable, "-m", f"services.{service}", *args], capture_output=True, text=True,
+                         timeout=60, env=dict(os.environ, **({name: value} if name else {})))
     assert bad.returncode == 2 and bad.stderr.strip().splitlines() == [expected]
 
 

@@ -18,6 +18,7 @@ import torch
 from maopose.backbones import backend_options, make_backend
 from maopose.backbones.worker import BATCH_WAIT_S, BackboneWorker
 from maopose.bus import Bus, env, id_list, run_service, stop_event
+from maopose.errors import InputError
 from maopose.node import dome_of, parser
 from maopose.policy.camera_agent import CameraAgent, Encoder
 from maopose.policy.planner import load_planner
@@ -141,6 +142,10 @@ def main(argv=None):
                         "(env MAOPOSE_AGENT_BACKBONE)")
     args = p.parse_args(argv)
     ids = args.agent or env("AGENT", [0], id_list)
+    outside = [i for i in ids if not 0 <= i < args.cameras]
+    if outside:
+        raise InputError(f"--agent {outside[0]}: expected an agent id from 0 to {args.cameras - 1} "
+                         f"(--cameras {args.cameras})")
     torch.set_num_threads(1)  # many small processes share the cores; one thread each is fastest
     dome = dome_of(args)
     planner = load_planner(args.policy)

@@ -55,7 +55,11 @@ class SessionWriter:
 
     def __init__(self, path, metadata, chunk_size=CHUNK_SIZE):
         self.path = Path(path)
-        self.file = open(self.path, "wb")
+        try:
+            self.file = open(self.path, "wb")
+        except OSError as exc:
+            raise InputError(f"{self.path}: cannot write the session there ({exc.strerror or exc}); expected a "
+                             "path in a writable directory") from None
         self.writer = Writer(self.file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.schemas, self.channels = {}, {}
         self.messages = 0
