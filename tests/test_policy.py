@@ -169,6 +169,11 @@ def _tiny(tmp_path, **kw):
 
 
 def test_training_writes_a_checkpoint_and_a_log_and_resumes(tmp_path):
+    with pytest.raises(InputError, match=r"--resume: .*m\.pt\.last not found, so there is nothing to continue"):
+        train(_tiny(tmp_path, resume=True))
+    from maopose.train import actor
+    with pytest.raises(InputError, match="--resume: ACTOR's training keeps no state"):
+        actor.train(_tiny(tmp_path, variant="actor", resume=True, out=str(tmp_path / "a.pt")))
     best = train(_tiny(tmp_path), command="maopose train")
     assert math.isfinite(best)
     doc = torch.load(tmp_path / "m.pt", weights_only=False)

@@ -60,6 +60,9 @@ def train(args, command=None):
     """Train ACTOR for `args.cameras` views on `args.scene` (train/args.py's Args; variant 'actor')."""
     if args.init:
         raise InputError(f"--init {args.init}: ACTOR trains from scratch; --init is for the camera-agent variants")
+    if args.resume:
+        raise InputError("--resume: ACTOR's training keeps no state to continue from (no <out>.last); train it "
+                         "without --resume")
     if args.imitate_rounds:
         raise InputError(f"--imitate-rounds {args.imitate_rounds}: ACTOR trains from scratch; imitation of Greedy "
                          "is for the camera-agent variants")

@@ -106,6 +106,9 @@ def train(args, command=None):
     out = Path(args.out)
     log_path = Path(args.log) if args.log else out.with_suffix(".csv")
     last_path = out.with_suffix(out.suffix + ".last")
+    if args.resume and not last_path.exists():
+        raise InputError(f"--resume: {last_path} not found, so there is nothing to continue; leave --resume out "
+                         "to start afresh")
 
     initial = None
     if args.init:  # its concentrations too, so that fine-tuning starts from its behaviour
@@ -137,7 +140,7 @@ def train(args, command=None):
 
     optimizer = torch.optim.Adam(agents.parameters(), lr=args.learning_rate)
     start, best, elapsed_before = 0, math.inf, 0.0
-    if args.resume and last_path.exists():
+    if args.resume:
         loaded, doc = checkpoint.load(last_path)
         agents.load_state_dict(loaded.state_dict())
         optimizer.load_state_dict(doc["optimizer"])
