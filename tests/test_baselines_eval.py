@@ -130,6 +130,9 @@ def test_eval_on_real_panoptic_frames(poses_dir, tmp_path):
     (["eval", "--detector", "hidden_confidence=0.3", "--frames", "2"], "expected LO:HI"),
     (["eval", "--detector", "outlier_prob=-1", "--frames", "2"], "expected one number >= 0"),
     (["up", "--policy", "greedy", "--onboard-backbone"], "--onboard-backbone: policy greedy plans in the coordinator"),
+    (["report", "--models", "/nonexistent/models"], "--models /nonexistent/models: not a directory"),
+    (["bench", "consensus", "--repeats", "0"], "--repeats 0: expected at least 1"),
+    (["train", "--resume", "--out", "/nonexistent/m.pt"], "--resume: /nonexistent/m.pt.last not found"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle):
     r = _maopose(*args)

@@ -225,6 +225,8 @@ def _add_stack_args(p):
 def _cmd_bench(args):
     from . import bench
 
+    if args.repeats < 1:
+        raise InputError(f"--repeats {args.repeats}: expected at least 1")
     result = bench.run(args.what, args)
     text = json.dumps(result, indent=2)
     if args.json:

@@ -6,8 +6,10 @@ ultimatum and haggling are never trained on at all, as in the paper.
 
 import json
 import re
+import sys
 from pathlib import Path
 
+from .errors import InputError
 from .evaluate import EvalSettings, evaluate, plot
 
 BASELINES = ("random", "anglespread", "fixed", "greedy")
@@ -63,7 +65,13 @@ def build(make_planner, models_dir="models", out="RESULTS.md", plots_dir="docs/r
           seeds=5, jobs=2, progress=None, command=None, sweep=None):
     """RESULTS.md for `cameras`, and a table of MAO-Pose against the baselines for each count in `sweep`
     (default: every other count with a shipped maopose-<N>cam.pt)."""
+    if not Path(models_dir).is_dir():
+        raise InputError(f"--models {models_dir}: not a directory; expected the folder of <variant>-<N>cam.pt "
+                         "checkpoints (models/)")
     learned, prophet = checkpoints(models_dir, cameras)
+    if not learned:
+        sys.stderr.write(f"maopose: warning: no <variant>-{cameras}cam.pt in {models_dir}: the tables hold the "
+                         "baselines only\n")
     policies = tuple(learned.values()) + BASELINES
     plots_dir = Path(plots_dir)
     plots_dir.mkdir(parents=True, exist_ok=True)
