@@ -154,6 +154,18 @@ def test_fusion_on_the_recorded_2d_poses_gives_the_recorded_3d_poses(recorded):
     assert json.loads(out.stdout)["max_abs_diff_mm"] == 0.0
 
 
+def test_inspect_renders_a_tick_and_refuses_one_the_session_does_not_hold(recorded, tmp_path, capsys):
+    from maopose.cli import main
+    path = recorded[0]
+    assert main(["inspect", str(path), "--render", str(tmp_path / "tick.png")]) == 0
+    assert f"drew tick {FRAMES // 2} to" in capsys.readouterr().err  # the middle one
+    assert (tmp_path / "tick.png").stat().st_size > 20_000
+    assert main(["inspect", str(path), "--render", str(tmp_path / "late.png"), "--tick", "999"]) == 2
+    assert f"--tick 999: {path} has ticks 0-{FRAMES - 1} to draw" in capsys.readouterr().err
+    assert main(["inspect", str(path), "--render", "/nonexistent/tick.png"]) == 2
+    assert "--render /nonexistent/tick.png: cannot write it" in capsys.readouterr().err
+
+
 def test_replay_puts_every_message_back_on_the_bus_in_order_and_on_time(recorded, tmp_path):
     path, _, _ = recorded
     raw = [m for m in Session(path).messages() if m.encoding == "msgpack"]

@@ -4,6 +4,7 @@ in 3D (what Foxglove's 3D panel shows), and MPJPE over the whole session."""
 import numpy as np
 
 from ..dome import from_spec
+from ..errors import InputError
 from ..keys import Keys
 from ..schema import BadMessage, decode, joints_from_wire
 from ..skeleton import BONES
@@ -35,6 +36,9 @@ def render_session(path, out_png, tick=None):
     ticks = sorted(set(wanted["pose3d"]) & set(wanted["frame"]))
     if not ticks:
         raise SessionError(f"{path}: no tick with both frames and 3D poses to draw")
+    if tick is not None and not ticks[0] <= tick <= ticks[-1]:
+        raise InputError(f"--tick {tick}: {path} has ticks {ticks[0]}-{ticks[-1]} to draw")
+    # a tick the session lost (no frames or no 3D poses) is drawn as the nearest one it has
     tick = ticks[len(ticks) // 2] if tick is None else min(ticks, key=lambda t: abs(t - tick))
 
     # the dome's own axes, up as z, metres
@@ -75,6 +79,10 @@ def render_session(path, out_png, tick=None):
     ax2.set_xlabel("tick"), ax2.set_ylabel("MPJPE (mm)")
     ax2.set_title(f"MPJPE over the session ({len(evals)} ticks)")
     fig.tight_layout()
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
+    try:
+        fig.savefig(out_png, dpi=110)
+    except OSError as exc:
+        raise InputError(f"--render {out_png}: cannot write it ({exc.strerror or exc})") from None
+    finally:
+        plt.close(fig)
     return tick
