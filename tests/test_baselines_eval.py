@@ -132,6 +132,9 @@ def test_eval_on_real_panoptic_frames(poses_dir, tmp_path):
     (["up", "--policy", "greedy", "--onboard-backbone"], "--onboard-backbone: policy greedy plans in the coordinator"),
     (["report", "--models", "/nonexistent/models"], "--models /nonexistent/models: not a directory"),
     (["bench", "consensus", "--repeats", "0"], "--repeats 0: expected at least 1"),
+    (["eval", "--frames", "2", "--json", "/nonexistent/eval.json"], "--json /nonexistent/eval.json: /nonexistent is "
+                                                                   "not a writable directory"),
+    (["up", "--frames", "2", "--summary-json", "/nonexistent/up.json"], "--summary-json /nonexistent/up.json"),
     (["train", "--resume", "--out", "/nonexistent/m.pt"], "--resume: /nonexistent/m.pt.last not found"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle):

@@ -163,7 +163,7 @@ def test_inspect_renders_a_tick_and_refuses_one_the_session_does_not_hold(record
     assert main(["inspect", str(path), "--render", str(tmp_path / "late.png"), "--tick", "999"]) == 2
     assert f"--tick 999: {path} has ticks 0-{FRAMES - 1} to draw" in capsys.readouterr().err
     assert main(["inspect", str(path), "--render", "/nonexistent/tick.png"]) == 2
-    assert "--render /nonexistent/tick.png: cannot write it" in capsys.readouterr().err
+    assert "--render /nonexistent/tick.png: /nonexistent is not a writable directory" in capsys.readouterr().err
 
 
 def test_replay_puts_every_message_back_on_the_bus_in_order_and_on_time(recorded, tmp_path):

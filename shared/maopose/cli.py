@@ -6,7 +6,7 @@ import json
 import os
 import sys
 
-from .errors import InputError
+from .errors import InputError, check_writable
 from .fusion import TRIANGULATION_METHODS
 from .world.detector import DETECTOR_HELP
 from .world.scenes import SCENE_HELP
@@ -42,6 +42,8 @@ def _cmd_eval(args):
                             fusion=FusionConfig(method=args.triangulation))
     if args.frames < 1 or args.seeds < 1:
         raise InputError("--frames and --seeds must be at least 1")
+    for flag in ("json", "markdown", "plot"):
+        check_writable(f"--{flag}", getattr(args, flag))
     total = len(settings.policies) * len(settings.cameras) * settings.seeds
     with tqdm(total=total, desc="episodes", disable=args.quiet or None, file=sys.stderr) as bar:
         episodes, rows = evaluate(settings, make_planner, jobs=args.jobs, progress=bar)
@@ -99,6 +101,7 @@ def _cmd_report(args):
     from . import report
     from .train.args import command_line
 
+    check_writable("--out", args.out)  # after half an hour of evaluation, not to be lost
     with tqdm(desc="episodes", file=sys.stderr, disable=args.quiet or None) as bar:
         report.build(make_planner, args.models, args.out, args.plots, args.cameras, args.frames, args.seeds,
                      args.jobs, bar, command_line(), args.sweep)
@@ -128,6 +131,7 @@ def _cmd_up(args):
     from .bus import stop_event
 
     options = _stack_options(args)
+    check_writable("--summary-json", args.summary_json)
     studio = None
     if args.view:  # the live view, in Foxglove Studio served from here
         from .record.studio import StudioServer
@@ -227,6 +231,7 @@ def _cmd_bench(args):
 
     if args.repeats < 1:
         raise InputError(f"--repeats {args.repeats}: expected at least 1")
+    check_writable("--out", args.out)
     result = bench.run(args.what, args)
     text = json.dumps(result, indent=2)
     if args.json:
@@ -242,6 +247,7 @@ def _cmd_bench(args):
 def _cmd_inspect(args):
     from .record.inspect import format_summary, inspect_session
 
+    check_writable("--render", args.render)
     summary = inspect_session(args.file)
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
     if args.render:
@@ -284,6 +290,7 @@ def _cmd_view(args):
 
     if (args.file is None) == (args.live is None):
         raise InputError("view: expected a session file or --live ws://HOST:PORT, one of the two")
+    check_writable("--png", args.png)
     summary, time_ns = None, None
     if args.live:
         if not args.live.startswith(("ws://", "wss://")) or args.at is not None:

@@ -1,5 +1,18 @@
 """The one exception type for bad user input; the CLI prints it as one line and exits 2."""
 
+import os
+from pathlib import Path
+
 
 class InputError(ValueError):
     """Bad input from a user: a file, a field, a flag. The message says what, where and what was expected."""
+
+
+def check_writable(flag, path):
+    """Refuse, before any work, an output file whose folder is missing or read-only (a run of
+    minutes would otherwise end in a traceback and lose what it measured)."""
+    if path is None:
+        return
+    folder = Path(path).resolve().parent
+    if not folder.is_dir() or not os.access(folder, os.W_OK):
+        raise InputError(f"{flag} {path}: {folder} is not a writable directory")

@@ -23,7 +23,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, check_writable
 from .realtime import check_realtime, cpus_awake
 
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
@@ -354,10 +354,7 @@ def validate(options, policy):
         raise InputError(f"--rate {options.rate}: expected ticks per second >= 0 (0: free-running)")
     if options.log_dir and Path(options.log_dir).exists() and not Path(options.log_dir).is_dir():
         raise InputError(f"--log-dir {options.log_dir}: exists and is not a directory")
-    if options.record:
-        folder = Path(options.record).resolve().parent
-        if not folder.is_dir() or not os.access(folder, os.W_OK):
-            raise InputError(f"--record {options.record}: {folder} is not a writable directory")
+    check_writable("--record", options.record)
     if options.cameras_per_backbone < 1:
         raise InputError(f"--cameras-per-backbone {options.cameras_per_backbone}: expected at least 1")
     if options.agents_per_process < 1:

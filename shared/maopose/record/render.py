@@ -79,10 +79,6 @@ def render_session(path, out_png, tick=None):
     ax2.set_xlabel("tick"), ax2.set_ylabel("MPJPE (mm)")
     ax2.set_title(f"MPJPE over the session ({len(evals)} ticks)")
     fig.tight_layout()
-    try:
-        fig.savefig(out_png, dpi=110)
-    except OSError as exc:
-        raise InputError(f"--render {out_png}: cannot write it ({exc.strerror or exc})") from None
-    finally:
-        plt.close(fig)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
     return tick
