@@ -1,4 +1,5 @@
-"""The one exception type for bad user input; the CLI prints it as one line and exits 2."""
+"""The one exception type for bad user input (the CLI prints it as one line and exits 2), and the
+check of an output path before the work that fills it."""
 
 import os
 from pathlib import Path
