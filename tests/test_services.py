@@ -35,7 +35,10 @@ def parity_options(policy, frames):
 @pytest.mark.parametrize("policy, frames", [("random", 15), ("greedy", 8), (SHIPPED, 12)])
 def test_distributed_run_has_the_paths_and_mpjpe_of_maopose_eval(policy, frames):
     options = parity_options(policy, frames)
-    summary, stack = run(options)
+    status = []
+    summary, stack = run(options, status=status.append)
+    ready = 2 + 5 * (2 if policy == SHIPPED else 1)  # world, fusion, a backbone (and an agent) per camera
+    assert status[0].startswith("waiting for the first tick: ") and f" of {ready} ready" in status[0], status[0]
     assert summary["ticks"] == frames and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
     assert not stack.killed, f"{stack.killed} did not end on SIGTERM"
     parity = check_parity(options, summary)

@@ -117,14 +117,17 @@ def percentiles_ms(values_s):
 class Monitor:
     """What `maopose up` reads off the bus: commits, 3D poses, MPJPE and each stage's timing."""
 
-    def __init__(self, bus):
+    def __init__(self, bus, expected_tokens=None):
+        """`expected_tokens`: the liveliness tokens of a whole stack (world, fusion, a backbone per
+        camera, an agent per camera where agents plan), for the status line while it starts."""
+        self.expected_tokens = expected_tokens
         self.lock = threading.Lock()
         self.commits, self.evals, self.pose3d = {}, {}, {}
         self.stage_s = {s: [] for s in STAGES}
         self.first_tick_at = None
         self.joined = {}     # (service, id) -> monotonic times its liveliness token appeared
         k = bus.keys
-        for service in ("agent", "backbone"):
+        for service in ("agent", "backbone", "world", "fusion"):
             bus.watch_alive(service, self._presence(service))
         bus.subscribe(k.commit, "commit", self._on_commit)
         bus.subscribe(k.eval, "eval", lambda key, m: self._put(self.evals, m["tick"], m["mpjpe_mm"]))
@@ -208,8 +211,11 @@ class Monitor:
             mpjpe = [self.evals[t] for t in sorted(self.evals)[-50:]]
             fallbacks = sum(len(c["fallbacks"]) for c in self.commits.values())
             misses = sum(bool(c["deadline_missed"]) for c in self.commits.values())
-        if not commits:
-            return "waiting for the first tick ..."
+            up = len(self.joined)
+        if not commits:  # the start takes seconds on few cores (each agent process imports torch)
+            ready = f": {up} of {self.expected_tokens} ready (world, fusion, each camera's backbone and agent)" \
+                if self.expected_tokens else ""
+            return f"waiting for the first tick{ready} ..."
         e2e = percentiles_ms([(c["commit_ns"] - c["capture_ns"]) / 1e9 for c in commits])
         span = (commits[-1]["commit_ns"] - commits[0]["commit_ns"]) / 1e9
         rate = (len(commits) - 1) / span if span > 0 else 0.0
@@ -395,7 +401,7 @@ def _run(options, policy, dome, learned, status, stop, on_start):
     args = SimpleNamespace(log_level="WARNING", prefix=options.prefix, metrics_port=-1, mode="router",
                            connect="", listen=stack.endpoint, zenoh_config=None)
     bus = Bus("up", 0, args, tx_queue=16)  # the router forwards every burst of every service
-    monitor = Monitor(bus)
+    monitor = Monitor(bus, expected_tokens=2 + options.cameras * (2 if learned else 1))
     stop = stop or threading.Event()
     try:
         if options.record or options.live:  # the recorder first, so that the file holds every tick
