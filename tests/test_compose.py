@@ -369,21 +369,18 @@ def start_host(compose, host, machine, folder):
     return procs
 
 
-def start_prometheus(compose, machine, elsewhere, folder):
-    """Prometheus on `machine` with deploy/prometheus.yml's targets as DEPLOY.md says: the services
-    of this host on it, those in `elsewhere` at HOST_B. Returns the process and its port."""
+def start_prometheus(target, listen, folder, prefix=()):
+    """A real Prometheus with deploy/prometheus.yml's jobs, scraping every second, each service at
+    `target(service)` (host:port), serving its API on `listen` (host:port)."""
     config = json.loads(json.dumps(PROMETHEUS_YML))
     config["global"]["scrape_interval"] = "1s"
     for job in config["scrape_configs"]:
         for sc in job["static_configs"]:
-            sc["targets"] = [f"{'HOST_B' if t.split(':')[0] in elsewhere else '127.0.0.1'}:"
-                             f"{published_port(compose['services'][t.split(':')[0]])}" for t in sc["targets"]]
+            sc["targets"] = [target(t.split(":")[0]) for t in sc["targets"]]
     (folder / "prometheus.yml").write_text(yaml.safe_dump(config))
-    port = published_port(compose["services"]["prometheus"])
-    proc = subprocess.Popen([*machine["prefix"], prometheus_binary(), f"--config.file={folder / 'prometheus.yml'}",
-                             f"--storage.tsdb.path={folder / 'data'}", f"--web.listen-address=0.0.0.0:{port}"],
+    return subprocess.Popen([*prefix, prometheus_binary(), f"--config.file={folder / 'prometheus.yml'}",
+                             f"--storage.tsdb.path={folder / 'data'}", f"--web.listen-address={listen}"],
                             stdout=open(folder / "prometheus.log", "wb"), stderr=subprocess.STDOUT)
-    return proc, port
 
 
 CUTS_S = [float(c) for c in os.environ.get("MAOPOSE_TEST_CUTS_S", "1,5").split(",")]
@@ -417,7 +414,11 @@ def test_the_documented_two_host_deployment_ticks_and_survives_a_cut_cable(block
         try:
             for host, machine in zip(hosts, machines):
                 procs.update(start_host(compose, host, machine, tmp_path))
-            procs["prometheus"], prometheus_port = start_prometheus(compose, a, set(hosts[1]["services"]), tmp_path)
+            # Prometheus on A, its targets as the docs say: A's services on A, B's at HOST_B
+            on_b, prometheus_port = set(hosts[1]["services"]), published_port(compose["services"]["prometheus"])
+            procs["prometheus"] = start_prometheus(
+                lambda name: f"{'HOST_B' if name in on_b else '127.0.0.1'}:{published_port(compose['services'][name])}",
+                f"0.0.0.0:{prometheus_port}", tmp_path, a["prefix"])
             # this process watches the commits from the LAN, as a client of A's router
             client_file = local_copy("deploy/zenoh/client-tls.json5", tmp_path, tmp_path) if over == "tls" else None
             watcher = open_when_up(zenoh_config("client", connect=f"{over}/{a['address']}:7447", path=client_file))
@@ -534,18 +535,10 @@ def test_every_metric_the_dashboard_reads_is_served(compose_stack):
 
 def test_a_real_prometheus_scrapes_every_service_and_answers_the_dashboard(compose_stack, tmp_path):
     ports = compose_stack["ports"]
-    config = json.loads(json.dumps(PROMETHEUS_YML))
-    config["global"]["scrape_interval"] = "1s"
-    for job in config["scrape_configs"]:
-        for sc in job["static_configs"]:
-            sc["targets"] = [f"127.0.0.1:{ports[t.split(':')[0]]}" for t in sc["targets"]]
-    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(config))
     web = free_port(taken=set(ports.values()))
     # a bad message, so that the dashboard's bad-message panel has a series to show
     compose_stack["router"].put("maopose/commit", msgpack.packb({"v": 99}))
-    proc = subprocess.Popen([prometheus_binary(), f"--config.file={tmp_path / 'prometheus.yml'}",
-                             f"--storage.tsdb.path={tmp_path / 'data'}", f"--web.listen-address=127.0.0.1:{web}"],
-                            stdout=open(tmp_path / "prometheus.log", "wb"), stderr=subprocess.STDOUT)
+    proc = start_prometheus(lambda name: f"127.0.0.1:{ports[name]}", f"127.0.0.1:{web}", tmp_path)
     try:
         up = targets_up(web, len(ports))
         assert len(up) == len(ports) and set(up.values()) == {"1"}, up

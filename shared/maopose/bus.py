@@ -37,8 +37,10 @@ def env(name, default=None, convert=None):
     """MAOPOSE_<name>, or `default` where it is unset; `convert` (int, float, id_list) reads the text,
     and text it cannot read is refused in one line that names the variable."""
     text = os.environ.get(f"MAOPOSE_{name}")
-    if text is None or convert is None:
-        return default if text is None else text
+    if text is None:
+        return default
+    if convert is None:
+        return text
     try:
         return convert(text)
     except ValueError:

@@ -43,8 +43,8 @@ def parser(description):
 
 
 def settings_of(args):
-    # here, not at the top: the evaluation pulls in fusion and scipy.optimize (0.7 s), which the
-    # backbone and agent processes, that never build a world, would import at every start
+    # here, not at the top: the evaluation pulls in fusion and scipy.optimize (0.7 s), which a
+    # backbone process, that never builds a world, would import at every start
     from .evaluate import EvalSettings
 
     return EvalSettings(scene=args.scene, cameras=(args.cameras,), frames=args.frames, seeds=1, seed_base=args.seed,
