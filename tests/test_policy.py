@@ -94,7 +94,7 @@ def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet):
         p.data.normal_(0, 0.3)
     with torch.no_grad():
         expected, _, _ = agents.act(obs, env.viewpoints, hd_dome, env.local_bin, (5.0, 5.0), sample=False)
-    cams = [CameraAgent(agents, i, hd_dome, (5.0, 5.0)) for i in range(3)]
+    cams = [CameraAgent(agents.weights(i), i, hd_dome, (5.0, 5.0)) for i in range(3)]
     for i, cam in enumerate(cams):
         cam.ingest(0, obs.feature[0, i], obs.n1[0, i], env.viewpoints[0, i], first=bool(obs.n2[0, i]))
         with torch.no_grad():
@@ -122,19 +122,19 @@ def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet):
                                                ((21, 14, 24), "elu"), ((21, 14, 24), "leaky_relu")])
 def test_the_numpy_encoder_is_the_network_s(shape, activation):
     from maopose.policy.camera_agent import Encoder
-    from maopose.policy.networks import PolicyNet
 
     torch.manual_seed(0)
-    nets = [PolicyNet(shape, (9, 5), 1.0, activation=activation) for _ in range(3)]  # three agents' own weights
+    agents = Agents(3, shape, (9, 5), 1.0, activation=activation)  # three agents' own weights
     features = torch.rand((3, *shape)).half()
     with torch.no_grad():
-        expected = np.stack([net.encode(f[None].float()).numpy() for net, f in zip(nets, features)])
+        expected = np.stack([agents.net(i).encode(f[None].float()).numpy() for i, f in enumerate(features)])
     assert expected.shape == (3, 1, 4 * (shape[1] // 2) * (shape[2] // 2)) and expected.max() > 0
     assert (expected < 0).any() == (activation != "relu")  # the negative side is what differs
-    together = Encoder([net.encoder for net in nets])(features.numpy())
+    weights = [agents.weights(i) for i in range(3)]
+    together = Encoder(weights)(features.numpy())
     np.testing.assert_allclose(together, expected, rtol=1e-5, atol=1e-6)
-    for net, f, z in zip(nets, features, together):  # each agent alone: the same values, bit for bit
-        np.testing.assert_array_equal(Encoder([net.encoder])(f[None].numpy())[0], z)
+    for w, f, z in zip(weights, features, together):  # each agent alone: the same values, bit for bit
+        np.testing.assert_array_equal(Encoder([w])(f[None].numpy())[0], z)
 
 
 def test_checkpoints_round_trip_and_refuse_what_does_not_fit(hd_dome, tmp_path):
@@ -159,6 +159,47 @@ def test_checkpoints_round_trip_and_refuse_what_does_not_fit(hd_dome, tmp_path):
     checkpoint.save(tmp_path / "new.pt", agents, dict(meta, encoder_activation="gelu"))
     with pytest.raises(InputError, match="new.pt: encoder activation 'gelu': expected one of relu"):
         checkpoint.load(tmp_path / "new.pt")
+
+
+def test_checkpoints_read_without_torch_as_torch_reads_them(hd_dome, tmp_path):
+    """checkpoint.read (numpy, what the agent and coordinator processes use) against torch.load: every
+    shipped checkpoint and one with an optimizer's state; then the planner refuses weights that do not
+    fit, and the services' imports stay without torch."""
+    from pathlib import Path
+
+    from maopose.policy.planner import load_planner
+
+    shipped = sorted(Path("models").glob("*.pt"))
+    agents = _agents(hd_dome)
+    optimizer = torch.optim.Adam(agents.parameters())
+    agents.net(0).head(torch.ones(1, agents.net(0).state_size)).sum().backward()
+    optimizer.step()
+    meta = {"variant": "maopose", "cameras": 3, "feature_shape": list(features.feature_shape().as_tuple()),
+            "grid_hw": [hd_dome.grid_h, hd_dome.grid_w], "elevation_span_rad": 1.0, "shared": False,
+            "hidden": 256, "kappa": [4.0, 4.0]}
+    checkpoint.save(tmp_path / "m.pt", agents, meta, optimizer, 7)
+    assert len(shipped) >= 20
+    for path in shipped + [tmp_path / "m.pt"]:
+        ours, theirs = checkpoint.read(path), torch.load(path, weights_only=False)
+        assert ours["meta"] == theirs["meta"] and list(ours["state_dict"]) == list(theirs["state_dict"])
+        for key, tensor in theirs["state_dict"].items():
+            assert ours["state_dict"][key].dtype == np.float32
+            np.testing.assert_array_equal(ours["state_dict"][key], tensor.numpy())
+    state, expected = ours["optimizer"]["state"], theirs["optimizer"]["state"]
+    assert ours["iteration"] == 7 and sorted(state) == sorted(expected) and len(expected) == 6  # the head's
+    for k in expected:
+        for name, tensor in expected[k].items():
+            np.testing.assert_array_equal(state[k][name], tensor.numpy())
+
+    checkpoint.save(tmp_path / "wrong.pt", agents, dict(meta, feature_shape=[5, 9, 11]))
+    with pytest.raises(InputError, match="wrong.pt: weights do not fit the network"):
+        load_planner(tmp_path / "wrong.pt")
+    with pytest.raises(InputError, match="wrong.pt: weights do not fit the network"):
+        checkpoint.load(tmp_path / "wrong.pt")
+    code = ("import sys, services.agent.__main__, services.coordinator.__main__, maopose.stack; "
+            "from maopose.policy.planner import load_planner; load_planner('models/maopose-prophet-5cam.pt'); "
+            "print('torch' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "False\n"
 
 
 def _tiny(tmp_path, **kw):
@@ -324,6 +365,7 @@ def test_training_records_the_encoder_activation_and_the_agent_service_runs_it(t
     import maopose.train.actor as actor_mod
     import maopose.train.reinforce as reinforce_mod
     from maopose.policy.camera_agent import CameraAgent
+    from maopose.policy.planner import load_planner
     from maopose.report import write_model_card
 
     trainer = actor_mod if variant == "actor" else reinforce_mod
@@ -336,7 +378,7 @@ def test_training_records_the_encoder_activation_and_the_agent_service_runs_it(t
     feature = np.random.default_rng(0).random(doc["meta"]["feature_shape"], np.float32)
     with torch.no_grad():
         z = agents.net(0).encode(torch.from_numpy(feature[None])).numpy()
-    cam = CameraAgent(agents, 0, hd_dome, doc["meta"]["kappa"])
+    cam = CameraAgent(load_planner(tmp_path / "m.pt").weights(0), 0, hd_dome, doc["meta"]["kappa"])  # read without torch
     cam.ingest(0, feature, 7, 0, first=True)
     np.testing.assert_allclose(cam.z, z, rtol=1e-5, atol=1e-5)
     write_model_card(tmp_path / "m.pt", {}, "RESULTS.md")

@@ -95,7 +95,7 @@ def two_agents_with_tick_3_encoded(hd_dome):
     planner = load_planner("models/maopose-5cam.pt")
     shape = tuple(planner.meta["feature_shape"])
     bus = SimpleNamespace(telemetry=Telemetry("agent"), keys=Keys(), put=lambda *args, **fields: None)
-    first, second = (AgentService(bus, CameraAgent(planner.agents, i, hd_dome, planner.kappa), shape, hd_dome)
+    first, second = (AgentService(bus, CameraAgent(planner.weights(i), i, hd_dome, planner.kappa), shape, hd_dome)
                      for i in (0, 1))
     feature = np.random.default_rng(0).random(shape).astype(np.float16)
     for service, viewpoint in ((first, 4), (second, 11)):

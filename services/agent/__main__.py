@@ -13,7 +13,6 @@ import threading
 import time
 
 import numpy as np
-import torch
 
 from maopose.backbones import backend_options, make_backend
 from maopose.backbones.worker import BATCH_WAIT_S, BackboneWorker
@@ -146,16 +145,15 @@ def main(argv=None):
     if outside:
         raise InputError(f"--agent {outside[0]}: expected an agent id from 0 to {args.cameras - 1} "
                          f"(--cameras {args.cameras})")
-    torch.set_num_threads(1)  # many small processes share the cores; one thread each is fastest
     dome = dome_of(args)
     planner = load_planner(args.policy)
     planner.check(dome, args.cameras)
     feature_shape = tuple(planner.meta["feature_shape"])
     agents = {}
     for i in ids:
-        agent = CameraAgent(planner.agents, i, dome, planner.kappa, planner.communicate)
+        agent = CameraAgent(planner.weights(i), i, dome, planner.kappa, planner.communicate)
         agents[i] = agent
-    encoders = {tuple(ids): Encoder([agents[i].net.encoder for i in ids])}  # by the agents a tick's features are for
+    encoders = {tuple(ids): Encoder([agents[i].weights for i in ids])}  # by the agents a tick's features are for
     warm_up(encoders[tuple(ids)], [agents[i] for i in ids], feature_shape)
 
     backend = make_backend(args.backbone, **backend_options(args)) if args.backbone else None
@@ -181,7 +179,7 @@ def main(argv=None):
             return
         these = tuple(service.id for service, _ in fit)
         if these not in encoders:
-            encoders[these] = Encoder([agents[i].net.encoder for i in these])
+            encoders[these] = Encoder([agents[i].weights for i in these])
         start = time.perf_counter()
         z = encoders[these](np.stack([m["feature"] for _, m in fit]))
         encoded_s = time.perf_counter() - start

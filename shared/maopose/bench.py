@@ -127,7 +127,7 @@ def bench_consensus(args):
     feature = torch.from_numpy(o.feature[:, 0])
     c1, c2, n1, n2 = (torch.from_numpy(a[:, 0]) for a in (o.c1, o.c2, o.n1, o.n2))
     # the services' and `maopose eval`'s path: one CameraAgent per camera, numpy, float16 features
-    camera_agents = [CameraAgent(agents, i, dome, kappa) for i in range(agents_n)]
+    camera_agents = [CameraAgent(agents.weights(i), i, dome, kappa) for i in range(agents_n)]
     wire = o.feature[0].astype(features.WIRE_DTYPE)
     n_people = features.people_detected(obs.detections)
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from .errors import InputError
 from .evaluate import EvalSettings, evaluate, plot
+from .policy import checkpoint
 
 BASELINES = ("random", "anglespread", "fixed", "greedy")
 LEARNED = ("maopose", "cons", "nocomm", "supervised", "cons-supervised", "actor")
@@ -190,15 +191,13 @@ def _detector_line(detector):
 
 def write_model_card(path, results, results_file):
     """models/<name>.md beside the checkpoint: how it was trained, on what, and how it does."""
-    import torch
-
     path = Path(path)
-    meta = torch.load(path, map_location="cpu", weights_only=False)["meta"]
+    meta = checkpoint.read(path)["meta"]
     train = meta.get("training", {})
     args = train.get("args", {})
     stem = path.stem
     last_path = path.with_suffix(path.suffix + ".last")
-    last = torch.load(last_path, map_location="cpu", weights_only=False)["meta"] if last_path.exists() else None
+    last = checkpoint.read(last_path)["meta"] if last_path.exists() else None
     value = meta.get("best_val_mpjpe_mm", float("nan"))
     best = (f"best validation return {-value:.3f}" if meta["variant"] == "actor"
             else f"best validation MPJPE {value:.2f} mm, with the reconstruction of that commit")

@@ -85,7 +85,7 @@ def default_policy(cameras, dome):
     shipped = SHIPPED_MODELS / f"maopose-{cameras}cam.pt"
     if not shipped.is_file():
         return "random"
-    trained_on = tuple(checkpoint.load(shipped)[1]["meta"]["feature_shape"])
+    trained_on = tuple(checkpoint.read(shipped)["meta"]["feature_shape"])
     fits = trained_on == features.feature_shape(tuple(dome.resolution[0])).as_tuple()
     return f"maopose={shipped}" if fits else "random"
 
@@ -212,7 +212,7 @@ class Monitor:
             fallbacks = sum(len(c["fallbacks"]) for c in self.commits.values())
             misses = sum(bool(c["deadline_missed"]) for c in self.commits.values())
             up = len(self.joined)
-        if not commits:  # the start takes seconds on few cores (each agent process imports torch)
+        if not commits:  # the start takes seconds on few cores (13 processes importing their libraries)
             ready = f": {up} of {self.expected_tokens} ready (world, fusion, each camera's backbone and agent)" \
                 if self.expected_tokens else ""
             return f"waiting for the first tick{ready} ..."

@@ -3,6 +3,7 @@
 import torch
 from torch import nn
 
+from .camera_agent import policy_weights
 from .consensus import consensus_round
 from .networks import PolicyNet, action_distributions
 
@@ -17,6 +18,13 @@ class Agents(nn.Module):
 
     def net(self, i):
         return self.nets[0 if self.shared else i]
+
+    def weights(self, i):
+        """Agent i's network in numpy, as a CameraAgent runs it."""
+        net = self.net(i)
+        meta = {"shared": self.shared, "prophet": net.prophet is not None, "encoder_activation": net.activation,
+                "elevation_span_rad": net.elevation_span}
+        return policy_weights({k: v.detach().numpy() for k, v in self.state_dict().items()}, meta, i)
 
     def encode(self, feature):
         """(B, N, C, H, W) -> list of N embeddings (B, Z): the heavy part, done before Consensus."""

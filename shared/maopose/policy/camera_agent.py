@@ -9,30 +9,64 @@ The encoding runs in numpy too (`Encoder`): 0.45 ms in a process woken from idle
 All of the first layer but C1's part is computed at the encoding, and from the head's output on
 the plan works in plain floats: in a process whose caches went cold since the last tick, each
 numpy call on an array of one costs 10-30 us.
+Nothing here imports torch: with checkpoint.read, an agent process starts without its 2 s import.
 """
 
 import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from scipy.special import i0e
-from torch import nn
 
+from ..errors import InputError
 from .consensus import heard_c1
 
+def _elu(x):
+    return np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
 
-def _numpy_activation(module):
-    """The numpy form of the encoder's torch activation module (float32 in, float32 out)."""
-    if isinstance(module, nn.ReLU):
-        return lambda x: np.maximum(x, 0.0)
-    if isinstance(module, nn.LeakyReLU):
-        slope = np.float32(module.negative_slope)
-        return lambda x: np.maximum(x, slope * x)
-    if isinstance(module, nn.ELU):
-        alpha = np.float32(module.alpha)
-        return lambda x: np.where(x > 0, x, alpha * np.expm1(np.minimum(x, 0.0)))
-    raise ValueError(f"no numpy form of the encoder activation {type(module).__name__}")
+
+# the encoder activations of networks.ENCODER_ACTIVATIONS, as networks builds them (torch's defaults)
+_ACTIVATIONS = {"relu": lambda x: np.maximum(x, 0.0), "leaky_relu": lambda x: np.maximum(x, np.float32(0.01) * x),
+                "elu": _elu}
+
+
+@dataclass
+class PolicyWeights:
+    """One PolicyNet's weights in numpy, as CameraAgent runs them."""
+    convs: list             # the encoder's two convolutions: (weight (out, in, 3, 3), bias (out,))
+    head: list              # the head's three linear layers: (weight (in, out), bias (out,))
+    transition: list        # the Prophet's transition (two linear layers, as the head's), or None
+    activation: str         # the encoder's
+    elevation_span: float   # rad
+
+
+def policy_weights(state_dict, meta, index):
+    """Agent `index`'s network (its own, or the one all share) from a checkpoint's state dict of
+    numpy arrays (checkpoint.read) and meta."""
+    prefix = f"nets.{0 if meta['shared'] else index}."
+    activation = meta.get("encoder_activation", "relu")  # checkpoints before the option: relu
+    if activation not in _ACTIVATIONS:
+        raise InputError(f"encoder activation {activation!r}: expected one of {', '.join(_ACTIVATIONS)}")
+
+    def layer(name, transpose=False):
+        w, b = (np.asarray(state_dict[f"{prefix}{name}.{part}"], np.float32) for part in ("weight", "bias"))
+        return (np.ascontiguousarray(w.T), b) if transpose else (w, b)
+
+    convs = [layer("encoder.0"), layer("encoder.3")]
+    head = [layer(f"head.{k}", True) for k in (0, 2, 4)]
+    transition = [layer(f"prophet.transition.{k}", True) for k in (0, 2)] if meta.get("prophet") else None
+    return PolicyWeights(convs, head, transition, activation, float(meta["elevation_span_rad"]))
+
+
+def check_fits(weights, feature_shape, grid_hw):
+    """Raise ValueError where `weights` do not make a network for these features and this grid
+    (as torch's load_state_dict would): a zero state through every layer."""
+    z = Encoder([weights])(np.zeros((1, *feature_shape), np.float32))[0]
+    x = np.zeros((1, z.shape[1] + 2 * grid_hw[0] * grid_hw[1] + 2), np.float32)
+    for w, b in (weights.transition or []) + weights.head:
+        x = x @ w + b
+    if x.shape != (1, 3):
+        raise ValueError(f"the head gives {x.shape[1]} outputs, not 3")
 
 
 class Encoder:
@@ -44,20 +78,18 @@ class Encoder:
     copy of the input, or torch's own, touches ~250 KB more memory, which is what costs in a process
     whose caches went cold since the last tick)."""
 
-    def __init__(self, encoders):
-        """`encoders`: the torch encoder of each agent (the same activation in all)."""
-        convs = [(e[0], e[3]) for e in encoders]
-        assert all(c.kernel_size == (3, 3) and c.padding == (1, 1) for pair in convs for c in pair)
-        assert all(e[2].kernel_size == 2 for e in encoders)
-        self.layers = [self._taps([pair[k] for pair in convs]) for k in (0, 1)]
-        self.activation = _numpy_activation(encoders[0][1])
+    def __init__(self, weights):
+        """`weights`: each agent's PolicyWeights (the same activation in all)."""
+        assert all(w.shape[2:] == (3, 3) for ws in weights for w, _ in ws.convs)
+        self.layers = [self._taps([ws.convs[k] for ws in weights]) for k in (0, 1)]
+        self.activation = _ACTIVATIONS[weights[0].activation]
 
     @staticmethod
     def _taps(convs):
         """(A, 9, out, in) taps (tap = 3 dy + dx) and (A, out, 1) biases of A agents' convolutions."""
-        w = np.stack([c.weight.detach().numpy() for c in convs])        # (A, out, in, 3, 3)
+        w = np.stack([weight for weight, _ in convs])        # (A, out, in, 3, 3)
         taps = np.ascontiguousarray(w.transpose(0, 3, 4, 1, 2).reshape(len(convs), 9, *w.shape[1:3]))
-        return taps, np.stack([c.bias.detach().numpy() for c in convs])[:, :, None]
+        return taps, np.stack([bias for _, bias in convs])[:, :, None]
 
     def _conv(self, x, taps, bias):
         """A 3x3 'same' convolution and the activation, (A, c, h, w) -> (A, out, h, w)."""
@@ -91,18 +123,18 @@ class Plan:
 
 
 class CameraAgent:
-    def __init__(self, agents, index, dome, kappa, communicate=True):
-        self.net, self.index, self.dome = agents.net(index), index, dome
+    def __init__(self, weights, index, dome, kappa, communicate=True):
+        """`weights`: this agent's PolicyWeights."""
+        self.weights, self.index, self.dome = weights, index, dome
         self.kappa, self.communicate = tuple(kappa), communicate
         self.local_bins, self.local_c2 = dome.local_bins()
         self.tick = None
-        self.encode = Encoder([self.net.encoder])
-        linears = [m for m in self.net.head if isinstance(m, nn.Linear)]
-        self.head = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linears]
+        self.encode = Encoder([weights])
+        self.head, self.transition = weights.head, weights.transition
         # the first layer's rows for C1, the only input the earlier agents' plans change
-        hw = dome.grid_h * dome.grid_w
-        self.c1_rows = slice(self.net.state_size - 2 * hw - 2, self.net.state_size - hw - 2)
-        self.elevation_span = float(self.net.elevation_span)
+        hw, state_size = dome.grid_h * dome.grid_w, self.head[0][0].shape[0]
+        self.c1_rows = slice(state_size - 2 * hw - 2, state_size - hw - 2)
+        self.elevation_span = weights.elevation_span
         # log-density of a von Mises at its mode: -log(2 pi I0(kappa)), I0(k) = i0e(k) e^k
         self.logp_mode = float(sum(-np.log(2 * np.pi) - np.log(i0e(k)) for k in self.kappa))
 
@@ -116,7 +148,7 @@ class CameraAgent:
         # the state S_i as PolicyNet.plan assembles it: [z, C1, C2 / 4, N1 / 10, N2]
         self.u = np.concatenate([self.local_c2[viewpoint].reshape(1, -1) / 4.0,
                                  [[float(n_people) / 10.0, float(first)]]], 1).astype(np.float32)
-        if self.net.prophet is None:  # all of the first layer but C1's part, now rather than inside Consensus
+        if self.transition is None:  # all of the first layer but C1's part, now rather than inside Consensus
             w, b = self.head[0]
             self.first_layer_but_c1 = self.z @ w[:self.c1_rows.start] + self.u @ w[self.c1_rows.stop:] + b
         self.tick = tick
@@ -129,15 +161,15 @@ class CameraAgent:
     def local_bin(self, observer, viewpoint):
         return self.local_bins[observer, viewpoint]
 
-    @torch.no_grad()
     def plan(self, c1):
         """The mode of the policy given C1 (1, h, w)."""
         (w, b), layers = self.head[0], self.head[1:]
-        if self.net.prophet is None:
+        if self.transition is None:
             x = self.first_layer_but_c1 + c1.reshape(1, -1) @ w[self.c1_rows]
-        else:
+        else:  # the actor acts on the Prophet's next state: S + transition(S), ELU between its layers
             state = np.concatenate([self.z, c1.reshape(1, -1), self.u], 1)
-            x = self.net.prophet.next_state(torch.from_numpy(state)).numpy() @ w + b
+            (w1, b1), (w2, b2) = self.transition
+            x = (state + _elu(state @ w1 + b1) @ w2 + b2) @ w + b
         for w, b in layers:
             x = np.maximum(x, 0.0) @ w + b
         out = x[0].tolist()

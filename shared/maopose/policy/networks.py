@@ -47,7 +47,7 @@ class PolicyNet(nn.Module):
         act = encoder_activation(activation)
         C, H, W = feature_shape
         h, w = grid_hw
-        self.feature_shape, self.grid_hw = tuple(feature_shape), tuple(grid_hw)
+        self.feature_shape, self.grid_hw, self.activation = tuple(feature_shape), tuple(grid_hw), activation
         self.elevation_span = float(elevation_span_rad)
         self.encoder = nn.Sequential(
             nn.Conv2d(C, 8, 3, padding=1), act(), nn.MaxPool2d(2),

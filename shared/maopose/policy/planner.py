@@ -6,23 +6,32 @@ so that an in-process evaluation and a distributed run choose the same viewpoint
 """
 
 import numpy as np
-import torch
 
 from ..baselines import Planner, match_identities
 from ..world import features
 from . import checkpoint
-from .camera_agent import CameraAgent
+from ..errors import InputError
+from .camera_agent import CameraAgent, check_fits, policy_weights
 from .consensus import consensus_round
 
 
 class LearnedPlanner(Planner):
-    def __init__(self, path, loaded=None):
+    """The camera agents of a checkpoint, in numpy (no torch in the process)."""
+
+    def __init__(self, path, doc=None):
         self.path = path
-        self.agents, self.doc = loaded or checkpoint.load(path)
+        self.doc = doc or checkpoint.read(path)
         meta = self.doc["meta"]
         self.name, self.meta = meta["variant"], meta
         self.communicate = meta["variant"] != "nocomm"
         self.kappa = tuple(meta["kappa"])
+        for i in range(1 if meta["shared"] else meta["cameras"]):
+            try:
+                check_fits(self.weights(i), meta["feature_shape"], meta["grid_hw"])
+            except InputError as exc:  # an encoder activation this version does not have
+                raise InputError(f"{path}: {exc}") from None
+            except (KeyError, ValueError) as exc:
+                raise InputError(f"{path}: weights do not fit the network ({type(exc).__name__}: {exc})") from None
 
     def check(self, dome, n_cameras):
         """Refuse a dome whose images give features of another shape, or another camera count."""
@@ -35,13 +44,16 @@ class LearnedPlanner(Planner):
         self.resolution = self.check(world.dome, n_cameras)
         self.last = None
         self.initial = rng.choice(self.dome.size, n_cameras, replace=False)
-        self.camera_agents = [CameraAgent(self.agents, i, self.dome, self.kappa, self.communicate)
+        self.camera_agents = [CameraAgent(self.weights(i), i, self.dome, self.kappa, self.communicate)
                               for i in range(n_cameras)]
+
+    def weights(self, i):
+        """Agent i's PolicyWeights."""
+        return policy_weights(self.doc["state_dict"], self.meta, i)
 
     def observe(self, tick, viewpoints, observation):
         self.last = (tick, viewpoints, observation)
 
-    @torch.no_grad()
     def select(self, tick, previous, reconstructor):
         if previous is None or self.last is None:
             return self.initial
@@ -67,8 +79,13 @@ class ActorPlanner(LearnedPlanner):
     """ACTOR: at each frame one agent takes the N views one after another, looking through each (frozen
     time); the set is then matched to the previous frame's cameras, as for the other baselines."""
 
-    @torch.no_grad()
+    def __init__(self, path, doc=None):
+        super().__init__(path, doc)
+        self.agents = checkpoint.networks(path, self.doc)  # ACTOR looks through views in torch
+
     def select(self, tick, previous, reconstructor):
+        import torch
+
         from ..train.actor import choose_views
 
         def look(vps):
@@ -76,12 +93,13 @@ class ActorPlanner(LearnedPlanner):
             return obs.detections, features.render(obs.detections, obs.depth_cm, self.resolution)
 
         start = self.initial[:1] if previous is None else previous[:1]
-        views, _, _, _ = choose_views(self.agents, self.dome, look, start, self.n, self.kappa, sample=False)
+        with torch.no_grad():
+            views, _, _, _ = choose_views(self.agents, self.dome, look, start, self.n, self.kappa, sample=False)
         return match_identities(self.dome, previous, views[0])
 
 
 def load_planner(path):
     """The planner for a checkpoint: ACTOR's or the camera agents' (any variant)."""
-    loaded = checkpoint.load(path)
-    kind = ActorPlanner if loaded[1]["meta"]["variant"] == "actor" else LearnedPlanner
-    return kind(path, loaded)
+    doc = checkpoint.read(path)
+    kind = ActorPlanner if doc["meta"]["variant"] == "actor" else LearnedPlanner
+    return kind(path, doc)
