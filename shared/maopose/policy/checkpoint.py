@@ -107,7 +107,8 @@ def read(path, feature_shape=None, cameras=None):
                 raise ValueError("big-endian")
             doc = _Unpickler(archive, root).load()
     except Exception as exc:  # zipfile and pickle raise many types for a damaged file
-        raise InputError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+        first_line = (str(exc).splitlines() or [""])[0]
+        raise InputError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {first_line})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise InputError(f"{path}: not a {FORMAT} checkpoint")
     check(path, doc["meta"], feature_shape, cameras)

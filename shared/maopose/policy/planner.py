@@ -8,9 +8,9 @@ so that an in-process evaluation and a distributed run choose the same viewpoint
 import numpy as np
 
 from ..baselines import Planner, match_identities
+from ..errors import InputError
 from ..world import features
 from . import checkpoint
-from ..errors import InputError
 from .camera_agent import CameraAgent, check_fits, policy_weights
 from .consensus import consensus_round
 
