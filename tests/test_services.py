@@ -40,6 +40,7 @@ def test_distributed_run_has_the_paths_and_mpjpe_of_maopose_eval(policy, frames)
     ready = 2 + 5 * (2 if policy == SHIPPED else 1)  # world, fusion, a backbone (and an agent) per camera
     assert status[0].startswith("waiting for the first tick: ") and f" of {ready} ready" in status[0], status[0]
     assert summary["ticks"] == frames and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
+    assert summary["mpjpe_ticks"] == frames and summary["late_messages"] == 0
     assert not stack.killed, f"{stack.killed} did not end on SIGTERM"
     parity = check_parity(options, summary)
     assert parity["paths_equal"], (summary["paths"], parity)
@@ -273,6 +274,19 @@ def run_killing(options, name):
 
     summary, monitor = run_scripted(options, script)
     return summary, monitor, killed["tick"]
+
+
+def test_views_that_come_after_fusion_went_without_them_are_counted_and_said():
+    """With no fusion deadline, fusion fuses a tick on its first view (each view wakes it): the other
+    cameras' views of that tick come late, and the summary and its closing line say how many."""
+    from maopose.cli import summary_line
+
+    summary, _ = run(StackOptions(policy="random", frames=10, rate=10, fusion_deadline_ms=0))
+    assert summary["ticks"] == summary["mpjpe_ticks"] == 10 and summary["bad_messages"] == 0
+    assert 0 < summary["late_messages"] <= 4 * 10  # each tick fused with one view at least
+    assert summary_line(summary).endswith(f"; late views {summary['late_messages']:.0f}")
+    assert " over " not in summary_line(summary)
+    assert " mm over 9 ticks; " in summary_line(dict(summary, mpjpe_ticks=9, late_messages=0.0))
 
 
 def test_killed_backbone_costs_its_views_not_the_tick():

@@ -126,6 +126,19 @@ def _stack_options(args):
                         rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode)
 
 
+def summary_line(summary):
+    """The line `maopose up` ends with."""
+    lat = summary["latency_ms"]["capture_to_commit"]
+    mpjpe = summary["mpjpe_mm"] if summary["mpjpe_mm"] is None else round(summary["mpjpe_mm"], 2)
+    # said only when it happened: the MPJPE of fewer ticks than ran, views that fusion went without
+    scored = f" over {summary['mpjpe_ticks']} ticks" if summary["mpjpe_ticks"] != summary["ticks"] else ""
+    late = f"; late views {summary['late_messages']:.0f}" if summary["late_messages"] else ""
+    return (f"{summary['ticks']} ticks at {summary['rate_hz']:.2f} Hz; capture->commit p50 {lat['p50']:.2f} ms "
+            f"p99 {lat['p99']:.2f} ms; deadline misses {summary['deadline_misses']}; fallbacks {summary['fallbacks']}; "
+            f"MPJPE {mpjpe} mm{scored}; CamDist {summary['camdist_cm']:.1f} cm; "
+            f"bad messages {summary['bad_messages']:.0f}{late}")
+
+
 def _cmd_up(args):
     from . import stack
     from .bus import stop_event
@@ -174,11 +187,7 @@ def _cmd_up(args):
         sys.stderr.write("\n")
     if args.parity:
         summary["parity"] = stack.check_parity(options, summary)
-    lat = summary["latency_ms"]["capture_to_commit"]
-    print(f"{summary['ticks']} ticks at {summary['rate_hz']:.2f} Hz; capture->commit p50 {lat['p50']:.2f} ms "
-          f"p99 {lat['p99']:.2f} ms; deadline misses {summary['deadline_misses']}; fallbacks {summary['fallbacks']}; "
-          f"MPJPE {summary['mpjpe_mm'] if summary['mpjpe_mm'] is None else round(summary['mpjpe_mm'], 2)} mm; "
-          f"CamDist {summary['camdist_cm']:.1f} cm; bad messages {summary['bad_messages']:.0f}")
+    print(summary_line(summary))
     if args.summary_json:
         stack.write_json(args.summary_json, summary)
     if args.parity:

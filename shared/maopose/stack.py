@@ -197,6 +197,7 @@ class Monitor:
             "deadline_misses": sum(bool(c["deadline_missed"]) for c in commits),
             "fallbacks": sum(len(c["fallbacks"]) for c in commits),
             "mpjpe_mm": float(np.mean(evals)) if evals else None,
+            "mpjpe_ticks": len(evals),  # the ticks fused and scored by the end (the last may not be)
             "camdist_cm": float(np.mean(moves)) if moves else 0.0,
             "latency_ms": {"capture_to_commit": percentiles_ms(e2e_commit),
                            "capture_to_pose3d": percentiles_ms(e2e_pose), **stages},
@@ -338,11 +339,12 @@ class Stack:
                                      f"was killed (log in {self.log_dir})\n")
 
 
-def bad_messages(text):
+def counter_total(text, name):
+    """The sum over labels of the counter `name` in a /metrics page."""
     from prometheus_client.parser import text_string_to_metric_families
     total = 0.0
     for family in text_string_to_metric_families(text):
-        if family.name == "maopose_bad_messages":
+        if family.name == name:
             total += sum(s.value for s in family.samples if s.name.endswith("_total"))
     return total
 
@@ -441,7 +443,10 @@ def _run(options, policy, dome, learned, status, stop, on_start):
                 last_status = time.monotonic()
         summary = monitor.summary(dome)
         summary["policy"] = policy
-        summary["bad_messages"] = sum(bad_messages(stack.scrape(n)) for n in stack.procs)
+        pages = [stack.scrape(n) for n in stack.procs]
+        summary["bad_messages"] = sum(counter_total(page, "maopose_bad_messages") for page in pages)
+        # views that came after fusion had fused their tick without them (its deadline passed)
+        summary["late_messages"] = sum(counter_total(page, "maopose_late_messages") for page in pages)
         summary["metrics"] = {n: f"http://127.0.0.1:{p}/metrics" for n, p in stack.metrics.items()}
         summary["logs"] = str(stack.log_dir)
         return summary, stack
