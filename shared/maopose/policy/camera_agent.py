@@ -21,6 +21,7 @@ from scipy.special import i0e
 from ..errors import InputError
 from .consensus import heard_c1
 
+
 def _elu(x):
     return np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
 
@@ -80,7 +81,8 @@ class Encoder:
 
     def __init__(self, weights):
         """`weights`: each agent's PolicyWeights (the same activation in all)."""
-        assert all(w.shape[2:] == (3, 3) for ws in weights for w, _ in ws.convs)
+        if not all(w.ndim == 4 and w.shape[2:] == (3, 3) for ws in weights for w, _ in ws.convs):
+            raise ValueError("the encoder's convolutions are not 3x3")
         self.layers = [self._taps([ws.convs[k] for ws in weights]) for k in (0, 1)]
         self.activation = _ACTIVATIONS[weights[0].activation]
 
