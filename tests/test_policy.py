@@ -164,7 +164,7 @@ def test_checkpoints_round_trip_and_refuse_what_does_not_fit(hd_dome, tmp_path):
 def test_checkpoints_read_without_torch_as_torch_reads_them(hd_dome, tmp_path):
     """checkpoint.read (numpy, what the agent and coordinator processes use) against torch.load: every
     shipped checkpoint and one with an optimizer's state; then the planner refuses weights that do not
-    fit, and the services' imports stay without torch."""
+    fit, as torch's loading does."""
     from pathlib import Path
 
     from maopose.policy.planner import load_planner
@@ -196,10 +196,33 @@ def test_checkpoints_read_without_torch_as_torch_reads_them(hd_dome, tmp_path):
         load_planner(tmp_path / "wrong.pt")
     with pytest.raises(InputError, match="wrong.pt: weights do not fit the network"):
         checkpoint.load(tmp_path / "wrong.pt")
-    code = ("import sys, services.agent.__main__, services.coordinator.__main__, maopose.stack; "
-            "from maopose.policy.planner import load_planner; load_planner('models/maopose-prophet-5cam.pt'); "
-            "print('torch' in sys.modules)")
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "False\n"
+
+
+def test_the_stack_and_eval_of_the_agents_run_without_torch_and_training_says_it_needs_it(tmp_path):
+    """With `import torch` failing as it does where PyTorch is not installed, in this process's
+    children and the services they start: `maopose up` runs the shipped agents and `maopose eval`
+    evaluates them (Prophet's too); training and ACTOR say in one line what they need."""
+    import json
+    import os
+
+    (tmp_path / "torch").mkdir()
+    (tmp_path / "torch" / "__init__.py").write_text("raise ModuleNotFoundError(\"No module named 'torch'\", name='torch')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    run = lambda *a: subprocess.run([sys.executable, "-m", "maopose.cli", *a], capture_output=True, text=True,  # noqa: E731
+                                    env=env, timeout=300)
+    up = run("up", "--frames", "3", "--rate", "0", "--summary-json", str(tmp_path / "up.json"))
+    assert up.returncode == 0, up.stderr[-2000:]
+    summary = json.loads((tmp_path / "up.json").read_text())
+    assert summary["ticks"] == 3 and summary["fallbacks"] == 0 and summary["policy"].startswith("maopose=")
+    evaluated = run("eval", "--frames", "6", "--seeds", "1", "--quiet", "--policy", "maopose=models/maopose-5cam.pt",
+                    "--policy", "maopose=models/maopose-prophet-5cam.pt", "--json", str(tmp_path / "eval.json"))
+    assert evaluated.returncode == 0, evaluated.stderr[-2000:]
+    assert len(json.loads((tmp_path / "eval.json").read_text())["settings"]["policies"]) == 2
+    for args, command in ((["train", "--out", str(tmp_path / "m.pt")], "train"),
+                          (["eval", "--frames", "6", "--seeds", "1", "--policy", "actor=models/actor-5cam.pt"], "eval")):
+        refused = run(*args)
+        assert refused.returncode == 2 and refused.stderr.count("\n") == 1, refused.stderr[-2000:]
+        assert refused.stderr.startswith(f"maopose: error: maopose {command} needs PyTorch, which is not installed")
 
 
 def _tiny(tmp_path, **kw):

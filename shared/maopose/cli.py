@@ -431,11 +431,20 @@ def build_parser():
 
 
 def main(argv=None):
+    args = None
     try:  # the parser too: a flag's default may come from a bad MAOPOSE_* variable
         args = build_parser().parse_args(argv)
         return args.func(args)
     except InputError as exc:
         sys.stderr.write(f"maopose: error: {exc}\n")
+        return 2
+    except ModuleNotFoundError as exc:
+        if exc.name != "torch":
+            raise
+        # the stack and evaluation run without it; training, ACTOR and the torch benchmarks do not
+        command = f"maopose {args.command}" if args else "maopose"
+        sys.stderr.write(f"maopose: error: {command} needs PyTorch, which is not installed: "
+                         "pip install 'maopose[train]' (torch==2.13.0)\n")
         return 2
     except KeyboardInterrupt:
         return 130
