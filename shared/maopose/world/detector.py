@@ -15,6 +15,8 @@ changing at its own seeded phase, while the few pixels of noise on visible joint
 from dataclasses import asdict, dataclass
 
 import numpy as np
+# at import, not on first use: numpy loads its random module lazily, 14 ms a backbone's first tick paid
+from numpy.random import default_rng
 
 from ..errors import InputError
 from ..skeleton import FLIP, INDEX, J
@@ -76,7 +78,7 @@ class DetectorConfig:
 
 def view_rng(seed, tick, viewpoint, stream=0):
     """The generator of what `viewpoint` detects at `tick` in the world of `seed` (any process)."""
-    return np.random.default_rng([int(seed), int(tick), int(viewpoint), int(stream)])
+    return default_rng([int(seed), int(tick), int(viewpoint), int(stream)])
 
 
 HELD_DRAWS = slice(1, 7)   # uniform draws of mistakes: outliers, hidden joints' guesses, swaps (not draw 0,
