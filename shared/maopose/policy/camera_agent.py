@@ -27,8 +27,14 @@ def _elu(x):
 
 
 # the encoder activations of networks.ENCODER_ACTIVATIONS, as networks builds them (torch's defaults)
-_ACTIVATIONS = {"relu": lambda x: np.maximum(x, 0.0), "leaky_relu": lambda x: np.maximum(x, np.float32(0.01) * x),
-                "elu": _elu}
+_ACTIVATIONS = {"relu": lambda x: np.maximum(x, 0.0), "elu": _elu,
+                "leaky_relu": lambda x: np.maximum(x, np.float32(0.01) * x)}
+
+
+def check_encoder_activation(name):
+    """Refuse an encoder activation this version has no numpy form (and no torch module) of."""
+    if name not in _ACTIVATIONS:
+        raise InputError(f"encoder activation {name!r}: expected one of {', '.join(_ACTIVATIONS)}")
 
 
 @dataclass
@@ -46,8 +52,7 @@ def policy_weights(state_dict, meta, index):
     numpy arrays (checkpoint.read) and meta."""
     prefix = f"nets.{0 if meta['shared'] else index}."
     activation = meta.get("encoder_activation", "relu")  # checkpoints before the option: relu
-    if activation not in _ACTIVATIONS:
-        raise InputError(f"encoder activation {activation!r}: expected one of {', '.join(_ACTIVATIONS)}")
+    check_encoder_activation(activation)
 
     def layer(name, transpose=False):
         w, b = (np.asarray(state_dict[f"{prefix}{name}.{part}"], np.float32) for part in ("weight", "bias"))

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 from torch.distributions import VonMises
 
-from ..errors import InputError
+from .camera_agent import check_encoder_activation
 
 
 # The encoder's activation. ReLU is the paper's; with Consensus most ReLU units of a trained encoder
@@ -19,8 +19,7 @@ ENCODER_ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "leaky_relu": nn.LeakyReL
 
 
 def encoder_activation(name):
-    if name not in ENCODER_ACTIVATIONS:
-        raise InputError(f"encoder activation {name!r}: expected one of {', '.join(ENCODER_ACTIVATIONS)}")
+    check_encoder_activation(name)  # one list of names for the torch and the numpy forms
     return ENCODER_ACTIVATIONS[name]
 
 
