@@ -1,17 +1,20 @@
-# One image for every MAO-Pose service (CPU). A CUDA variant: build with
+# One image for every MAO-Pose service (CPU). The services run without PyTorch; give the image
+# PyTorch too (for `maopose train`, ACTOR, or a 2D backbone of your own) with
+#   --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cpu
+# and a CUDA variant with
 #   --build-arg BASE=nvidia/cuda:12.4.1-runtime-ubuntu22.04 --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu124
 # (see docs/DEPLOY.md); nothing else changes.
 ARG BASE=python:3.11-slim
 FROM ${BASE}
-ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+ARG TORCH_INDEX=""
 ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
-# a CUDA base has no Python of its own: give it 3.11 in a venv
+# a base without Python (CUDA's, a bare Debian): give it 3.11 in a venv
 RUN if ! command -v python >/dev/null; then apt-get update \
         && apt-get install -y --no-install-recommends python3.11 python3.11-venv \
         && python3.11 -m venv /opt/venv && rm -rf /var/lib/apt/lists/*; fi
 ENV PATH=/opt/venv/bin:$PATH
 WORKDIR /app
-RUN python -m pip install --index-url ${TORCH_INDEX} torch==2.13.0
+RUN if [ -n "${TORCH_INDEX}" ]; then python -m pip install --index-url ${TORCH_INDEX} torch==2.13.0; fi
 COPY pyproject.toml README.md ./
 COPY shared shared
 COPY services services

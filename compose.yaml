@@ -4,17 +4,24 @@
 #   docker compose --profile monitoring up                     + Prometheus :9090 and Grafana :3000
 #   docker compose -f compose.yaml -f deploy/compose.onboard.yaml up   each backbone on board its agent
 #   docker compose -f compose.yaml -f deploy/compose.tls.yaml up       the bus over TLS, with passwords
+#   docker compose -f compose.yaml -f deploy/compose.realtime.yaml up  SCHED_FIFO on the tick's path (docs/DEPLOY.md)
 # Configuration by environment (or a .env file beside this one): MAOPOSE_SCENE, MAOPOSE_SEED,
 # MAOPOSE_PEOPLE, MAOPOSE_DETECTOR, MAOPOSE_RATE, MAOPOSE_POLICY_CHECKPOINT, MAOPOSE_ROUTER, MAOPOSE_ROUTER_CONFIG,
 # MAOPOSE_ZENOH_MODE, MAOPOSE_ZENOH_CONFIG (TLS: docs/DEPLOY.md), MAOPOSE_RT_PRIORITY (SCHED_FIFO for world,
-# coordinator, backbones and agents; 0: off).
+# coordinator, backbones and agents; 0: off), MAOPOSE_SESSIONS (the recorder's folder on the host);
+# for the build, MAOPOSE_BASE and MAOPOSE_TORCH_INDEX.
 # Several hosts: docs/DEPLOY.md. The file is checked by tests/test_compose.py, which also starts
-# every service's command below, with its environment, on this machine.
+# every service's command below, with its environment, on this machine, and under a Docker engine
+# by tests/test_docker.py (`make test-docker`).
 name: maopose
 
 x-service: &service
   image: ${MAOPOSE_IMAGE:-maopose:latest}
-  build: .
+  build:
+    context: .
+    args:  # another base (CUDA's) and PyTorch in the image: docs/DEPLOY.md
+      BASE: ${MAOPOSE_BASE:-python:3.11-slim}
+      TORCH_INDEX: ${MAOPOSE_TORCH_INDEX:-}
   restart: unless-stopped
   cap_add: [SYS_NICE]  # SCHED_FIFO, where MAOPOSE_RT_PRIORITY asks for it
   depends_on:
@@ -162,7 +169,7 @@ services:
       MAOPOSE_LIVE_HOST: 0.0.0.0
       MAOPOSE_LIVE_PORT: "8765"
     volumes:
-      - ./sessions:/sessions
+      - ${MAOPOSE_SESSIONS:-./sessions}:/sessions
     ports: ["9103:9100", "8765:8765"]
 
   prometheus:

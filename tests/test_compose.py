@@ -31,6 +31,7 @@ from maopose.stack import free_port
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "compose.yaml").read_text())
 ONBOARD = yaml.safe_load((ROOT / "deploy/compose.onboard.yaml").read_text())
+REALTIME = yaml.safe_load((ROOT / "deploy/compose.realtime.yaml").read_text())
 DASHBOARD = json.loads((ROOT / "deploy/grafana/dashboards/maopose.json").read_text())
 PROMETHEUS_YML = yaml.safe_load((ROOT / "deploy/prometheus.yml").read_text())
 OURS = [name for name, s in COMPOSE["services"].items() if s.get("image", "").startswith("${MAOPOSE_IMAGE")]
@@ -90,6 +91,18 @@ def test_deploy_configs_are_what_the_services_and_tools_read():
     assert provider["providers"][0]["options"]["path"] == mount
 
 
+def test_the_realtime_override_gives_every_service_that_may_run_sched_fifo_a_budget_within_the_daemons():
+    jsonschema.validate(REALTIME, compose_spec())
+    merged = merge(COMPOSE, REALTIME)
+    jsonschema.validate(merged, compose_spec())
+    may = {name for name, s in COMPOSE["services"].items() if "MAOPOSE_RT_PRIORITY" in s.get("environment", {})}
+    assert set(REALTIME["services"]) == may and len(may) == 12
+    assert all(merged["services"][name]["environment"]["MAOPOSE_RT_PRIORITY"] == "${MAOPOSE_RT_PRIORITY:-50}"
+               and merged["services"][name]["environment"]["MAOPOSE_SCENE"] for name in may)
+    # the budget deploy/compose.realtime.yaml tells dockerd to share (--cpu-rt-runtime=950000)
+    assert sum(s["cpu_rt_runtime"] for s in REALTIME["services"].values()) <= 950_000
+
+
 def prometheus_binary():
     found = shutil.which("prometheus") or ROOT / ".venv/opt/prometheus/usr/bin/prometheus"
     if not Path(found).is_file():
@@ -106,7 +119,7 @@ def merge(base, override, key=None):
                 for k in {**base, **override}}
     if isinstance(base, list) and isinstance(override, list):
         if key == "volumes":
-            return list({v.split(":")[1]: v for v in base + override}.values())
+            return list({interpolate(v, {}).split(":")[1]: v for v in base + override}.values())
         return base + [v for v in override if v not in base]
     return override
 
@@ -278,6 +291,8 @@ def network_namespaces(count):
     def ip(*args):
         subprocess.run(["ip", *args], check=True, capture_output=True)
 
+    iptables, accept = shutil.which("iptables"), ["FORWARD", "-i", tag, "-o", tag, "-j", "ACCEPT"]
+
     try:
         ip("link", "add", tag, "type", "bridge")
         ip("addr", "add", f"{subnet}.254/24", "dev", tag)
@@ -291,6 +306,8 @@ def network_namespaces(count):
             ip("-n", name, "link", "set", "lo", "up")
             Path(f"/etc/netns/{name}").mkdir(parents=True, exist_ok=True)
             Path(f"/etc/netns/{name}/hosts").write_text(hosts)
+        if iptables:  # a Docker engine sets FORWARD's policy to DROP, and bridged frames pass through it
+            subprocess.run([iptables, "-I", *accept], capture_output=True)
         yield [{"netns": n, "address": a, "cable": n, "prefix": ["ip", "netns", "exec", n]}
                for n, a in zip(names, addresses)]
     finally:
@@ -298,6 +315,8 @@ def network_namespaces(count):
             subprocess.run(["ip", "netns", "del", name], capture_output=True)
             shutil.rmtree(f"/etc/netns/{name}", ignore_errors=True)
         subprocess.run(["ip", "link", "del", tag], capture_output=True)
+        if iptables:
+            subprocess.run([iptables, "-D", *accept], capture_output=True)
 
 
 def open_when_up(config, timeout=30):

@@ -114,6 +114,14 @@ def percentiles_ms(values_s):
     return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
 
 
+def commit_timing(commits):
+    """How committed ticks kept time, from their commit messages alone (`maopose up` reads them off
+    the bus, `maopose inspect` from a session): deadline misses, fallbacks, capture→commit."""
+    return {"deadline_misses": sum(bool(c["deadline_missed"]) for c in commits),
+            "fallbacks": sum(len(c["fallbacks"]) for c in commits),
+            "capture_to_commit": percentiles_ms([(c["commit_ns"] - c["capture_ns"]) / 1e9 for c in commits])}
+
+
 class Monitor:
     """What `maopose up` reads off the bus: commits, 3D poses, MPJPE and each stage's timing."""
 
@@ -185,21 +193,21 @@ class Monitor:
         with self.lock:
             commits = [self.commits[t] for t in sorted(self.commits) if t >= 0]
             evals = [self.evals[t] for t in sorted(self.evals)]
-            e2e_commit = [(c["commit_ns"] - c["capture_ns"]) / 1e9 for c in commits]
             e2e_pose = list(self.pose3d.values())
             stages = {s: percentiles_ms(v) for s, v in self.stage_s.items() if v}
         paths = self.paths()
         span_s = (commits[-1]["commit_ns"] - commits[0]["commit_ns"]) / 1e9 if len(commits) > 1 else 0.0
         moves = [float(np.mean(dome.geodesic_cm(a, b))) for a, b in zip(paths[:-1], paths[1:])]
+        timing = commit_timing(commits)
         return {
             "ticks": len(commits),
             "rate_hz": (len(commits) - 1) / span_s if span_s > 0 else 0.0,
-            "deadline_misses": sum(bool(c["deadline_missed"]) for c in commits),
-            "fallbacks": sum(len(c["fallbacks"]) for c in commits),
+            "deadline_misses": timing["deadline_misses"],
+            "fallbacks": timing["fallbacks"],
             "mpjpe_mm": float(np.mean(evals)) if evals else None,
             "mpjpe_ticks": len(evals),  # the ticks fused and scored by the end (the last may not be)
             "camdist_cm": float(np.mean(moves)) if moves else 0.0,
-            "latency_ms": {"capture_to_commit": percentiles_ms(e2e_commit),
+            "latency_ms": {"capture_to_commit": timing["capture_to_commit"],
                            "capture_to_pose3d": percentiles_ms(e2e_pose), **stages},
             "consensus_ms": stages.get("consensus", percentiles_ms([])),
             "paths": paths.tolist(),

@@ -1,9 +1,11 @@
-"""`maopose inspect`: what a session file holds, whether every tick is whole, and its MPJPE."""
+"""`maopose inspect`: what a session file holds, whether every tick is whole, its MPJPE and how
+the ticks kept time."""
 
 import numpy as np
 
 from ..keys import Keys
 from ..schema import BadMessage, decode
+from ..stack import commit_timing
 from .session import SESSION_METADATA, Session, TruncatedSession
 
 
@@ -14,6 +16,7 @@ def inspect_session(path, truncated_ok=False):
     channels, ticks_of = {}, {}
     first_ns = last_ns = None
     mpjpe, messages, bad = [], 0, 0
+    commits = []
     keys = None
     truncated = None
     try:
@@ -38,6 +41,8 @@ def inspect_session(path, truncated_ok=False):
                 ticks_of.setdefault(m.topic, set()).add(fields["tick"])
             if kind == "eval":
                 mpjpe.append(fields["mpjpe_mm"])
+            elif kind == "commit" and fields["tick"] >= 0:
+                commits.append(fields)
     except TruncatedSession as exc:
         if not truncated_ok:
             raise
@@ -49,6 +54,7 @@ def inspect_session(path, truncated_ok=False):
     missing = {topic: len(committed - ticks) for topic, ticks in sorted(ticks_of.items()) if committed - ticks}
     complete = sum(all(t in ticks for ticks in ticks_of.values()) for t in committed)
     in_flight = sum(t > max(committed, default=-1) for t in captured)
+    timing = commit_timing(commits)
     return {
         "path": str(path),
         "bytes": session.size,
@@ -60,6 +66,10 @@ def inspect_session(path, truncated_ok=False):
         "in_flight_at_stop": in_flight,
         "missing_messages": missing,
         "mpjpe_mm": float(np.mean(mpjpe)) if mpjpe else None,
+        "deadline_misses": timing["deadline_misses"],
+        "fallbacks": timing["fallbacks"],
+        # the world's clock to the coordinator's: across hosts, their offset counts too
+        "latency_ms": {"capture_to_commit": timing["capture_to_commit"]},
         "bad_messages": bad,
         "metadata": session.metadata.get(SESSION_METADATA, {}),
         **({"truncated": truncated} if truncated else {}),
@@ -69,12 +79,15 @@ def inspect_session(path, truncated_ok=False):
 
 def format_summary(s):
     width = max((len(c["topic"]) for c in s["channels"]), default=5)
+    lat = s["latency_ms"]["capture_to_commit"]
     lines = [f"{s['path']}: {s['messages']} messages, {s['bytes'] / 1e6:.1f} MB, {s['duration_s']:.1f} s",
              f"{s['ticks']} ticks committed, {s['complete_ticks']} with every message"
              + (f"; missing: {s['missing_messages']}" if s["missing_messages"] else "")
              + (f"; {s['in_flight_at_stop']} more captured as the run stopped" if s["in_flight_at_stop"] else ""),
              "MPJPE over the session: " + ("-" if s["mpjpe_mm"] is None else f"{s['mpjpe_mm']:.2f} mm")
              + (f"; {s['bad_messages']} bad messages recorded as they came" if s["bad_messages"] else ""),
+             f"{s['deadline_misses']} deadline misses, {s['fallbacks']} fallbacks"
+             + ("; capture to commit p50 {p50:.2f} ms, p99 {p99:.2f} ms".format(**lat) if lat["p50"] is not None else ""),
              "session: " + ", ".join(f"{k}={v}" for k, v in s["metadata"].items() if v != ""),
              "", f"{'topic':<{width}}  {'schema':<28} {'encoding':<9} messages"]
     lines += [f"{c['topic']:<{width}}  {c['schema']:<28} {c['encoding']:<9} {c['messages']:8d}" for c in s["channels"]]
