@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "compose.yaml").read_text())
 ONBOARD = yaml.safe_load((ROOT / "deploy/compose.onboard.yaml").read_text())
 REALTIME = yaml.safe_load((ROOT / "deploy/compose.realtime.yaml").read_text())
+ONE_PROCESS = yaml.safe_load((ROOT / "deploy/compose.one-process.yaml").read_text())
 DASHBOARD = json.loads((ROOT / "deploy/grafana/dashboards/maopose.json").read_text())
 PROMETHEUS_YML = yaml.safe_load((ROOT / "deploy/prometheus.yml").read_text())
 OURS = [name for name, s in COMPOSE["services"].items() if s.get("image", "").startswith("${MAOPOSE_IMAGE")]
@@ -227,6 +228,12 @@ def targets_up(port, count, host="127.0.0.1", timeout=60):
     return up
 
 
+def alive(stack, service):
+    """The liveliness tokens of `service` on the bus (an agent's, a backbone's: one per camera)."""
+    return {str(r.ok.key_expr) for r in stack["router"].liveliness().get(f"maopose/alive/{service}/*", timeout=5)
+            if r.ok is not None}
+
+
 def test_the_onboard_override_runs_every_backbone_inside_its_agent(tmp_path):
     jsonschema.validate(ONBOARD, compose_spec())
     compose = merge(COMPOSE, ONBOARD)
@@ -240,9 +247,7 @@ def test_the_onboard_override_runs_every_backbone_inside_its_agent(tmp_path):
     with local_stack(compose, names, tmp_path) as stack:
         ticks_at_10_hz(stack)
         # each agent announces its camera's backbone, which fusion waits for
-        tokens = {str(r.ok.key_expr) for r in stack["router"].liveliness().get("maopose/alive/backbone/*", timeout=5)
-                  if r.ok is not None}
-        assert tokens == {f"maopose/alive/backbone/{i}" for i in range(5)}, tokens
+        assert alive(stack, "backbone") == {f"maopose/alive/backbone/{i}" for i in range(5)}
         # the backbone stage, measured where it now runs, on most of the ticks so far (the first of
         # the 40 commits opens the run, before any frame; the scrape may come before a tick's stage)
         for name in agents:
@@ -250,6 +255,19 @@ def test_the_onboard_override_runs_every_backbone_inside_its_agent(tmp_path):
                       if f.name == "maopose_stage_seconds" for s in f.samples
                       if s.name.endswith("_count") and s.labels.get("stage") == "backbone"]
             assert counts and counts[0] >= 30, (name, counts)
+
+
+def test_the_one_process_override_runs_every_camera_in_agent_0(tmp_path):
+    jsonschema.validate(ONE_PROCESS, compose_spec())
+    compose = merge(COMPOSE, ONE_PROCESS)
+    jsonschema.validate(compose, compose_spec())
+    names = active_services(compose)
+    assert sorted(names) == ["agent-0", "coordinator", "fusion", "world"]
+    assert sorted(active_services(compose, ["per-camera"])) == sorted(active_services(COMPOSE))
+    with local_stack(compose, names, tmp_path) as stack:
+        ticks_at_10_hz(stack)
+        for service in ("backbone", "agent"):
+            assert alive(stack, service) == {f"maopose/alive/{service}/{i}" for i in range(5)}
 
 
 def documented_hosts(block):

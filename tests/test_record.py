@@ -88,7 +88,8 @@ def test_the_file_holds_every_message_of_every_tick(recorded):
         assert channels[topic]["schema"] == schema_name and channels[topic]["encoding"] == "protobuf"
     assert s["mpjpe_mm"] == pytest.approx(summary["mpjpe_mm"], abs=1e-9)
     assert (s["deadline_misses"], s["fallbacks"]) == (summary["deadline_misses"], summary["fallbacks"])
-    assert s["latency_ms"]["capture_to_commit"] == summary["latency_ms"]["capture_to_commit"]
+    assert {k: s["latency_ms"][k] for k in ("capture_to_commit", "consensus")} == \
+        {k: summary["latency_ms"][k] for k in ("capture_to_commit", "consensus")}
     assert s["metadata"]["scene"] == "mafia" and s["metadata"]["cameras"] == "5"
 
 

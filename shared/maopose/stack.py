@@ -116,10 +116,12 @@ def percentiles_ms(values_s):
 
 def commit_timing(commits):
     """How committed ticks kept time, from their commit messages alone (`maopose up` reads them off
-    the bus, `maopose inspect` from a session): deadline misses, fallbacks, capture→commit."""
+    the bus, `maopose inspect` from a session): deadline misses, fallbacks, capture→commit and the
+    Consensus round."""
     return {"deadline_misses": sum(bool(c["deadline_missed"]) for c in commits),
             "fallbacks": sum(len(c["fallbacks"]) for c in commits),
-            "capture_to_commit": percentiles_ms([(c["commit_ns"] - c["capture_ns"]) / 1e9 for c in commits])}
+            "capture_to_commit": percentiles_ms([(c["commit_ns"] - c["capture_ns"]) / 1e9 for c in commits]),
+            "consensus": percentiles_ms([c["consensus_s"] for c in commits])}
 
 
 class Monitor:

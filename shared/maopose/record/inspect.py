@@ -69,7 +69,7 @@ def inspect_session(path, truncated_ok=False):
         "deadline_misses": timing["deadline_misses"],
         "fallbacks": timing["fallbacks"],
         # the world's clock to the coordinator's: across hosts, their offset counts too
-        "latency_ms": {"capture_to_commit": timing["capture_to_commit"]},
+        "latency_ms": {"capture_to_commit": timing["capture_to_commit"], "consensus": timing["consensus"]},
         "bad_messages": bad,
         "metadata": session.metadata.get(SESSION_METADATA, {}),
         **({"truncated": truncated} if truncated else {}),
@@ -79,7 +79,7 @@ def inspect_session(path, truncated_ok=False):
 
 def format_summary(s):
     width = max((len(c["topic"]) for c in s["channels"]), default=5)
-    lat = s["latency_ms"]["capture_to_commit"]
+    lat, rnd = s["latency_ms"]["capture_to_commit"], s["latency_ms"]["consensus"]
     lines = [f"{s['path']}: {s['messages']} messages, {s['bytes'] / 1e6:.1f} MB, {s['duration_s']:.1f} s",
              f"{s['ticks']} ticks committed, {s['complete_ticks']} with every message"
              + (f"; missing: {s['missing_messages']}" if s["missing_messages"] else "")
@@ -87,7 +87,8 @@ def format_summary(s):
              "MPJPE over the session: " + ("-" if s["mpjpe_mm"] is None else f"{s['mpjpe_mm']:.2f} mm")
              + (f"; {s['bad_messages']} bad messages recorded as they came" if s["bad_messages"] else ""),
              f"{s['deadline_misses']} deadline misses, {s['fallbacks']} fallbacks"
-             + ("; capture to commit p50 {p50:.2f} ms, p99 {p99:.2f} ms".format(**lat) if lat["p50"] is not None else ""),
+             + ("; capture to commit p50 {p50:.2f} ms, p99 {p99:.2f} ms".format(**lat) if lat["p50"] is not None else "")
+             + ("; Consensus round p50 {p50:.2f} ms, p99 {p99:.2f} ms".format(**rnd) if rnd["p50"] is not None else ""),
              "session: " + ", ".join(f"{k}={v}" for k, v in s["metadata"].items() if v != ""),
              "", f"{'topic':<{width}}  {'schema':<28} {'encoding':<9} messages"]
     lines += [f"{c['topic']:<{width}}  {c['schema']:<28} {c['encoding']:<9} {c['messages']:8d}" for c in s["channels"]]
