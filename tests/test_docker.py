@@ -80,14 +80,12 @@ def image():
 
 
 def test_the_realtime_override_runs_the_tick_services_under_sched_fifo(image):
-    """First: it publishes the stack's ports, which the module's stack takes after it."""
+    """It runs first: its stack publishes the host ports the module's stack takes after it."""
     project, files = f"{PROJECT}-realtime", ["-f", "compose.yaml", "-f", "deploy/compose.realtime.yaml"]
     try:
         compose(*files, "up", "--detach", "--no-build", env=image, project=project)
         coordinator_ticks(image, project)
-        for name in OURS:
-            if name == "recorder":
-                continue
+        for name in [n for n in OURS if n != "recorder"]:  # the recorder's profile is not started
             policy = compose(*files, "exec", "-T", name, "python", "-c", "import os; print(os.sched_getscheduler(1))",
                              env=image, project=project)
             assert int(policy) == (os.SCHED_OTHER if name == "fusion" else os.SCHED_FIFO), (name, policy)
