@@ -9,6 +9,7 @@ checked by test_compose.py."""
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -43,9 +44,18 @@ def containers(env):
     return {r["Service"]: r for r in rows}
 
 
-def ticks(port):
+def inspect(container, template):
+    return subprocess.run(["docker", "inspect", "-f", template, container], capture_output=True, text=True,
+                          check=True).stdout.strip()
+
+
+def counter(port, name, **labels):
     return next(s.value for f in text_string_to_metric_families(scrape(port)) for s in f.samples
-                if s.name == "maopose_ticks_total")
+                if s.name == name and labels.items() <= s.labels.items())
+
+
+def ticks(port):
+    return counter(port, "maopose_ticks_total")
 
 
 def maopose(*args):
@@ -54,9 +64,12 @@ def maopose(*args):
     return json.loads(done.stdout)
 
 
+COORDINATOR_PORT = int(COMPOSE["services"]["coordinator"]["ports"][0].split(":")[0])
+
+
 def coordinator_ticks(env, project, timeout=60):
     """The coordinator's tick count once it ticks (its logs in the failure where it does not)."""
-    port = int(COMPOSE["services"]["coordinator"]["ports"][0].split(":")[0])
+    port = COORDINATOR_PORT
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
@@ -119,6 +132,22 @@ def test_every_container_comes_up_healthy_and_the_stack_ticks(docker_stack):
     time.sleep(5)
     rate = (coordinator_ticks(env, PROJECT) - first) / (time.monotonic() - t0)
     assert 5 < rate < 15, rate  # the 10 Hz clock (a loose bound: not a benchmark)
+
+
+def test_an_agent_that_crashes_is_restarted_and_plans_again(docker_stack):
+    """Its process killed from the host, as a crash ends it (`docker kill` would count as stopped by
+    hand, which `restart: unless-stopped` leaves stopped)."""
+    if os.geteuid() != 0:
+        pytest.skip("killing a container's process from the host needs root")
+    container = f"{PROJECT}-agent-2-1"
+    os.kill(int(inspect(container, "{{.State.Pid}}")), signal.SIGKILL)
+    time.sleep(5)  # measured: restarted 0.5 s after the kill, and planning again 0.6 s later
+    assert inspect(container, "{{.RestartCount}} {{.State.Status}}") == "1 running"
+    # back in the Consensus: its camera no longer holds (the 10 Hz tick went on throughout)
+    held = counter(COORDINATOR_PORT, "maopose_agent_fallback_total", agent="2")
+    time.sleep(3)
+    assert counter(COORDINATOR_PORT, "maopose_agent_fallback_total", agent="2") == held
+    assert held >= 1  # it was missed while it was away
 
 
 def test_prometheus_in_its_container_scrapes_every_service_by_its_compose_name(docker_stack):
