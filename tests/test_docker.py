@@ -1,12 +1,11 @@
 """compose.yaml under a real Docker engine, where MAOPOSE_TEST_DOCKER=1 asks for it (`make
 test-docker`; it builds the image and pulls the router's and Prometheus' images). The stack, the
 recorder and Prometheus come up healthy in their containers and tick; an agent whose process dies
-is restarted and plans again; Prometheus scrapes every
-service at the names deploy/prometheus.yml gives and answers the dashboard; `docker compose stop`
-ends every container by SIGTERM, exit code 0, and the session it closed reads whole and replays
-exactly. deploy/compose.realtime.yaml runs the tick's services under SCHED_FIFO (on a cgroup-v1
-host, with dockerd started with --cpu-rt-runtime=950000). Grafana is left out: its provisioning is
-checked by test_compose.py."""
+is restarted and plans again; Prometheus scrapes every service at the names deploy/prometheus.yml
+gives and answers the dashboard; `docker compose stop` ends every container by SIGTERM, exit code
+0, and the session it closed reads whole and replays exactly. deploy/compose.realtime.yaml runs the
+tick's services under SCHED_FIFO (on a cgroup-v1 host, with dockerd started with
+--cpu-rt-runtime=950000). Grafana is left out: its provisioning is checked by test_compose.py."""
 
 import json
 import os
