@@ -1,12 +1,13 @@
 """The distributed stack on loopback zenoh: real processes, a real bus, real Prometheus endpoints.
 
-Parity with the in-process evaluation, an agent killed and restarted, a backbone killed, and every
-kind of bad message sent to running services.
+Parity with the in-process evaluation (on one host and on two behind a delayed link), an agent
+killed and restarted, a backbone killed, and every kind of bad message sent to running services.
 """
 
 import json
 import os
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -21,6 +22,7 @@ import zenoh
 from maopose import schema
 from maopose.bus import zenoh_config
 from maopose.keys import Keys
+from maopose.link import DelayLine
 from maopose.stack import StackOptions, check_parity, run
 
 SHIPPED = "maopose=models/maopose-5cam.pt"
@@ -55,6 +57,49 @@ def test_parity_holds_with_every_camera_in_one_backbone_and_one_agent_process_as
     assert {"backbone-0-4", "agent-0-4"} <= set(stack.procs)
     assert not any(n in stack.procs for n in ("backbone-1", "agent-1"))
     assert not stack.killed, f"{stack.killed} did not end on SIGTERM"
+    assert summary["ticks"] == 12 and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
+    parity = check_parity(options, summary)
+    assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
+
+
+def test_a_delay_line_relays_every_byte_in_order_after_its_delay_each_way():
+    echo = socket.create_server(("127.0.0.1", 0))
+
+    def serve():
+        conn, _ = echo.accept()
+        while data := conn.recv(4096):
+            conn.sendall(data)
+        conn.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    line = DelayLine(echo.getsockname(), delay_ms=20)
+    try:
+        with socket.create_connection(("127.0.0.1", line.port)) as client:
+            sent = bytes(range(256)) * 400
+            started = time.monotonic()
+            client.sendall(sent)
+            got = b""
+            while len(got) < len(sent):
+                got += client.recv(65536)
+            assert time.monotonic() - started >= 0.040  # there and back
+        assert got == sent
+        assert min(line.held()) >= 0.020
+    finally:
+        line.close()
+        echo.close()
+
+
+def test_parity_holds_with_backbones_and_agents_on_a_second_host_behind_a_delayed_link():
+    options = parity_options(SHIPPED, 12)
+    options.zenoh_mode, options.link_delay_ms = "client", 2.0
+    options.plan_deadline_ms = 50.0  # a loaded test machine must not turn a plan into a fallback
+    summary, stack = run(options)
+    for name, argv in stack.commands.items():
+        router = stack.remote_endpoint if name.startswith(("backbone", "agent")) else stack.endpoint
+        assert argv[argv.index("--connect") + 1] == router, name
+    assert stack.remote_endpoint != stack.endpoint
+    link = summary["link"]
+    assert link["delay_ms"] == 2.0 and link["chunks"] > 100 and link["held_ms"]["p50"] >= 2.0, link
     assert summary["ticks"] == 12 and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
     parity = check_parity(options, summary)
     assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
@@ -350,6 +395,8 @@ def test_the_default_policy_is_the_shipped_checkpoint_only_where_its_features_fi
     (["--agents-per-process", "0"], "--agents-per-process 0"),
     (["--seconds", "-5"], "--seconds -5.0: expected a duration above 0"),
     (["--rt-priority", "100"], "--rt-priority 100: expected 1-99"),
+    (["--link-delay-ms", "5"], "--link-delay-ms: needs --zenoh-mode client"),
+    (["--link-delay-ms", "-1", "--zenoh-mode", "client"], "--link-delay-ms -1.0: expected 0 to 1000 ms"),
 ])
 def test_up_refuses_bad_input_before_starting_anything(args, message, capsys):
     from maopose.cli import main

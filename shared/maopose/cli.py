@@ -123,7 +123,7 @@ def _stack_options(args):
                         record=args.record, live=args.live, live_port=args.live_port,
                         cameras_per_backbone=args.cameras_per_backbone, agents_per_process=args.agents_per_process,
                         onboard_backbone=args.onboard_backbone, low_latency=args.low_latency,
-                        rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode)
+                        rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode, link_delay_ms=args.link_delay_ms)
 
 
 def summary_line(summary):
@@ -230,6 +230,9 @@ def _add_stack_args(p):
                         "scheduler (default: 10 with --low-latency at a --rate above 0, else 0)")
     p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"),
                    help="services join the bus as peers (default) or as clients of this process's router")
+    p.add_argument("--link-delay-ms", type=float, default=None,
+                   help="run the backbones and agents as a second host behind their own router, its link "
+                        "to this one delayed this much each way (with --zenoh-mode client)")
     p.add_argument("--record", metavar="FILE.mcap", help="record the session to this MCAP file")
     p.add_argument("--live", action="store_true", help="serve a live Foxglove view (WebSocket, foxglove-sdk)")
     p.add_argument("--live-port", type=int, default=8765)

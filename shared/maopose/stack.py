@@ -33,6 +33,8 @@ STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "consensus", "fus
 # and the recorder, which the commit does not wait for, stay under the normal scheduler (making
 # fusion real-time too measured worse: it then competes with the agents)
 REALTIME_SERVICES = ("world", "backbone", "agent", "coordinator")
+# with --link-delay-ms, DEPLOY.md's host B: these join the second router (the rest stay with the rig)
+REMOTE_SERVICES = ("backbone", "agent")
 RT_PRIORITY = 10
 
 
@@ -74,6 +76,8 @@ class StackOptions:
     low_latency: bool = False      # keep the CPUs out of idle states during the run (realtime.py)
     rt_priority: int = None        # SCHED_FIFO priority of REALTIME_SERVICES; None: see rt_priority()
     zenoh_mode: str = "peer"       # how the services join the bus: peer or client (of this router)
+    link_delay_ms: float = None    # backbones and agents on a second host behind their own router, this
+                                   # far away one way (link.DelayLine); None: one host
 
 
 def default_policy(cameras, dome):
@@ -251,6 +255,7 @@ class Stack:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.router_port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.router_port}"
+        self.remote_endpoint = self.endpoint  # the second host's router, with --link-delay-ms
         self.procs = {}      # name -> Popen
         self.killed = []     # services that did not end on SIGTERM when the stack stopped
         self.metrics = {}    # name -> port
@@ -268,13 +273,14 @@ class Stack:
             a += ["--detector", o.detector]
         return a
 
-    def bus_args(self, name):
+    def bus_args(self, name, module):
         port = self.metrics[name] = free_port(taken={self.router_port, *self.metrics.values()})
-        return ["--mode", self.o.zenoh_mode, "--connect", self.endpoint, "--prefix", self.o.prefix,
+        endpoint = self.remote_endpoint if module in REMOTE_SERVICES else self.endpoint
+        return ["--mode", self.o.zenoh_mode, "--connect", endpoint, "--prefix", self.o.prefix,
                 "--metrics-port", str(port)]
 
     def spawn(self, name, module, args):
-        argv = [sys.executable, "-m", f"services.{module}"] + self.bus_args(name) + args
+        argv = [sys.executable, "-m", f"services.{module}"] + self.bus_args(name, module) + args
         if rt_priority(self.o) and module in REALTIME_SERVICES:
             argv += ["--rt-priority", str(rt_priority(self.o))]
         self.commands[name] = argv
@@ -379,6 +385,12 @@ def validate(options, policy):
         raise InputError(f"--agents-per-process {options.agents_per_process}: expected at least 1")
     if options.zenoh_mode not in ("peer", "client"):
         raise InputError(f"--zenoh-mode {options.zenoh_mode!r}: expected peer or client")
+    if options.link_delay_ms is not None:
+        if not 0 <= options.link_delay_ms <= 1000:
+            raise InputError(f"--link-delay-ms {options.link_delay_ms}: expected 0 to 1000 ms")
+        if options.zenoh_mode != "client":  # peers learn each other's addresses and dial past the link
+            raise InputError("--link-delay-ms: needs --zenoh-mode client (peers would connect to each other "
+                             "directly, around the delayed link between the routers)")
     if options.frames is not None and options.frames < 1:
         raise InputError(f"--frames {options.frames}: expected at least 1")
     if options.seconds is not None and not options.seconds > 0:
@@ -415,7 +427,10 @@ def _run(options, policy, dome, learned, status, stop, on_start):
     bus = Bus("up", 0, args, tx_queue=16)  # the router forwards every burst of every service
     monitor = Monitor(bus, expected_tokens=2 + options.cameras * (2 if learned else 1))
     stop = stop or threading.Event()
+    line = remote_router = None
     try:
+        if options.link_delay_ms is not None:
+            line, remote_router = second_host(stack, options.link_delay_ms)
         if options.record or options.live:  # the recorder first, so that the file holds every tick
             recorder_up = threading.Event()
             bus.watch_alive("recorder", lambda ident, present: present and recorder_up.set())
@@ -459,10 +474,33 @@ def _run(options, policy, dome, learned, status, stop, on_start):
         summary["late_messages"] = sum(counter_total(page, "maopose_late_messages") for page in pages)
         summary["metrics"] = {n: f"http://127.0.0.1:{p}/metrics" for n, p in stack.metrics.items()}
         summary["logs"] = str(stack.log_dir)
+        if line is not None:
+            held_s = line.held()
+            summary["link"] = {"delay_ms": options.link_delay_ms, "chunks": len(held_s),
+                               "held_ms": percentiles_ms(held_s)}
         return summary, stack
     finally:
         stack.stop()
+        if remote_router:
+            remote_router.close()
+            line.close()
         bus.close()
+
+
+def second_host(stack, delay_ms):
+    """DEPLOY.md's host B on this machine: a router of its own, linked to this process's through a
+    DelayLine; the services in REMOTE_SERVICES connect to it."""
+    import zenoh
+
+    from .bus import zenoh_config
+    from .link import DelayLine
+
+    line = DelayLine(("127.0.0.1", stack.router_port), delay_ms)
+    port = free_port(taken={stack.router_port, line.port})
+    router = zenoh.open(zenoh_config("router", connect=f"tcp/127.0.0.1:{line.port}", listen=f"tcp/127.0.0.1:{port}",
+                                     tx_queue=16))
+    stack.remote_endpoint = f"tcp/127.0.0.1:{port}"
+    return line, router
 
 
 def check_parity(options, summary):
