@@ -32,7 +32,11 @@ class DelayLine:
                 near, _ = self.server.accept()
             except OSError:  # closed
                 return
-            far = socket.create_connection(self.target)
+            try:
+                far = socket.create_connection(self.target)
+            except OSError:  # the far end is not up: the near end sees its connection close, and redials
+                near.close()
+                continue
             for s in (near, far):
                 s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             with self.lock:
