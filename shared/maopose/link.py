@@ -2,8 +2,8 @@
 time in each direction, between the rig's two routers (`maopose up --link-delay-ms`).
 
 Written by hand: Linux's netem needs root and a kernel module that some hosts lack, and no Python
-library we know of relays TCP with a delay. Threads rather than asyncio: a sleeping thread wakes within tens of
-microseconds, asyncio's timers only to the millisecond."""
+library we know of relays TCP with a delay. Threads rather than asyncio: a sleeping thread wakes
+within tens of microseconds, asyncio's timers only to the millisecond."""
 
 import queue
 import socket
