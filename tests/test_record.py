@@ -376,8 +376,8 @@ def test_a_killed_recorder_leaves_a_readable_file_and_a_full_disk_stops_only_the
 
     def faults(stack, monitor):
         stack.spawn("recorder", "recorder", stack.scene_args() + ["--out", str(killed)])
-        argv = [sys.executable, "-m", "services.recorder", *stack.bus_args("recorder-full"), *stack.scene_args(),
-                "--out", str(full)]
+        argv = [sys.executable, "-m", "services.recorder", *stack.bus_args("recorder-full", "recorder"),
+                *stack.scene_args(), "--out", str(full)]
         log = open(tmp_path / "recorder-full.log", "wb")
         full_proc = subprocess.Popen(argv + ["--chunk-size-kb", "64"], stdout=log, stderr=subprocess.STDOUT,
                                      preexec_fn=limit_file_size(300_000), cwd=ROOT)
