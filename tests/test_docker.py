@@ -69,11 +69,10 @@ COORDINATOR_PORT = int(COMPOSE["services"]["coordinator"]["ports"][0].split(":")
 
 def coordinator_ticks(env, project, timeout=60):
     """The coordinator's tick count once it ticks (its logs in the failure where it does not)."""
-    port = COORDINATOR_PORT
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
-            if count := ticks(port):
+            if count := ticks(COORDINATOR_PORT):
                 return count
         except (OSError, StopIteration):
             pass

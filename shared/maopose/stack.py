@@ -28,7 +28,8 @@ from .realtime import check_realtime, cpus_awake
 
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
 STALL_S = 10.0  # no commit for this long: a run is stuck, not slow
-STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "consensus", "fusion")
+# the stages timed as messages come; the Consensus round is read from the commits (commit_timing)
+STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "fusion")
 # --low-latency: the services a tick's commit waits for run under SCHED_FIFO (realtime.py); fusion
 # and the recorder, which the commit does not wait for, stay under the normal scheduler (making
 # fusion real-time too measured worse: it then competes with the agents)
@@ -170,7 +171,6 @@ class Monitor:
         with self.lock:
             self.commits[m["tick"]] = m
             if m["tick"] >= 0:
-                self.stage_s["consensus"].append(m["consensus_s"])
                 planned = [i for i, s in enumerate(m["plan_s"]) if i not in m["fallbacks"] and s > 0]
                 self.stage_s["agent_plan"].extend(m["plan_s"][planned])
                 self.stage_s["agent_encode"].extend(m["encode_s"][planned])
@@ -214,8 +214,8 @@ class Monitor:
             "mpjpe_ticks": len(evals),  # the ticks fused and scored by the end (the last may not be)
             "camdist_cm": float(np.mean(moves)) if moves else 0.0,
             "latency_ms": {"capture_to_commit": timing["capture_to_commit"],
-                           "capture_to_pose3d": percentiles_ms(e2e_pose), **stages},
-            "consensus_ms": stages.get("consensus", percentiles_ms([])),
+                           "capture_to_pose3d": percentiles_ms(e2e_pose), **stages, "consensus": timing["consensus"]},
+            "consensus_ms": timing["consensus"],
             "paths": paths.tolist(),
             "mpjpe_mm_per_tick": evals,
         }
