@@ -226,19 +226,22 @@ def test_foxglove_studio_opens_the_session_and_draws_it(recorded, tmp_path):
 def test_foxglove_studio_shows_a_live_run(tmp_path):
     """`maopose up --live` watched in the app while it runs: skeletons arrive and are drawn."""
     studio_or_skip()
-    port, shown = free_port(), {}
+    port, shown, failed = free_port(), {}, []
 
     def watch(stack, monitor):
         def look():
-            try:
+            try:  # sized for a loaded 2-core machine: Chromium alone takes tens of seconds there
                 with StudioServer(live_url=f"ws://127.0.0.1:{port}") as server:
-                    shown.update(open_in_studio(server, tmp_path / "live.png", timeout_s=60, wait_for="/pose3d"))
+                    shown.update(open_in_studio(server, tmp_path / "live.png", timeout_s=180, wait_for="/pose3d"))
+            except Exception as exc:  # the test's own failure says why, not a KeyError after it
+                failed.append(exc)
             finally:
                 stop.set()
         threading.Thread(target=look, daemon=True).start()
 
     stop = threading.Event()
-    summary, _ = run(StackOptions(policy="random", seconds=90, live=True, live_port=port), stop=stop, on_start=watch)
+    summary, _ = run(StackOptions(policy="random", seconds=300, live=True, live_port=port), stop=stop, on_start=watch)
+    assert not failed, f"opening the live run in Foxglove Studio failed: {failed[0]!r}" if failed else ""
     assert shown["topics"]["/pose3d"] > 0 and shown["topics"]["/stats"] > 0
     assert set(DRAWN) <= set(shown["topics"])
     assert shown["problems"] == [] and disagreements(None, shown) == []

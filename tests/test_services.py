@@ -239,12 +239,16 @@ def run_scripted(options, script):
         def body():
             try:
                 script(stack, monitor)
+            except Exception as exc:  # raised again in the test, which would otherwise fail on what it missed
+                seen["error"] = exc
             finally:
                 stop.set()
         seen["monitor"] = monitor
         threading.Thread(target=body, daemon=True).start()
 
     summary, _ = run(options, stop=stop, on_start=on_start)
+    if "error" in seen:
+        raise seen["error"]
     return summary, seen["monitor"]
 
 
@@ -331,7 +335,7 @@ def test_views_that_come_after_fusion_went_without_them_are_counted_and_said():
     assert 0 < summary["late_messages"] <= 4 * 10  # each tick fused with one view at least
     assert summary_line(summary).endswith(f"; late views {summary['late_messages']:.0f}")
     assert " over " not in summary_line(summary)
-    assert " mm over 9 ticks; " in summary_line(dict(summary, mpjpe_ticks=9, late_messages=0.0))
+    assert " mm over 9 of 10 ticks; " in summary_line(dict(summary, mpjpe_ticks=9, late_messages=0.0))
 
 
 def test_killed_backbone_costs_its_views_not_the_tick():

@@ -3,8 +3,9 @@ feature map (to the camera's agent)."""
 
 from maopose.backbones import backend_options, make_backend
 from maopose.backbones.worker import BackboneWorker
-from maopose.bus import Bus, env, id_list, run_service, service_parser, stop_event
+from maopose.bus import Bus, run_service, service_parser, stop_event
 from maopose.node import add_detector_arg
+from maopose.settings import env, id_list
 
 
 def main(argv=None):

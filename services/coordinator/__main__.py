@@ -15,12 +15,13 @@ import time
 import numpy as np
 
 from maopose import schema
-from maopose.bus import Bus, env, now_ns, run_service, stop_event
+from maopose.bus import Bus, now_ns, run_service, stop_event
 from maopose.cli import make_planner
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
 from maopose.fusion.triangulation import Cameras
 from maopose.node import parser, scene_frame, world_of
 from maopose.policy.planner import ActorPlanner, LearnedPlanner
+from maopose.settings import env
 
 
 class Readiness:

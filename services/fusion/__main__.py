@@ -6,12 +6,13 @@ import time
 
 import numpy as np
 
-from maopose.bus import Bus, env, now_ns, run_service, stop_event
+from maopose.bus import Bus, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
 from maopose.fusion.views import fuse_views, people_of
 from maopose.metrics import MISSING_ERROR_MM, mpjpe_mm, visibility_per_person, visibility_reward
 from maopose.node import add_fusion_args, dome_of, parser
 from maopose.schema import joints_to_wire
+from maopose.settings import env
 
 
 class TickViews:

@@ -12,13 +12,10 @@ import numpy as np
 
 from . import dome as dome_mod
 from .evaluate import EvalSettings, make_world
+from .faults import bench_faults
 from .fusion.reconstruct import FusionConfig, Reconstructor
 from .fusion.triangulation import Cameras
-
-
-def _percentiles_ms(seconds):
-    ms = np.asarray(seconds) * 1e3
-    return {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99))}
+from .timing import percentiles_ms
 
 
 def opencv_pairwise_median(cams, points):
@@ -65,9 +62,9 @@ def bench_fusion(args):
             geometric.update(cams, [d[np.isfinite(d[..., 0]).any(-1)] for d in dets])
             t3 = time.perf_counter()
             ours.append(t1 - t0), ref.append(t2 - t1), ours_geo.append(t3 - t2)
-        o, r = _percentiles_ms(ours), _percentiles_ms(ref)
+        o, r = percentiles_ms(ours), percentiles_ms(ref)
         cases.append({"views": views, "people": people, "ours_ms": o, "opencv_ms": r,
-                      "ratio_p50": o["p50"] / r["p50"], "ours_geometric_association_ms": _percentiles_ms(ours_geo)})
+                      "ratio_p50": o["p50"] / r["p50"], "ours_geometric_association_ms": percentiles_ms(ours_geo)})
     return {"cases": cases, "repeats": args.repeats,
             "note": "ours: known-id grouping + robust DLT + One Euro + gap filling; opencv: undistortPoints + "
                     "triangulatePoints per pair + median; geometric: ids unknown, epipolar association + tracking"}
@@ -146,8 +143,8 @@ def bench_consensus(args):
             t4 = time.perf_counter()
             forward.append(t1 - t0), rounds.append(t2 - t1)
             agent_forward.append(t3 - t2), agent_rounds.append(t4 - t3)
-    return {"policy_forward_ms": _percentiles_ms(forward), "round_ms": _percentiles_ms(rounds), "agents": agents_n,
-            "camera_agent": {"forward_ms": _percentiles_ms(agent_forward), "round_ms": _percentiles_ms(agent_rounds)},
+    return {"policy_forward_ms": percentiles_ms(forward), "round_ms": percentiles_ms(rounds), "agents": agents_n,
+            "camera_agent": {"forward_ms": percentiles_ms(agent_forward), "round_ms": percentiles_ms(agent_rounds)},
             "weights": str(shipped) if shipped.exists() else "untrained",
             "note": "in process, one torch thread; the round includes every agent's forward, von Mises "
                     "mode, snapping and the Consensus updates of C1. camera_agent: the same with the "
@@ -156,10 +153,9 @@ def bench_consensus(args):
 
 def bench_pipeline(args):
     """The whole stack (`maopose up`) for --seconds at --rate: the run's summary plus consensus_ms."""
-    from .cli import _stack_options
     from .stack import rt_priority, run
 
-    options = _stack_options(args)
+    options = args.stack_options
     options.seconds = args.seconds or 30.0
     summary, _ = run(options)
     for bulky in ("paths", "mpjpe_mm_per_tick", "metrics", "logs"):
@@ -245,7 +241,7 @@ def _ask_in_turn(session, keys, rounds, gap_s):
             gets.append(time.perf_counter() - t1)
         whole.append(time.perf_counter() - t0)
         time.sleep(gap_s)
-    return {"round_ms": _percentiles_ms(whole), "get_ms": _percentiles_ms(gets)}
+    return {"round_ms": percentiles_ms(whole), "get_ms": percentiles_ms(gets)}
 
 
 def _steal_s():
@@ -293,7 +289,7 @@ def machine():
 def run(what, args):
     result = {"fusion": bench_fusion, "env": bench_env, "consensus": bench_consensus,
               "pipeline": bench_pipeline, "bus": bench_bus,
-              "host": bench_host}[what](args)
+              "host": bench_host, "faults": bench_faults}[what](args)
     return dict(result, machine=machine())
 
 
@@ -316,6 +312,11 @@ def describe(what, result):
                 f"{late['p99']:.2f}, p99.9 {late['p999']:.2f}, max {late['max']:.1f} ms; {result['stalls_over_5ms']} "
                 f"stalls over 5 ms, {result['stalls_over_20ms']} over 20 ms; stolen by the hypervisor "
                 f"{result['steal_s']:.2f} s")
+    if what == "faults":
+        return "\n".join(f"{name} killed: producing again after {r['recovery_s']} s (restarted after "
+                         f"{r['restart_s']} s); ticks lost by the rest {r['ticks_lost']}, by itself "
+                         f"{r['own_ticks_lost']}; deadline misses {r['misses']}"
+                         for name, r in result.items() if isinstance(r, dict) and "recovery_s" in r)
     if what == "pipeline":
         lat = result["latency_ms"]["capture_to_commit"]
         return (f"{result['ticks']} ticks at {result['rate_hz']:.2f} Hz; capture->commit p50 {lat['p50']:.2f} ms "

@@ -22,29 +22,8 @@ from . import schema
 from .errors import InputError
 from .keys import DEFAULT_PREFIX, Keys
 from .realtime import run_realtime
+from .settings import env
 from .telemetry import Telemetry
-
-
-def id_list(text):
-    """'0,1,2' -> [0, 1, 2]: the cameras or agents one process serves."""
-    return [int(a) for a in text.split(",") if a.strip()]
-
-
-_EXPECTED = {int: "an integer", float: "a number", id_list: "integers separated by commas, e.g. 0,1,2"}
-
-
-def env(name, default=None, convert=None):
-    """MAOPOSE_<name>, or `default` where it is unset; `convert` (int, float, id_list) reads the text,
-    and text it cannot read is refused in one line that names the variable."""
-    text = os.environ.get(f"MAOPOSE_{name}")
-    if text is None:
-        return default
-    if convert is None:
-        return text
-    try:
-        return convert(text)
-    except ValueError:
-        raise InputError(f"MAOPOSE_{name}={text!r}: expected {_EXPECTED[convert]}") from None
 
 
 def add_bus_args(parser):
@@ -60,6 +39,9 @@ def add_bus_args(parser):
     g.add_argument("--prefix", default=env("PREFIX", DEFAULT_PREFIX), help="key prefix (env MAOPOSE_PREFIX)")
     g.add_argument("--metrics-port", type=int, default=env("METRICS_PORT", -1, int),
                    help="serve Prometheus metrics on this port; 0 picks one, -1 none (env MAOPOSE_METRICS_PORT)")
+    g.add_argument("--metrics-host", default=env("METRICS_HOST", "127.0.0.1"),
+                   help="the address the metrics are served on: 127.0.0.1 (this machine only, the default) or "
+                        "0.0.0.0 (every interface, for a Prometheus elsewhere) (env MAOPOSE_METRICS_HOST)")
     g.add_argument("--log-level", default=env("LOG_LEVEL", "INFO"))
     g.add_argument("--rt-priority", type=int, default=env("RT_PRIORITY", 0, int),
                    help="run under SCHED_FIFO at this priority, 1-99 (needs CAP_SYS_NICE); 0: the normal "
@@ -103,7 +85,7 @@ class Bus:
         self.service, self.ident = service, ident
         self.keys = Keys(args.prefix)
         port = None if args.metrics_port < 0 else args.metrics_port
-        self.telemetry = Telemetry(service, port, self.log)
+        self.telemetry = Telemetry(service, port, self.log, getattr(args, "metrics_host", "127.0.0.1"))
         self.session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.zenoh_config, tx_queue))
         self._keep = []     # subscribers, queryables and tokens live as long as the bus
         self._publishers = {}

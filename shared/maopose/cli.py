@@ -6,8 +6,9 @@ import json
 import os
 import sys
 
-from .errors import InputError, check_writable
+from .errors import InputError, ServiceFailed, check_writable
 from .fusion import TRIANGULATION_METHODS
+from .settings import env
 from .world.detector import DETECTOR_HELP
 from .world.scenes import SCENE_HELP
 
@@ -109,7 +110,8 @@ def _cmd_report(args):
     return 0
 
 
-def _stack_options(args):
+def stack_options(args):
+    """The StackOptions of `maopose up`'s (and `maopose bench`'s) flags."""
     from .stack import StackOptions
     from .world.detector import DetectorConfig
 
@@ -123,27 +125,33 @@ def _stack_options(args):
                         record=args.record, live=args.live, live_port=args.live_port,
                         cameras_per_backbone=args.cameras_per_backbone, agents_per_process=args.agents_per_process,
                         onboard_backbone=args.onboard_backbone, low_latency=args.low_latency,
-                        rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode, link_delay_ms=args.link_delay_ms)
+                        rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode, link_delay_ms=args.link_delay_ms,
+                        metrics_host=args.metrics_host)
 
 
 def summary_line(summary):
     """The line `maopose up` ends with."""
     lat = summary["latency_ms"]["capture_to_commit"]
     mpjpe = summary["mpjpe_mm"] if summary["mpjpe_mm"] is None else round(summary["mpjpe_mm"], 2)
-    # said only when it happened: the MPJPE of fewer ticks than ran, views that fusion went without
-    scored = f" over {summary['mpjpe_ticks']} ticks" if summary["mpjpe_ticks"] != summary["ticks"] else ""
+    # said only when it happened: the MPJPE of fewer ticks than ran, views that fusion went without,
+    # a stage that went quiet, a service restarted
+    scored = f" over {summary['mpjpe_ticks']} of {summary['ticks']} ticks" \
+        if summary["mpjpe_ticks"] != summary["ticks"] else ""
     late = f"; late views {summary['late_messages']:.0f}" if summary["late_messages"] else ""
+    down = "".join(f"; {name} down {o['count']}x, {o['total_s']:.1f} s" + (" (still)" if o["open"] else "")
+                   for name, o in summary.get("outages", {}).items())
+    restarts = "".join(f"; {name} restarted {n}x" for name, n in summary.get("restarts", {}).items())
     return (f"{summary['ticks']} ticks at {summary['rate_hz']:.2f} Hz; capture->commit p50 {lat['p50']:.2f} ms "
             f"p99 {lat['p99']:.2f} ms; deadline misses {summary['deadline_misses']}; fallbacks {summary['fallbacks']}; "
             f"MPJPE {mpjpe} mm{scored}; CamDist {summary['camdist_cm']:.1f} cm; "
-            f"bad messages {summary['bad_messages']:.0f}{late}")
+            f"bad messages {summary['bad_messages']:.0f}{late}{down}{restarts}")
 
 
 def _cmd_up(args):
     from . import stack
     from .bus import stop_event
 
-    options = _stack_options(args)
+    options = stack_options(args)
     check_writable("--summary-json", args.summary_json)
     studio = None
     if args.view:  # the live view, in Foxglove Studio served from here
@@ -162,6 +170,10 @@ def _cmd_up(args):
         if not args.quiet:
             sys.stderr.write(("\r" + line + "  ") if tty else line + "\n")
             sys.stderr.flush()
+
+    def notice(line):  # a line of its own, whatever the status line shows
+        sys.stderr.write(("\r" + line + " " * 40 + "\n") if tty else line + "\n")
+        sys.stderr.flush()
 
     def started(running, monitor):
         if not args.quiet:
@@ -182,7 +194,7 @@ def _cmd_up(args):
                 sys.stderr.write(f"Foxglove Studio on the live view: {studio.url()}\n")
 
     with studio or contextlib.nullcontext():
-        summary, _ = stack.run(options, status, stop, started)
+        summary, _ = stack.run(options, status, stop, started, notice)
     if tty and not args.quiet:
         sys.stderr.write("\n")
     if args.parity:
@@ -233,6 +245,9 @@ def _add_stack_args(p):
     p.add_argument("--link-delay-ms", type=float, default=None,
                    help="run the backbones and agents as a second host behind their own router, its link "
                         "to this one delayed this much each way (with --zenoh-mode client)")
+    p.add_argument("--metrics-host", default=env("METRICS_HOST", "127.0.0.1"),
+                   help="the address every service serves its metrics on (default 127.0.0.1, this machine only; "
+                        "0.0.0.0 for a Prometheus elsewhere; env MAOPOSE_METRICS_HOST)")
     p.add_argument("--record", metavar="FILE.mcap", help="record the session to this MCAP file")
     p.add_argument("--live", action="store_true", help="serve a live Foxglove view (WebSocket, foxglove-sdk)")
     p.add_argument("--live-port", type=int, default=8765)
@@ -244,6 +259,7 @@ def _cmd_bench(args):
     if args.repeats < 1:
         raise InputError(f"--repeats {args.repeats}: expected at least 1")
     check_writable("--out", args.out)
+    args.stack_options = stack_options(args)  # the pipeline and faults benchmarks run `maopose up`'s stack
     result = bench.run(args.what, args)
     text = json.dumps(result, indent=2)
     if args.json:
@@ -423,8 +439,8 @@ def build_parser():
     add_bus_args(p)  # --prefix: the prefix published under (the recorded one is replaced)
     p.set_defaults(func=_cmd_replay)
 
-    p = sub.add_parser("bench", help="benchmarks: fusion | env | consensus | bus | pipeline | host")
-    p.add_argument("what", choices=("fusion", "env", "consensus", "bus", "pipeline", "host"))
+    p = sub.add_parser("bench", help="benchmarks: fusion | env | consensus | bus | pipeline | host | faults")
+    p.add_argument("what", choices=("fusion", "env", "consensus", "bus", "pipeline", "host", "faults"))
     p.add_argument("--json", action="store_true", help="print the JSON result")
     p.add_argument("--out", help="also write the JSON here")
     p.add_argument("--repeats", type=int, default=300)
@@ -441,6 +457,9 @@ def main(argv=None):
     except InputError as exc:
         sys.stderr.write(f"maopose: error: {exc}\n")
         return 2
+    except ServiceFailed as exc:  # the run stopped: a service could not be kept up
+        sys.stderr.write(f"maopose: error: {exc}\n")
+        return 1
     except ModuleNotFoundError as exc:
         if exc.name != "torch":
             raise

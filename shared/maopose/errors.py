@@ -1,5 +1,5 @@
-"""The one exception type for bad user input (the CLI prints it as one line and exits 2), and the
-check of an output path before the work that fills it."""
+"""The exception types the CLI prints as one line (bad user input: exit 2; a service of the run that
+cannot be kept up: exit 1), and the check of an output path before the work that fills it."""
 
 import os
 from pathlib import Path
@@ -7,6 +7,10 @@ from pathlib import Path
 
 class InputError(ValueError):
     """Bad input from a user: a file, a field, a flag. The message says what, where and what was expected."""
+
+
+class ServiceFailed(RuntimeError):
+    """A service of `maopose up` that dies at every start: the message names it and its last log lines."""
 
 
 def check_writable(flag, path):

@@ -4,8 +4,9 @@ world they describe, and the mapping from an endless tick count to the scene's f
 import numpy as np
 
 from . import dome as dome_mod
-from .bus import env, service_parser
+from .bus import service_parser
 from .fusion import TRIANGULATION_METHODS
+from .settings import env
 from .world.detector import DETECTOR_HELP, DetectorConfig
 from .world.scenes import SCENE_HELP
 

@@ -24,12 +24,13 @@ from types import SimpleNamespace
 import numpy as np
 
 from .errors import InputError, check_writable
+from .monitor import Monitor
 from .realtime import check_realtime, cpus_awake
+from .supervisor import Supervisor
+from .timing import percentiles_ms
 
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
 STALL_S = 10.0  # no commit for this long: a run is stuck, not slow
-# the stages timed as messages come; the Consensus round is read from the commits (commit_timing)
-STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "fusion")
 # --low-latency: the services a tick's commit waits for run under SCHED_FIFO (realtime.py); fusion
 # and the recorder, which the commit does not wait for, stay under the normal scheduler (making
 # fusion real-time too measured worse: it then competes with the agents)
@@ -79,6 +80,7 @@ class StackOptions:
     zenoh_mode: str = "peer"       # how the services join the bus: peer or client (of this router)
     link_delay_ms: float = None    # backbones and agents on a second host behind their own router, this
                                    # far away one way (link.DelayLine); None: one host
+    metrics_host: str = "127.0.0.1"  # where every service serves its metrics (0.0.0.0: every interface)
 
 
 def default_policy(cameras, dome):
@@ -112,133 +114,6 @@ def free_port(taken=(), low=20000, high=32000):
     raise InputError(f"no free TCP port in {low}-{high}")
 
 
-def percentiles_ms(values_s):
-    v = np.asarray(values_s, float) * 1e3
-    if v.size == 0:
-        return {"p50": None, "p99": None}
-    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
-
-
-def commit_timing(commits):
-    """How committed ticks kept time, from their commit messages alone (`maopose up` reads them off
-    the bus, `maopose inspect` from a session): deadline misses, fallbacks, capture→commit and the
-    Consensus round."""
-    return {"deadline_misses": sum(bool(c["deadline_missed"]) for c in commits),
-            "fallbacks": sum(len(c["fallbacks"]) for c in commits),
-            "capture_to_commit": percentiles_ms([(c["commit_ns"] - c["capture_ns"]) / 1e9 for c in commits]),
-            "consensus": percentiles_ms([c["consensus_s"] for c in commits])}
-
-
-class Monitor:
-    """What `maopose up` reads off the bus: commits, 3D poses, MPJPE and each stage's timing."""
-
-    def __init__(self, bus, expected_tokens=None):
-        """`expected_tokens`: the liveliness tokens of a whole stack (world, fusion, a backbone per
-        camera, an agent per camera where agents plan), for the status line while it starts."""
-        self.expected_tokens = expected_tokens
-        self.lock = threading.Lock()
-        self.commits, self.evals, self.pose3d = {}, {}, {}
-        self.stage_s = {s: [] for s in STAGES}
-        self.first_tick_at = None
-        self.joined = {}     # (service, id) -> monotonic times its liveliness token appeared
-        k = bus.keys
-        for service in ("agent", "backbone", "world", "fusion"):
-            bus.watch_alive(service, self._presence(service))
-        bus.subscribe(k.commit, "commit", self._on_commit)
-        bus.subscribe(k.eval, "eval", lambda key, m: self._put(self.evals, m["tick"], m["mpjpe_mm"]))
-        bus.subscribe(k.pose3d, "pose3d", self._on_pose3d)
-        bus.subscribe(k.truth, "truth", self._on_truth)
-
-    def _presence(self, service):
-        def on_change(ident, present):
-            if present:
-                with self.lock:
-                    self.joined.setdefault((service, ident), []).append(time.monotonic())
-        return on_change
-
-    def _put(self, table, tick, value):
-        with self.lock:
-            table[tick] = value
-
-    def _on_truth(self, key, m):
-        with self.lock:
-            if self.first_tick_at is None:
-                self.first_tick_at = time.monotonic()
-            self.stage_s["capture"].append(m["stage_s"])
-
-    def _on_commit(self, key, m):
-        m["received_at"] = time.monotonic()
-        with self.lock:
-            self.commits[m["tick"]] = m
-            if m["tick"] >= 0:
-                planned = [i for i, s in enumerate(m["plan_s"]) if i not in m["fallbacks"] and s > 0]
-                self.stage_s["agent_plan"].extend(m["plan_s"][planned])
-                self.stage_s["agent_encode"].extend(m["encode_s"][planned])
-
-    def _on_pose3d(self, key, m):
-        with self.lock:
-            self.pose3d[m["tick"]] = (m["published_ns"] - m["capture_ns"]) / 1e9
-            self.stage_s["fusion"].append(m["stage_s"])
-            self.stage_s["backbone"].extend(m["backbone_s"])
-
-    def ticks(self):
-        with self.lock:
-            return sum(1 for t in self.commits if t >= 0)
-
-    def last_commit_at(self):
-        with self.lock:
-            return max((c["received_at"] for c in self.commits.values()), default=None)
-
-    def paths(self):
-        """(T, N) viewpoints of frames 0..T-1 (frame t at the targets of commit t-1)."""
-        with self.lock:
-            ticks = sorted(t for t in self.commits if t >= 0)
-            return np.array([self.commits[t - 1]["targets"] for t in ticks if t - 1 in self.commits], int)
-
-    def summary(self, dome):
-        with self.lock:
-            commits = [self.commits[t] for t in sorted(self.commits) if t >= 0]
-            evals = [self.evals[t] for t in sorted(self.evals)]
-            e2e_pose = list(self.pose3d.values())
-            stages = {s: percentiles_ms(v) for s, v in self.stage_s.items() if v}
-        paths = self.paths()
-        span_s = (commits[-1]["commit_ns"] - commits[0]["commit_ns"]) / 1e9 if len(commits) > 1 else 0.0
-        moves = [float(np.mean(dome.geodesic_cm(a, b))) for a, b in zip(paths[:-1], paths[1:])]
-        timing = commit_timing(commits)
-        return {
-            "ticks": len(commits),
-            "rate_hz": (len(commits) - 1) / span_s if span_s > 0 else 0.0,
-            "deadline_misses": timing["deadline_misses"],
-            "fallbacks": timing["fallbacks"],
-            "mpjpe_mm": float(np.mean(evals)) if evals else None,
-            "mpjpe_ticks": len(evals),  # the ticks fused and scored by the end (the last may not be)
-            "camdist_cm": float(np.mean(moves)) if moves else 0.0,
-            "latency_ms": {"capture_to_commit": timing["capture_to_commit"],
-                           "capture_to_pose3d": percentiles_ms(e2e_pose), **stages, "consensus": timing["consensus"]},
-            "consensus_ms": timing["consensus"],
-            "paths": paths.tolist(),
-            "mpjpe_mm_per_tick": evals,
-        }
-
-    def status_line(self):
-        with self.lock:
-            commits = [self.commits[t] for t in sorted(self.commits)[-50:] if t >= 0]
-            mpjpe = [self.evals[t] for t in sorted(self.evals)[-50:]]
-            fallbacks = sum(len(c["fallbacks"]) for c in self.commits.values())
-            misses = sum(bool(c["deadline_missed"]) for c in self.commits.values())
-            up = len(self.joined)
-        if not commits:  # the start takes seconds on few cores (13 processes importing their libraries)
-            ready = f": {up} of {self.expected_tokens} ready (world, fusion, each camera's backbone and agent)" \
-                if self.expected_tokens else ""
-            return f"waiting for the first tick{ready} ..."
-        e2e = percentiles_ms([(c["commit_ns"] - c["capture_ns"]) / 1e9 for c in commits])
-        span = (commits[-1]["commit_ns"] - commits[0]["commit_ns"]) / 1e9
-        rate = (len(commits) - 1) / span if span > 0 else 0.0
-        m = f"{np.mean(mpjpe):6.1f} mm" if mpjpe else "   -  mm"
-        return (f"tick {commits[-1]['tick']:6d}  {rate:5.1f} Hz  capture->commit p50 {e2e['p50']:5.1f} "
-                f"p99 {e2e['p99']:5.1f} ms  MPJPE {m}  fallbacks {fallbacks}  misses {misses}")
-
-
 def groups(service, cameras, per_process):
     """(process name, camera ids) for `cameras` served `per_process` at a time: agent-0, agent-0-4."""
     for first in range(0, cameras, per_process):
@@ -260,6 +135,9 @@ class Stack:
         self.killed = []     # services that did not end on SIGTERM when the stack stopped
         self.metrics = {}    # name -> port
         self.commands = {}   # name -> argv (to restart one)
+        self.started_at = {}  # name -> monotonic time of its last start
+        self.held = set()    # services stopped on purpose (kill()): the supervisor leaves them down
+        self.recordings = [options.record] if options.record else []  # a restarted recorder starts a new file
 
     def scene_args(self):
         o = self.o
@@ -276,8 +154,11 @@ class Stack:
     def bus_args(self, name, module):
         port = self.metrics[name] = free_port(taken={self.router_port, *self.metrics.values()})
         endpoint = self.remote_endpoint if module in REMOTE_SERVICES else self.endpoint
-        return ["--mode", self.o.zenoh_mode, "--connect", endpoint, "--prefix", self.o.prefix,
-                "--metrics-port", str(port)]
+        # a peer listens for the other peers on loopback only (zenoh's default is every interface);
+        # a client listens on nothing
+        listen = ["--listen", "tcp/127.0.0.1:0"] if self.o.zenoh_mode == "peer" else []
+        return ["--mode", self.o.zenoh_mode, "--connect", endpoint, *listen, "--prefix", self.o.prefix,
+                "--metrics-port", str(port), "--metrics-host", self.o.metrics_host]
 
     def spawn(self, name, module, args):
         argv = [sys.executable, "-m", f"services.{module}"] + self.bus_args(name, module) + args
@@ -289,9 +170,21 @@ class Stack:
     def start(self, name):
         log = open(self.log_dir / f"{name}.log", "ab")
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.held.discard(name)
+        self.started_at[name] = time.monotonic()
         self.procs[name] = subprocess.Popen(self.commands[name], stdout=log, stderr=subprocess.STDOUT, env=env,
                                             cwd=Path(__file__).resolve().parents[2], start_new_session=True)
         log.close()
+
+    def restart(self, name, count):
+        """Start a service that died again, for the `count`th time: a recorder into a new file
+        (session-1.mcap after session.mcap), so that what it wrote before is kept."""
+        argv = self.commands[name]
+        if name == "recorder" and "--out" in argv:
+            first = Path(self.recordings[0])
+            argv[argv.index("--out") + 1] = path = str(first.with_name(f"{first.stem}-{count}{first.suffix}"))
+            self.recordings.append(path)
+        self.start(name)
 
     def launch_recorder(self):
         o = self.o
@@ -317,15 +210,21 @@ class Stack:
             "--policy", self.policy, "--rate", str(o.rate), "--ready-deadline-ms", str(o.ready_deadline_ms),
             "--plan-deadline-ms", str(o.plan_deadline_ms), "--round-start", o.round_start])
 
-    def failed(self):
-        """(name, exit code, last log line) of a child that ended on its own, or None."""
-        for name, proc in self.procs.items():
-            if proc.poll() is not None and proc.returncode not in (0, -signal.SIGTERM, -signal.SIGKILL):
-                lines = (self.log_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()
-                return name, proc.returncode, lines[-1] if lines else ""
-        return None
+    def log_tail(self, name, lines):
+        """The last `lines` lines of a service's log, a line repeated by each of its starts once."""
+        tail = []
+        for line in reversed((self.log_dir / f"{name}.log").read_text(errors="replace").splitlines()):
+            if line.strip() and line not in tail:
+                tail.append(line)
+            if len(tail) == lines:
+                break
+        return tail[::-1]
 
-    def kill(self, name, sig=signal.SIGKILL):
+    def kill(self, name, sig=signal.SIGKILL, hold=True):
+        """Send `sig` to a service and wait for its end; held (the default), it stays down until
+        start(name), else the supervisor restarts it as it would any service that died."""
+        if hold:
+            self.held.add(name)
         self.procs[name].send_signal(sig)
         self.procs[name].wait(10)
 
@@ -407,30 +306,41 @@ def validate(options, policy):
     return dome, learned
 
 
-def run(options, status=None, stop=None, on_start=None):
+def run(options, status=None, stop=None, on_start=None, notice=None):
     """Run the stack until --frames ticks, --seconds after the first tick, or `stop` is set.
-    Returns (summary, stack); `on_start(stack, monitor)` is called once the processes are up."""
+    Returns (summary, stack); `on_start(stack, monitor)` is called once the processes are up,
+    `status(line)` about once a second and `notice(line)` when a service is restarted."""
     from .dome import from_spec
 
     policy = options.policy or default_policy(options.cameras, from_spec(options.dome, options.calibration))
     dome, learned = validate(options, policy)
     with cpus_awake(options.low_latency):
-        return _run(options, policy, dome, learned, status, stop, on_start)
+        return _run(options, policy, dome, learned, status, stop, on_start, notice)
 
 
-def _run(options, policy, dome, learned, status, stop, on_start):
+def _run(options, policy, dome, learned, status, stop, on_start, notice):
     from .bus import Bus
 
     stack = Stack(options, policy)
-    args = SimpleNamespace(log_level="WARNING", prefix=options.prefix, metrics_port=-1, mode="router",
-                           connect="", listen=stack.endpoint, zenoh_config=None)
+    stack.metrics["up"] = free_port(taken={stack.router_port})  # its own: the restarts it made
+    args = SimpleNamespace(log_level="WARNING", prefix=options.prefix, metrics_port=stack.metrics["up"],
+                           metrics_host=options.metrics_host, mode="router", connect="", listen=stack.endpoint,
+                           zenoh_config=None)
     bus = Bus("up", 0, args, tx_queue=16)  # the router forwards every burst of every service
-    monitor = Monitor(bus, expected_tokens=2 + options.cameras * (2 if learned else 1))
+    monitor = Monitor(bus, expected_tokens=2 + options.cameras * (2 if learned else 1), rate_hz=options.rate)
+
+    def say(text):
+        with open(stack.log_dir / "up.log", "a") as log:
+            log.write(f"{time.strftime('%H:%M:%S')} {text}\n")
+        if notice:
+            notice(text)
+
+    supervisor = Supervisor(stack, bus.telemetry, say)
     stop = stop or threading.Event()
-    line = remote_router = None
+    link = remote_router = None
     try:
         if options.link_delay_ms is not None:
-            line, remote_router = second_host(stack, options.link_delay_ms)
+            link, remote_router = second_host(stack, options.link_delay_ms)
         if options.record or options.live:  # the recorder first, so that the file holds every tick
             recorder_up = threading.Event()
             bus.watch_alive("recorder", lambda ident, present: present and recorder_up.set())
@@ -444,10 +354,7 @@ def _run(options, policy, dome, learned, status, stop, on_start):
         started = time.monotonic()
         while not stop.is_set():
             time.sleep(0.05)
-            broken = stack.failed()
-            if broken:
-                name, code, line = broken
-                raise InputError(f"service {name} exited with code {code}: {line} (logs in {stack.log_dir})")
+            supervisor.check()
             if monitor.first_tick_at is None and time.monotonic() - started > 120:
                 raise InputError(f"no tick within 120 s of starting (logs in {stack.log_dir})")
             last_commit = monitor.last_commit_at()
@@ -468,14 +375,17 @@ def _run(options, policy, dome, learned, status, stop, on_start):
                 last_status = time.monotonic()
         summary = monitor.summary(dome)
         summary["policy"] = policy
+        summary["restarts"] = dict(supervisor.restarts)
+        if options.record:
+            summary["recordings"] = list(stack.recordings)
         pages = [stack.scrape(n) for n in stack.procs]
         summary["bad_messages"] = sum(counter_total(page, "maopose_bad_messages") for page in pages)
         # views that came after fusion had fused their tick without them (its deadline passed)
         summary["late_messages"] = sum(counter_total(page, "maopose_late_messages") for page in pages)
         summary["metrics"] = {n: f"http://127.0.0.1:{p}/metrics" for n, p in stack.metrics.items()}
         summary["logs"] = str(stack.log_dir)
-        if line is not None:
-            held_s = line.held()
+        if link is not None:
+            held_s = link.held()
             summary["link"] = {"delay_ms": options.link_delay_ms, "chunks": len(held_s),
                                "held_ms": percentiles_ms(held_s)}
         return summary, stack
@@ -483,7 +393,7 @@ def _run(options, policy, dome, learned, status, stop, on_start):
         stack.stop()
         if remote_router:
             remote_router.close()
-            line.close()
+            link.close()
         bus.close()
 
 

@@ -14,7 +14,9 @@ BAD_LOG_INTERVAL_S = 10.0
 
 
 class Telemetry:
-    def __init__(self, service, port=None, log=None):
+    def __init__(self, service, port=None, log=None, host="127.0.0.1"):
+        """`port`: serve /metrics there (0: any free one; None: not at all), on `host` only
+        (127.0.0.1 by default: a loopback stack shows its metrics to no other machine)."""
         self.service, self.log = service, log or logging.getLogger(service)
         self.registry = CollectorRegistry()
         r = self.registry
@@ -32,11 +34,13 @@ class Telemetry:
                               registry=r)
         self.late_messages = Counter("maopose_late_messages", "good messages that came after their tick was done",
                                      ["key"], registry=r)
+        self.service_restarts = Counter("maopose_service_restarts", "service processes started again after they died",
+                                        ["service"], registry=r)
         self.deadline_miss.inc(0)
         self._bad_logged = {}
         self.port = None
         if port is not None:
-            server, _ = start_http_server(port, addr="0.0.0.0", registry=r)
+            server, _ = start_http_server(port, addr=host, registry=r)
             self.port = server.server_port
 
     def observe_stage(self, stage, seconds):

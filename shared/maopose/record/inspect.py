@@ -5,7 +5,7 @@ import numpy as np
 
 from ..keys import Keys
 from ..schema import BadMessage, decode
-from ..stack import commit_timing
+from ..timing import commit_timing
 from .session import SESSION_METADATA, Session, TruncatedSession
 
 

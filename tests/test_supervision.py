@@ -1,0 +1,123 @@
+"""`maopose up` keeps its services up: each one killed from outside is restarted, the gap is shown
+while it lasts and counted after; a service that dies at every start stops the run in one line;
+and nothing of the stack listens outside loopback."""
+
+import ipaddress
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from maopose.cli import summary_line
+from maopose.faults import VICTIMS, cost_of, kill_each, recorded_ticks
+from maopose.record.session import Session
+from maopose.stack import StackOptions, run
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = "maopose=models/maopose-5cam.pt"
+pytestmark = pytest.mark.slow
+
+
+def listening_sockets(pids):
+    """(protocol, address) of every TCP socket listening and every UDP socket bound by `pids`, read
+    from /proc (no psutil, no ss)."""
+    inodes = set()
+    for pid in pids:
+        try:
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+                if target.startswith("socket:["):
+                    inodes.add(target[8:-1])
+        except OSError:  # a process that ended meanwhile
+            continue
+    found = []
+    for proto in ("tcp", "tcp6", "udp", "udp6"):
+        with open(f"/proc/net/{proto}") as f:
+            for row in list(f)[1:]:
+                fields = row.split()
+                local, state, inode = fields[1], fields[3], fields[9]
+                if inode not in inodes or (proto.startswith("tcp") and state != "0A"):  # 0A: LISTEN
+                    continue
+                hex_ip = local.split(":")[0]
+                raw = bytes.fromhex(hex_ip)
+                # /proc writes each 32-bit word of the address in host (little-endian) order
+                raw = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+                found.append((proto, str(ipaddress.ip_address(raw))))
+    return found
+
+
+def test_every_service_killed_is_restarted_the_gap_is_shown_and_counted_and_all_is_on_loopback(tmp_path):
+    events, done, lines, sockets = {}, threading.Event(), [], []
+    seen = {}
+
+    def on_start(stack, monitor):
+        seen["monitor"], seen["stack"] = monitor, stack
+        threading.Thread(target=kill_each, args=(stack, monitor, events, done), daemon=True).start()
+
+        def watch():
+            while not done.is_set():
+                lines.append(monitor.status_line())
+                if monitor.ticks() > 10 and not sockets:  # every service up and ticking
+                    pids = [os.getpid()] + [p.pid for p in stack.procs.values()]
+                    sockets.extend(listening_sockets(pids))
+                time.sleep(0.1)
+        threading.Thread(target=watch, daemon=True).start()
+
+    options = StackOptions(policy=SHIPPED, rate=10, record=str(tmp_path / "session.mcap"))
+    summary, stack = run(options, stop=done, on_start=on_start)
+    assert "error" not in events, events.get("error")
+    monitor = seen["monitor"]
+
+    # nothing listens outside loopback: the zenoh peers, the router, the metrics, the live view
+    assert len(sockets) >= len(stack.procs), sockets
+    assert all(ipaddress.ip_address(address).is_loopback for _, address in sockets), sockets
+
+    # each one restarted once, and producing again: the next kill waited for it
+    assert summary["restarts"] == {name: 1 for name in VICTIMS}
+    assert all(events[name]["back_at"] is not None for name in VICTIMS), events
+    page = stack.scrape("up")
+    for name in VICTIMS:
+        assert f'maopose_service_restarts_total{{service="{name}"}} 1.0' in page
+
+    # the gap was shown while it lasted ...
+    assert any("fusion down" in line and "MPJPE stale" in line for line in lines), lines
+    assert any("agent 2 down" in line for line in lines)
+    # ... and counted after, each as its own producer's outage only (not fusion's as the cameras')
+    outages = summary["outages"]
+    assert {"fusion", "agent 2"} <= set(outages) and not any(o["open"] for o in outages.values())
+    assert outages["fusion"]["count"] == 1 and not {"backbone 0", "backbone 2"} & set(outages), outages
+    line = summary_line(summary)
+    assert "fusion down 1x" in line and "fusion restarted 1x" in line and "recorder restarted 1x" in line
+    assert f"over {summary['mpjpe_ticks']} of {summary['ticks']} ticks" in line
+
+    # the rest of the stack lost no tick to any of them
+    for name in VICTIMS:
+        ticks = sorted(t for t, c in monitor.commits.items() if t >= 0 and c["received_at"] > events[name]["killed_at"])
+        others, own, _ = cost_of(name, ticks[:25], monitor, recorded_ticks(summary["recordings"]))
+        assert others == 0, (name, others)
+
+    # a restarted recorder starts a new file: the first is read up to its last whole chunk, the second whole
+    first, second = summary["recordings"]
+    assert second.endswith("session-1.mcap")
+    assert len(Session(first).read_all()[0]) > 100
+    messages, error = Session(second).read_all()
+    assert error is None and len(messages) > 100
+
+
+def test_a_service_that_dies_at_every_start_stops_the_run_in_one_line_naming_it():
+    started = time.monotonic()
+    out = subprocess.run([sys.executable, "-m", "maopose.cli", "up", "--seconds", "60", "--quiet"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120,
+                         env=dict(os.environ, MAOPOSE_FUSION_DEADLINE_MS="80ms"))
+    took_s = time.monotonic() - started
+    assert out.returncode == 1, out.stderr
+    errors = [line for line in out.stderr.splitlines() if line.startswith("maopose: error:")]
+    assert len(errors) == 1 and out.stderr.strip().splitlines()[-1] == errors[0]
+    assert errors[0].startswith("maopose: error: service fusion died 3 times in a row") and \
+        "MAOPOSE_FUSION_DEADLINE_MS='80ms': expected a number" in errors[0], errors[0]
+    assert out.stderr.count("service fusion exited with code 2; restarting it") == 2
+    assert took_s < 60, took_s  # not a timing: it must stop well before --seconds would have
