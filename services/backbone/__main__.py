@@ -12,7 +12,7 @@ def main(argv=None):
     p = service_parser(__doc__)
     p.add_argument("--camera", type=int, action="append",
                    help="camera id to serve (repeatable; env MAOPOSE_BACKBONE_CAMERAS='0,1,...')")
-    p.add_argument("--backend", default=env("BACKEND", "sim"), help="2D backbone backend (sim)")
+    p.add_argument("--backend", default=env("BACKEND", "sim"), help="2D backbone backend: sim | cnn[=PATH] | onnx=FILE (env MAOPOSE_BACKEND)")
     add_detector_arg(p)  # the sim backend's
     args = p.parse_args(argv)
     cameras = args.camera or env("BACKBONE_CAMERAS", [0], id_list)

@@ -7,7 +7,10 @@ import time
 import numpy as np
 
 from maopose.bus import Bus, now_ns, run_service, stop_event
+from maopose.errors import InputError
 from maopose.node import parser, scene_frame, world_of
+from maopose.settings import env
+from maopose.world.render import Camera, Renderer, encode_jpeg
 
 
 PRECOMPUTE_MAX_BYTES = 256 * 2**20
@@ -35,9 +38,15 @@ class Exposures:
 
 
 def main(argv=None):
-    args = parser(__doc__).parse_args(argv)
+    p = parser(__doc__)
+    p.add_argument("--images", default=env("IMAGES", "none"), choices=("none", "jpeg"),
+                   help="render each camera's image into its frame (jpeg), for backbones that read pixels "
+                        "(env MAOPOSE_IMAGES)")
+    p.add_argument("--image-size", default=env("IMAGE_SIZE", "456x256"), help="rendered images' WxH in px")
+    args = p.parse_args(argv)
     world = world_of(args)
     exposures = Exposures(world)
+    renderer = Renderer(args.seed, image_size(args.image_size)) if args.images != "none" else None
     bus = Bus("world", 0, args, tx_queue=min(args.cameras + 4, 16))  # each tick: the truth, a frame per camera
     stop = stop_event()
     commits = queue.Queue()
@@ -57,18 +66,32 @@ def main(argv=None):
         wait_s = (commit["next_capture_ns"] - now_ns()) / 1e9
         if wait_s > 0 and stop.wait(wait_s):
             break
-        capture(bus, world, exposures, tick, np.asarray(commit["targets"]), world.frames)
+        capture(bus, world, exposures, tick, np.asarray(commit["targets"]), world.frames, renderer)
         captured = tick
     bus.close()
 
 
-def capture(bus, world, exposures, tick, viewpoints, frames):
+def image_size(text):
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--image-size {text!r}: expected WxH in pixels, e.g. 456x256") from None
+    if not (16 <= w <= 4096 and 16 <= h <= 4096):
+        raise InputError(f"--image-size {text!r}: expected 16 to 4096 px a side")
+    return w, h
+
+
+def capture(bus, world, exposures, tick, viewpoints, frames, renderer=None):
     """Simulate the exposure, then stamp it: capture_ns is when the frames exist, as a camera
-    stamps an image (the simulation's own cost is the `capture` stage, reported beside it)."""
+    stamps an image (the simulation's own cost, rendering included, is the `capture` stage)."""
     start = time.perf_counter()
     frame = scene_frame(tick, frames)
     uv, depth, in_view, seen = exposures(frame, viewpoints)
     joints, valid = world.truth(frame)
+    images = [{}] * len(viewpoints)
+    if renderer is not None:
+        images = [{"image": encode_jpeg(renderer.render(joints, valid, Camera.of(world.dome, vp, renderer.size_px), vp)),
+                   "image_encoding": "jpeg", "image_size_px": list(renderer.size_px)} for vp in viewpoints]
     stage_s = time.perf_counter() - start
     capture_ns = now_ns()
     bus.telemetry.observe_stage("capture", stage_s)
@@ -77,7 +100,7 @@ def capture(bus, world, exposures, tick, viewpoints, frames):
         bus.put(bus.keys.frame(camera), "frame", **header, camera=camera, viewpoint=int(vp), seed=world.seed,
                 resolution_px=[int(x) for x in world.dome.resolution[vp]],
                 uv_px=np.where(in_view[camera, ..., None], uv[camera], 0.0), depth_cm=depth[camera],
-                in_view=in_view[camera], seen=seen[camera], valid=valid)
+                in_view=in_view[camera], seen=seen[camera], valid=valid, **images[camera])
     bus.put(bus.keys.truth, "truth", **header, joints_cm=np.where(valid[..., None], joints, 0.0), valid=valid)
 
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from . import dome as dome_mod
 from .evaluate import EvalSettings, make_world
+from .bench_pixels import bench_backbone, bench_render
 from .faults import bench_faults
 from .fusion.reconstruct import FusionConfig, Reconstructor
 from .fusion.triangulation import Cameras
@@ -289,7 +290,8 @@ def machine():
 def run(what, args):
     result = {"fusion": bench_fusion, "env": bench_env, "consensus": bench_consensus,
               "pipeline": bench_pipeline, "bus": bench_bus,
-              "host": bench_host, "faults": bench_faults}[what](args)
+              "host": bench_host, "faults": bench_faults, "render": bench_render,
+              "backbone": bench_backbone}[what](args)
     return dict(result, machine=machine())
 
 
@@ -312,6 +314,14 @@ def describe(what, result):
                 f"{late['p99']:.2f}, p99.9 {late['p999']:.2f}, max {late['max']:.1f} ms; {result['stalls_over_5ms']} "
                 f"stalls over 5 ms, {result['stalls_over_20ms']} over 20 ms; stolen by the hypervisor "
                 f"{result['steal_s']:.2f} s")
+    if what == "render":
+        return (f"{result['views_per_s']:.0f} views/s on one core (render and JPEG, {result['size_px'][0]}x"
+                f"{result['size_px'][1]}, {result['people']} people); agreement with sight "
+                f"{100 * result['sight_agreement']:.1f}% of {result['joints_compared']} joints")
+    if what == "backbone":
+        return (f"{result['backend']}: visible joints {result['visible_joint_error_px']} px, hidden "
+                f"{result['hidden_joint_error_px']} px, people found {result['people_found']}; 5 views p50 "
+                f"{result['batch5_ms']['p50']:.1f} ms (published size {result['full_size_batch5_ms']['p50']:.1f} ms)")
     if what == "faults":
         return "\n".join(f"{name} killed: producing again after {r['recovery_s']} s (restarted after "
                          f"{r['restart_s']} s); ticks lost by the rest {r['ticks_lost']}, by itself "

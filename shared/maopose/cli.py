@@ -96,6 +96,46 @@ def _cmd_train(args):
     return 0
 
 
+def _add_dataclass_args(p, cls, out_help=None):
+    """A flag per field of an arguments dataclass, its docstring the help (as `train` and
+    `train-backbone` take them)."""
+    from dataclasses import fields
+
+    from .train.args import field_help
+
+    helps = field_help(cls)
+    for f in fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type is bool or f.type == "bool":
+            p.add_argument(flag, action="store_true", help=helps.get(f.name))
+        elif f.name == "out" and out_help:
+            p.add_argument(flag, default=None, help=out_help)
+        else:
+            p.add_argument(flag, type=type(f.default), default=f.default, help=helps.get(f.name))
+
+
+def _cmd_train_backbone(args):
+    from dataclasses import fields
+
+    from .train import backbone
+    from .train.args import BackboneArgs, command_line
+
+    values = {f.name: getattr(args, f.name) for f in fields(BackboneArgs)}
+    check_writable("--out", values["out"] or f"models/backbone-{values['name']}.pt")
+    result = backbone.train(BackboneArgs(**values), command=command_line())
+    print(f"best validation: {json.dumps(result)}; checkpoint {values['out'] or f'models/backbone-{args.name}.pt'}")
+    return 0
+
+
+def _cmd_export_backbone(args):
+    from .backbones.export import export_onnx
+
+    check_writable("--onnx", args.onnx)
+    size = export_onnx(args.checkpoint, args.onnx)
+    print(f"wrote {args.onnx}: input images (B, 3, {size[1]}, {size[0]}), outputs heatmaps and pafs")
+    return 0
+
+
 def _cmd_report(args):
     from tqdm import tqdm
 
@@ -126,7 +166,7 @@ def stack_options(args):
                         cameras_per_backbone=args.cameras_per_backbone, agents_per_process=args.agents_per_process,
                         onboard_backbone=args.onboard_backbone, low_latency=args.low_latency,
                         rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode, link_delay_ms=args.link_delay_ms,
-                        metrics_host=args.metrics_host)
+                        metrics_host=args.metrics_host, backend=args.backend, images=args.images)
 
 
 def summary_line(summary):
@@ -245,6 +285,10 @@ def _add_stack_args(p):
     p.add_argument("--link-delay-ms", type=float, default=None,
                    help="run the backbones and agents as a second host behind their own router, its link "
                         "to this one delayed this much each way (with --zenoh-mode client)")
+    p.add_argument("--backend", default="sim", help="the 2D backbone: sim (the detector model), cnn[=PATH] "
+                   "(Lightweight OpenPose on rendered images; default models/backbone-small.pt) or onnx=FILE")
+    p.add_argument("--images", action="store_true", help="render every camera's image into its frame (on by "
+                   "itself for a CNN backbone; a recording then shows what each camera saw)")
     p.add_argument("--metrics-host", default=env("METRICS_HOST", "127.0.0.1"),
                    help="the address every service serves its metrics on (default 127.0.0.1, this machine only; "
                         "0.0.0.0 for a Prometheus elsewhere; env MAOPOSE_METRICS_HOST)")
@@ -368,21 +412,22 @@ def build_parser():
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_eval)
 
-    from dataclasses import fields
-
-    from .train.args import Args, field_help
+    from .train.args import Args, BackboneArgs
 
     p = sub.add_parser("train", help="train MAO-Pose camera agents (REINFORCE) -> checkpoint")
-    helps = field_help(Args)
-    for f in fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type is bool or f.type == "bool":
-            p.add_argument(flag, action="store_true", help=helps.get(f.name))
-        elif f.name == "out":
-            p.add_argument(flag, default=None, help="checkpoint path (default: models/<variant>-<N>cam.pt)")
-        else:
-            p.add_argument(flag, type=type(f.default), default=f.default, help=helps.get(f.name))
+    _add_dataclass_args(p, Args, out_help="checkpoint path (default: models/<variant>-<N>cam.pt)")
     p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("train-backbone", help="train a small Lightweight OpenPose on rendered photographs -> "
+                       "models/backbone-<name>.pt")
+    _add_dataclass_args(p, BackboneArgs)
+    p.set_defaults(func=_cmd_train_backbone)
+
+    p = sub.add_parser("export-backbone", help="a CNN backbone checkpoint as an ONNX graph (--backend onnx=FILE)")
+    p.add_argument("--onnx", required=True, metavar="FILE", help="the ONNX file to write")
+    p.add_argument("--checkpoint", default=None, help="a maopose train-backbone checkpoint or the published "
+                   "checkpoint_iter_370000.pth (default: the shipped models/backbone-small.pt)")
+    p.set_defaults(func=_cmd_export_backbone)
 
     p = sub.add_parser("report", help="RESULTS.md: Tables 3, 4, 5 analogues for baselines and shipped checkpoints")
     p.add_argument("--models", default="models")
@@ -439,8 +484,11 @@ def build_parser():
     add_bus_args(p)  # --prefix: the prefix published under (the recorded one is replaced)
     p.set_defaults(func=_cmd_replay)
 
-    p = sub.add_parser("bench", help="benchmarks: fusion | env | consensus | bus | pipeline | host | faults")
-    p.add_argument("what", choices=("fusion", "env", "consensus", "bus", "pipeline", "host", "faults"))
+    p = sub.add_parser("bench", help="benchmarks: fusion | env | consensus | bus | pipeline | host | faults | "
+                       "render | backbone")
+    p.add_argument("what", choices=("fusion", "env", "consensus", "bus", "pipeline", "host", "faults", "render",
+                                    "backbone"))
+    p.add_argument("--seed-base", type=int, default=0, help="backbone: the held-out scenes' seed")
     p.add_argument("--json", action="store_true", help="print the JSON result")
     p.add_argument("--out", help="also write the JSON here")
     p.add_argument("--repeats", type=int, default=300)

@@ -24,7 +24,16 @@ def _array(dtypes, shape, finite=True):
     return ("array", tuple(np.dtype(d) for d in dtypes), shape, finite)
 
 
-INT, FLOAT, BOOL, STR, INTS = "int", "float", "bool", "str", "ints"
+INT, FLOAT, BOOL, STR, INTS, BYTES = "int", "float", "bool", "str", "ints", "bytes"
+MAX_IMAGE_BYTES = 8 * 2**20   # a frame's image, encoded
+
+
+def optional(spec):
+    """A field a message may leave out (it then decodes as None): added to a kind after messages
+    without it were recorded."""
+    return ("optional", spec)
+
+
 F64 = ("float64",)
 HEADER = {"tick": INT, "capture_ns": INT}
 
@@ -33,7 +42,10 @@ SPECS = {
     "frame": {**HEADER, "camera": INT, "viewpoint": INT, "seed": INT, "resolution_px": INTS, "stage_s": FLOAT,
               "uv_px": _array(F64, ("P", J, 2)), "depth_cm": _array(F64, ("P", J)),
               "in_view": _array(("bool",), ("P", J)), "seen": _array(("bool",), ("P", J)),
-              "valid": _array(("bool",), ("P", J))},
+              "valid": _array(("bool",), ("P", J)),
+              # the rendered image (world/render.py) or a camera's: encoded as image_encoding says
+              # ("jpeg"), image_size_px (w, h); a frame of the sim backbone alone carries none
+              "image": optional(BYTES), "image_encoding": optional(STR), "image_size_px": optional(INTS)},
     "truth": {**HEADER, "joints_cm": _array(F64, ("P", J, 3)), "valid": _array(("bool",), ("P", J)),
               "stage_s": FLOAT},
     # missing joints travel as confidence 0 at (0, 0): every number on the bus is finite
@@ -102,6 +114,9 @@ def validate(kind, message):
         raise BadMessage(f"message kind {message.get('kind')!r}, expected {kind!r}")
     dims, out = {}, {}
     for name, spec in SPECS[kind].items():
+        if isinstance(spec, tuple) and spec[0] == "optional":
+            out[name] = None if message.get(name) is None else _check(kind, name, spec[1], message[name], dims)
+            continue
         if name not in message:
             raise BadMessage(f"{kind}: missing field {name!r}")
         out[name] = _check(kind, name, spec, message[name], dims)
@@ -125,6 +140,14 @@ def _check(kind, name, spec, value, dims):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise BadMessage(f"{where}: expected a finite number, got {value!r:.40}")
         return float(value)
+    if spec == STR:
+        if not isinstance(value, str) or len(value) > 64:
+            raise BadMessage(f"{where}: expected a short string")
+        return value
+    if spec == BYTES:
+        if not isinstance(value, bytes) or len(value) > MAX_IMAGE_BYTES:
+            raise BadMessage(f"{where}: expected bytes, at most {MAX_IMAGE_BYTES}")
+        return value
     if spec == INTS:
         if not isinstance(value, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in value):
             raise BadMessage(f"{where}: expected a list of integers")

@@ -23,6 +23,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from .backbones import check_backend, needs_images
 from .errors import InputError, check_writable
 from .monitor import Monitor
 from .realtime import check_realtime, cpus_awake
@@ -81,6 +82,8 @@ class StackOptions:
     link_delay_ms: float = None    # backbones and agents on a second host behind their own router, this
                                    # far away one way (link.DelayLine); None: one host
     metrics_host: str = "127.0.0.1"  # where every service serves its metrics (0.0.0.0: every interface)
+    backend: str = "sim"           # the 2D backbone: sim | cnn[=PATH] | onnx=FILE (backbones.make_backend)
+    images: bool = False           # the world renders every camera's image (on by itself for a CNN backbone)
 
 
 def default_policy(cameras, dome):
@@ -198,13 +201,14 @@ class Stack:
         detector = ["--detector", o.detector] if o.detector else []
         if not o.onboard_backbone:  # on board: learned policies only (validate)
             for name, cams in groups("backbone", o.cameras, o.cameras_per_backbone):
-                self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))] + detector)
+                self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))] + detector +
+                           ["--backend", o.backend])
         if learned:
             path = self.policy.split("=", 1)[1]
             for name, ids in groups("agent", o.cameras, o.agents_per_process):
                 self.spawn(name, "agent", scene + [a for i in ids for a in ("--agent", str(i))] + ["--policy", path]
-                           + (["--backbone", "sim"] if o.onboard_backbone else []))
-        self.spawn("world", "world", scene)
+                           + (["--backbone", o.backend] if o.onboard_backbone else []))
+        self.spawn("world", "world", scene + (["--images", "jpeg"] if o.images or needs_images(o.backend) else []))
         ticks = ["--ticks", str(o.frames)] if o.frames else []
         self.spawn("coordinator", "coordinator", scene + ticks + [
             "--policy", self.policy, "--rate", str(o.rate), "--ready-deadline-ms", str(o.ready_deadline_ms),
@@ -294,6 +298,7 @@ def validate(options, policy):
         raise InputError(f"--frames {options.frames}: expected at least 1")
     if options.seconds is not None and not options.seconds > 0:
         raise InputError(f"--seconds {options.seconds}: expected a duration above 0")
+    check_backend(options.backend)
     check_realtime(rt_priority(options))
     planner = make_planner(policy)
     if hasattr(planner, "check"):

@@ -41,9 +41,34 @@ def backend_options(args):
     return {"detector": DetectorConfig.from_overrides(args.detector)} if args.detector else {}
 
 
-def make_backend(name, **options):
-    from . import sim
-    backends = {sim.SimBackend.name: sim.SimBackend}
-    if name not in backends:
-        raise InputError(f"--backend {name!r}: expected one of {', '.join(backends)}")
-    return backends[name](**options)
+BACKENDS = "sim | cnn[=PATH] | onnx=FILE"
+
+
+def needs_images(spec):
+    """Whether the backend of `spec` reads the frames' pixels (the world must then render them)."""
+    return spec.split("=", 1)[0] in ("cnn", "onnx")
+
+
+def check_backend(spec):
+    """(name, path or None) of a backend spec; refused in one line where it names no backend or a
+    file that is not there."""
+    from pathlib import Path
+
+    name, _, path = spec.partition("=")
+    if not ((name == "sim" and not path) or name == "cnn" or (name == "onnx" and path)):
+        raise InputError(f"--backend {spec!r}: expected {BACKENDS}")
+    if path and not Path(path).is_file():
+        raise InputError(f"--backend {spec}: {path}: no such file")
+    return name, path or None
+
+
+def make_backend(spec, threads=None, **options):
+    """The backend of `spec`: sim (the detector model on the true projections), cnn or cnn=PATH
+    (Lightweight OpenPose in PyTorch: the shipped models/backbone-small.pt, a train-backbone
+    checkpoint or the published one) or onnx=FILE (an exported network in onnxruntime)."""
+    name, path = check_backend(spec)
+    if name == "sim":
+        from . import sim
+        return sim.SimBackend(**options)
+    from .cnn import make_cnn  # here: PyTorch or onnxruntime load only where a CNN runs
+    return make_cnn(path, onnx=name == "onnx", threads=threads)

@@ -46,6 +46,10 @@ def calibration_topic(camera):
     return f"/camera_{camera}/calibration"
 
 
+def image_topic(camera):
+    return f"/camera_{camera}/image"
+
+
 def timestamp(ns):
     return fg.Timestamp(sec=int(ns) // 1_000_000_000, nsec=int(ns) % 1_000_000_000)
 
@@ -91,6 +95,7 @@ class SceneDrawer:
         # Each /cameras update carries every camera's latest frustum: a player that seeks shows a
         # topic's last message only, and one camera per message would leave the others undrawn.
         self.frusta = {}
+        self.image_scale = {}  # camera -> (sx, sy) from its calibration's pixels to its image's
 
     def dome_frame(self, ns):
         return fg.FrameTransform(timestamp=timestamp(ns), parent_frame_id=WORLD, child_frame_id=DOME,
@@ -131,8 +136,14 @@ class SceneDrawer:
                                            K=[float(k) for k in K.ravel()],
                                            P=[float(p) for p in np.c_[K, np.zeros(3)].ravel()])
         self.frusta[cam] = frustum
-        return [(TOPIC_TF, pose), (TOPIC_CAMERAS, fg.SceneUpdate(entities=[self.frusta[c] for c in sorted(self.frusta)])),
-                (calibration_topic(cam), calibration)]
+        out = [(TOPIC_TF, pose), (TOPIC_CAMERAS, fg.SceneUpdate(entities=[self.frusta[c] for c in sorted(self.frusta)])),
+               (calibration_topic(cam), calibration)]
+        if frame.get("image") is not None and frame.get("image_encoding") == "jpeg":
+            iw, ih = frame["image_size_px"]
+            self.image_scale[cam] = (iw / width, ih / height)
+            out.append((image_topic(cam), fg.CompressedImage(timestamp=timestamp(ns), frame_id=child,
+                                                              data=frame["image"], format="jpeg")))
+        return out
 
     def skeletons(self, topic, ns, joints_cm, ids, colors, lifetime_s=0.5):
         """People (P, J, 3) cm with NaN where unknown -> one entity per person: joints and bones."""
@@ -165,6 +176,7 @@ class SceneDrawer:
     def keypoints(self, m):
         """A `pose2d` message -> the camera's 2D joints and bones over its image."""
         people = joints_from_wire(m["people"])
+        people[..., :2] *= self.image_scale.get(m["camera"], (1.0, 1.0))  # onto the camera's image, if drawn
         points = []
         for person, ident in zip(people, m["ids"]):
             known = np.isfinite(person[:, :2]).all(-1)

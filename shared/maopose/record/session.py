@@ -39,15 +39,20 @@ def kind_schema(kind):
     """A JSON schema of one message kind as it travels (a msgpack map); arrays are
     {"__nd__": true, "dtype", "shape", "data"} maps."""
     def field(spec):
+        if isinstance(spec, tuple) and spec[0] == "optional":
+            return field(spec[1])
         if isinstance(spec, tuple):
             _, dtypes, shape, _ = spec
             return {"type": "object", "description": f"array dtype {'|'.join(map(str, dtypes))} shape {list(shape)}",
                     "properties": {"dtype": {"type": "string"}, "shape": {"type": "array"}, "data": {}}}
         return {schema.INT: {"type": "integer"}, schema.FLOAT: {"type": "number"}, schema.BOOL: {"type": "boolean"},
-                schema.STR: {"type": "string"}, schema.INTS: {"type": "array", "items": {"type": "integer"}}}[spec]
+                schema.STR: {"type": "string"}, schema.INTS: {"type": "array", "items": {"type": "integer"}},
+                schema.BYTES: {"description": "bytes"}}[spec]
+    specs = schema.SPECS[kind]
     props = {"v": {"const": schema.SCHEMA_VERSION}, "kind": {"const": kind},
-             **{name: field(spec) for name, spec in schema.SPECS[kind].items()}}
-    return {"title": f"maopose.{kind}", "type": "object", "properties": props, "required": list(props)}
+             **{name: field(spec) for name, spec in specs.items()}}
+    required = [n for n in props if not (isinstance(specs.get(n), tuple) and specs[n][0] == "optional")]
+    return {"title": f"maopose.{kind}", "type": "object", "properties": props, "required": required}
 
 
 class SessionWriter:

@@ -100,3 +100,45 @@ def field_help(cls):
 
 def command_line():
     return " ".join(shlex.quote(a) for a in ["maopose"] + sys.argv[1:])
+
+
+@dataclass
+class BackboneArgs:
+    name: str = "small"
+    """the variant's name: the checkpoint is models/backbone-<name>.pt"""
+    width: float = 0.25
+    """trunk width, as a multiple of the published Lightweight OpenPose's"""
+    channels: int = 32
+    """CPM and stage channels (the published: 128)"""
+    refinement_stages: int = 0
+    """refinement stages after the initial one (the published: 1)"""
+    input_width: int = 304
+    """network input width in px (images are resized to it); the published runs at 456"""
+    input_height: int = 176
+    """network input height in px"""
+    scenes: str = "mafia,ultimatum,haggling,walk"
+    """procedural scenes photographed for training"""
+    train_seeds: int = 40
+    """training scenes per scene kind (seeds 3000, 3001, ...; never the evaluation seeds)"""
+    val_views: int = 48
+    """validation photographs (seeds 3900, ...), scored every validate_every steps"""
+    high_view_share: float = 0.1
+    """share of training views from high above (35-75 degrees); the rest near eye level"""
+    batch: int = 8
+    """images per step"""
+    steps: int = 20000
+    """optimiser steps"""
+    learning_rate: float = 1e-3
+    """Adam learning rate"""
+    threads: int = 0
+    """torch threads (0: torch's default)"""
+    seed: int = 0
+    """seed of the torch and numpy generators"""
+    validate_every: int = 250
+    """steps between validations (the best checkpoint is kept)"""
+    max_minutes: float = 0.0
+    """stop after this many minutes (0: no limit)"""
+    out: str = ""
+    """checkpoint path (default: models/backbone-<name>.pt); the last state goes to <out>.last"""
+    resume: bool = False
+    """continue from <out>.last"""

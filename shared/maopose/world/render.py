@@ -87,7 +87,8 @@ def _floor_and_dome(camera, seed, viewpoint):
     pixel without the lens distortion (a backdrop; the bodies are projected exactly)."""
     w, h = camera.size_px
     gain, _, top, bottom = lighting(seed, viewpoint)
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    # cast at half the size and scaled up: a backdrop needs no more, and a new camera's costs 4x less
+    u, v = np.meshgrid(np.arange(0, w, 2) + 1.0, np.arange(0, h, 2) + 1.0)
     rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(camera.K).T @ camera.R   # (h, w, 3) world
     centre = -camera.R.T @ camera.t
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -98,8 +99,8 @@ def _floor_and_dome(camera, seed, viewpoint):
     image = top * (1 - ramp) + bottom * ramp
     checker = ((np.floor(hit[..., 0] / 50) + np.floor(hit[..., 2] / 50)) % 2)[..., None]
     floor_rgb = np.array([150.0, 140.0, 125.0]) * (0.85 + 0.15 * checker)
-    image = np.where(floor[..., None], floor_rgb, image) * gain
-    return np.clip(image, 0, 255).astype(np.uint8)
+    image = np.clip(np.where(floor[..., None], floor_rgb, image) * gain, 0, 255).astype(np.uint8)
+    return cv2.resize(image, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 class Renderer:

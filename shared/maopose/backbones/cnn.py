@@ -1,0 +1,153 @@
+"""The CNN backbones: Lightweight OpenPose on the frame's pixels, in PyTorch (`--backend cnn[=PATH]`)
+or in onnxruntime (`--backend onnx=FILE`), its heat maps and PAFs grouped into people, mapped onto
+the project's skeleton, and its stride-8 maps reduced to the agents' feature shape.
+
+A checkpoint is {"config": NetConfig fields, "state_dict": ..., "meta": {...}} as `maopose
+train-backbone` writes it, or the published {"state_dict": ...} (its sizes are then the published
+ones). The default is the shipped models/backbone-small.pt.
+"""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..skeleton import INDEX
+from ..world import features
+from ..world.render import decode_jpeg
+from . import Backend, Inference
+from .keypoints import HIPS, K18, TO_COCO, from_coco, group
+
+SHIPPED = Path(__file__).resolve().parents[3] / "models" / "backbone-small.pt"
+
+
+class TorchNet:
+    """A LightweightOpenPose checkpoint run by PyTorch: images -> last stage's heat maps and PAFs."""
+
+    def __init__(self, path=None, threads=None):
+        import torch
+
+        from .openpose import LightweightOpenPose, NetConfig, check_state, load_published
+
+        path = Path(path or SHIPPED)
+        if not path.is_file():
+            raise InputError(f"--backend cnn={path}: no such file (expected a checkpoint of maopose train-backbone "
+                             "or the published checkpoint_iter_370000.pth)")
+        try:
+            saved = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise InputError(f"--backend cnn={path}: not a PyTorch checkpoint ({type(exc).__name__})") from None
+        if isinstance(saved, dict) and "config" in saved:
+            config = dict(saved["config"])
+            config["input_size_px"] = tuple(config["input_size_px"])
+            self.net = LightweightOpenPose(NetConfig(**config))
+            check_state(self.net, saved["state_dict"], path)
+            self.net.load_state_dict(saved["state_dict"])
+            self.meta = saved.get("meta", {})
+        else:
+            self.net = load_published(path)
+            self.meta = {"name": "published"}
+        self.net.eval()
+        self.config = self.net.config
+        self.torch = torch
+        if threads:
+            torch.set_num_threads(threads)
+
+    def __call__(self, images_uint8):
+        from .openpose import normalise
+
+        with self.torch.inference_mode():
+            features, stages = self.net(normalise(images_uint8))
+        heat, paf = stages[-1]
+        return heat.numpy(), paf.numpy()
+
+
+class OnnxNet:
+    """An exported network (`maopose export-backbone --onnx`) run by onnxruntime."""
+
+    def __init__(self, path, threads=None):
+        import onnxruntime
+
+        if not Path(path).is_file():
+            raise InputError(f"--backend onnx={path}: no such file")
+        options = onnxruntime.SessionOptions()
+        if threads:
+            options.intra_op_num_threads = threads
+        try:
+            self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:
+            raise InputError(f"--backend onnx={path}: not an ONNX model onnxruntime runs ({type(exc).__name__})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        w, h = (int(x) for x in meta.get("input_size_px", "456,256").split(","))
+        self.config = type("Sizes", (), {"input_size_px": (w, h)})
+        self.meta = dict(meta)
+
+    def __call__(self, images_uint8):
+        # the graph takes BGR-normalised NCHW float32, as openpose.normalise makes it
+        x = (images_uint8[..., ::-1].transpose(0, 3, 1, 2).astype(np.float32) - 128.0) / 256.0
+        heat, paf = self.session.run(["heatmaps", "pafs"], {"images": x})
+        return heat, paf
+
+
+def agent_feature(heat, paf, shape):
+    """The agents' (C, H, W) map from one image's stride-8 heat maps and PAFs: a heat map per
+    joint of the project's skeleton (the pelvis from the hips), the limbs' field strength (where
+    the skeleton is) and the weak peaks (where the network is unsure: the occlusion cue), resized
+    to the sim backbone's grid so that one agent reads either."""
+    joint_maps = heat[np.where(TO_COCO >= 0, TO_COCO, 0)]
+    joint_maps[INDEX["body_center"]] = heat[list(HIPS)].mean(0)
+    strength = np.hypot(paf[0::2], paf[1::2]).max(0)
+    top = heat[:K18].max(0)
+    unsure = np.where((top > 0.1) & (top < 0.5), top, 0.0)
+    maps = np.concatenate([joint_maps, strength[None], unsure[None]]).clip(0, 1).astype(np.float32)
+    C, H, W = shape
+    resized = cv2.resize(maps.transpose(1, 2, 0), (W, H), interpolation=cv2.INTER_AREA)
+    return resized.transpose(2, 0, 1).astype(features.WIRE_DTYPE)
+
+
+class CnnBackend(Backend):
+    """2D people from the frame's image: any network with (images -> heat maps, PAFs)."""
+    name = "cnn"
+
+    def __init__(self, net):
+        self.net = net
+
+    def feature_shape(self, resolution_px):
+        return features.feature_shape(tuple(resolution_px)).as_tuple()
+
+    def infer(self, frame):
+        return self.infer_batch([frame])[0]
+
+    def infer_batch(self, frames):
+        """One forward pass over the tick's images; each frame's people in its calibration's pixels."""
+        size = tuple(self.net.config.input_size_px)
+        images = np.stack([image_of(f, size) for f in frames])
+        heat, paf = self.net(images)
+        out = []
+        for frame, h, p in zip(frames, heat, paf):
+            people = from_coco(group(h, p))                                       # (n, J, 3) input px
+            scale = np.asarray(frame["resolution_px"], float) / np.asarray(size, float)
+            people[..., :2] *= scale
+            feature = agent_feature(h, p, self.feature_shape(frame["resolution_px"]))
+            out.append(Inference(people, np.full(len(people), -1, np.int32), 0, feature, len(people)))
+        return out
+
+
+def image_of(frame, size_px):
+    """The frame's image at the network's input size; a frame without one, or whose image does not
+    decode, is refused (ValueError, which the worker counts as a bad message)."""
+    if frame.get("image") is None:
+        raise ValueError(f"frame of camera {frame['camera']} carries no image (run the world with --images jpeg)")
+    image = decode_jpeg(frame["image"]) if frame.get("image_encoding") == "jpeg" else None
+    if image is None:
+        raise ValueError(f"frame of camera {frame['camera']}: its image does not decode as JPEG")
+    if image.shape[1::-1] != tuple(size_px):
+        image = cv2.resize(image, tuple(size_px), interpolation=cv2.INTER_AREA)
+    return image
+
+
+def make_cnn(spec_path=None, onnx=False, threads=None):
+    return CnnBackend(OnnxNet(spec_path, threads) if onnx else TorchNet(spec_path, threads))
+
+

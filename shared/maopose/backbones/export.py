@@ -1,0 +1,35 @@
+"""`maopose export-backbone --onnx FILE`: a CNN backbone's network as an ONNX graph, run by
+onnxruntime with `--backend onnx=FILE` (images in, the last stage's heat maps and PAFs out)."""
+
+import torch
+
+from .cnn import TorchNet
+
+
+class _LastStage(torch.nn.Module):
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, images):
+        _, stages = self.net(images)
+        return stages[-1]
+
+
+def export_onnx(checkpoint, path):
+    """Write the checkpoint's network to `path`; returns its input size (w, h). The graph takes
+    (B, 3, h, w) float32 normalised as openpose.normalise does; the batch size is free."""
+    import onnx
+
+    net = TorchNet(checkpoint)
+    w, h = net.config.input_size_px
+    example = torch.zeros(1, 3, h, w)
+    torch.onnx.export(_LastStage(net.net), example, path, input_names=["images"], output_names=["heatmaps", "pafs"],
+                      dynamic_axes={"images": {0: "batch"}, "heatmaps": {0: "batch"}, "pafs": {0: "batch"}},
+                      opset_version=17, dynamo=False)
+    model = onnx.load(path)
+    for key, value in {"input_size_px": f"{w},{h}", "source": str(checkpoint or "models/backbone-small.pt")}.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.save(model, path)
+    return w, h

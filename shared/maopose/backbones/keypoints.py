@@ -1,0 +1,178 @@
+"""The COCO-18 keypoints of OpenPose and their part affinity fields: the layout the published
+Lightweight OpenPose checkpoint predicts, its mapping onto the project's (Panoptic coco19) skeleton,
+the training targets, and the decoding of heat maps and PAFs into people.
+
+Targets and peak finding are whole-array numpy; the grouping loops over the 19 limb types (never
+over pixels), pairing every candidate of one end with every candidate of the other at once.
+"""
+
+import numpy as np
+
+from ..skeleton import INDEX, J
+from .openpose import STRIDE
+
+COCO18 = ("nose", "neck", "r_shoulder", "r_elbow", "r_wrist", "l_shoulder", "l_elbow", "l_wrist", "r_hip",
+          "r_knee", "r_ankle", "l_hip", "l_knee", "l_ankle", "r_eye", "l_eye", "r_ear", "l_ear")
+K18 = len(COCO18)
+# limbs (keypoint a, keypoint b) and their PAF channels (x, y): the published network's order
+LIMBS = np.array([[1, 2], [1, 5], [2, 3], [3, 4], [5, 6], [6, 7], [1, 8], [8, 9], [9, 10], [1, 11], [11, 12],
+                  [12, 13], [1, 0], [0, 14], [14, 16], [0, 15], [15, 17], [2, 16], [5, 17]])
+LIMB_PAF = np.array([[12, 13], [20, 21], [14, 15], [16, 17], [22, 23], [24, 25], [0, 1], [2, 3], [4, 5], [6, 7],
+                     [8, 9], [10, 11], [28, 29], [30, 31], [34, 35], [32, 33], [36, 37], [18, 19], [26, 27]])
+# the project's joint j is COCO keypoint TO_COCO[j]; body_center (the pelvis) has none: the hips' mean
+TO_COCO = np.array([COCO18.index(name) if name in COCO18 else -1 for name in sorted(INDEX, key=INDEX.get)])
+HIPS = (COCO18.index("l_hip"), COCO18.index("r_hip"))
+
+SIGMA_PX = 7.0          # heat-map Gaussians, in input pixels (the paper's 7 at 368 px)
+PAF_WIDTH_PX = 8.0      # half-width of a limb's field, in input pixels
+PEAK_MIN = 0.1          # heat-map peaks below this are not keypoints
+PAF_SAMPLES = 10        # points read along a candidate limb
+PAF_MIN = 0.05          # a sample's agreement with the limb's direction that counts
+PAF_FRACTION = 0.8      # of the samples that must agree
+
+
+_FROM_COCO = np.array([int(np.flatnonzero(TO_COCO == c)[0]) for c in range(K18)])  # COCO c is joint _FROM_COCO[c]
+
+
+def to_coco(points):
+    """(..., J, k) joints of the project's skeleton -> (..., 18, k) COCO-18 keypoints."""
+    return points[..., _FROM_COCO, :]
+
+
+def from_coco(keypoints):
+    """(..., 18, 3) x, y, score -> (..., J, 3) in the project's skeleton (body_center from the hips,
+    where both are found; NaN and score 0 where a keypoint is missing)."""
+    out = np.full(keypoints.shape[:-2] + (J, 3), np.nan)
+    out[..., 2] = 0.0
+    out[..., _FROM_COCO, :] = keypoints
+    hips = keypoints[..., HIPS, :]
+    both = (hips[..., 2] > 0).all(-1)
+    out[..., INDEX["body_center"], :2] = np.where(both[..., None], hips[..., :2].mean(-2), np.nan)
+    out[..., INDEX["body_center"], 2] = np.where(both, hips[..., 2].min(-1), 0.0)
+    return out
+
+
+def targets(keypoints_px, present, size_px):
+    """Training targets at stride 8 for people (P, 18, 2) in input pixels, `present` (P, 18) the
+    keypoints to teach: heat maps (19, H, W) (the background last) and PAFs (38, H, W)."""
+    w, h = size_px
+    H, W = -(-h // STRIDE), -(-w // STRIDE)
+    ys, xs = (np.arange(H) * STRIDE + (STRIDE - 1) / 2.0), (np.arange(W) * STRIDE + (STRIDE - 1) / 2.0)
+    heat = np.zeros((19, H, W), np.float32)
+    pts, ok = keypoints_px.reshape(-1, K18, 2), present.reshape(-1, K18)
+    if ok.any():
+        d2 = (ys[None, None, :, None] - pts[..., 1, None, None]) ** 2 + (xs[None, None, None] - pts[..., 0, None, None]) ** 2
+        g = np.exp(-d2 / (2 * SIGMA_PX ** 2)) * ok[..., None, None]                   # (P, 18, H, W)
+        heat[:K18] = g.max(0)
+    heat[K18] = 1.0 - heat[:K18].max(0)
+    paf = np.zeros((38, H, W), np.float32)
+    count = np.zeros((len(LIMBS), H, W), np.float32)
+    a, b = pts[:, LIMBS[:, 0]], pts[:, LIMBS[:, 1]]                                     # (P, L, 2)
+    limb_ok = ok[:, LIMBS[:, 0]] & ok[:, LIMBS[:, 1]]
+    vec = b - a
+    length = np.linalg.norm(vec, axis=-1)
+    limb_ok &= length > 1.0
+    unit = vec / np.maximum(length, 1e-6)[..., None]
+    gx, gy = xs[None, None, None, :] - a[..., 0, None, None], ys[None, None, :, None] - a[..., 1, None, None]
+    along = gx * unit[..., 0, None, None] + gy * unit[..., 1, None, None]            # (P, L, H, W)
+    across = np.abs(gx * unit[..., 1, None, None] - gy * unit[..., 0, None, None])
+    on = (along >= -PAF_WIDTH_PX / 2) & (along <= length[..., None, None] + PAF_WIDTH_PX / 2) & \
+        (across <= PAF_WIDTH_PX) & limb_ok[..., None, None]
+    count = on.sum(0)                                                                   # (L, H, W)
+    field = (on[..., None] * unit[:, :, None, None, :]).sum(0)                          # (L, H, W, 2)
+    field /= np.maximum(count, 1)[..., None]
+    paf[LIMB_PAF[:, 0]] = field[..., 0]
+    paf[LIMB_PAF[:, 1]] = field[..., 1]
+    return heat, paf
+
+
+def peaks(heatmaps):
+    """Keypoint candidates of heat maps (19, H, W) at stride 8: a list per COCO keypoint of (n, 3)
+    x_px, y_px (input pixels, refined between cells by a parabola through the neighbours), score."""
+    hm = heatmaps[:K18]
+    padded = np.pad(hm, ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
+    centre = padded[:, 1:-1, 1:-1]
+    left, right = padded[:, 1:-1, :-2], padded[:, 1:-1, 2:]
+    up, down = padded[:, :-2, 1:-1], padded[:, 2:, 1:-1]
+    is_peak = (centre > PEAK_MIN) & (centre >= left) & (centre > right) & (centre >= up) & (centre > down)
+    c, y, x = np.nonzero(is_peak)
+    val = centre[c, y, x]
+
+    def offset(lo, hi):
+        lo, hi = np.where(np.isfinite(lo), lo, val), np.where(np.isfinite(hi), hi, val)
+        curve = lo - 2 * val + hi
+        return np.where(curve < 0, np.clip(0.5 * (lo - hi) / np.where(curve < 0, curve, -1.0), -0.5, 0.5), 0.0)
+
+    dx = offset(left[c, y, x], right[c, y, x])
+    dy = offset(up[c, y, x], down[c, y, x])
+    px = (x + dx) * STRIDE + (STRIDE - 1) / 2.0
+    py = (y + dy) * STRIDE + (STRIDE - 1) / 2.0
+    found = np.stack([px, py, val], -1)
+    return [found[c == k] for k in range(K18)]
+
+
+def _limb_scores(pafs, a, b, channels):
+    """(n, m) PAF scores of every candidate limb from a (n, 3) to b (m, 3), and whether enough of its
+    samples agree."""
+    H, W = pafs.shape[1:]
+    vec = b[None, :, :2] - a[:, None, :2]                                                # (n, m, 2)
+    length = np.linalg.norm(vec, axis=-1)
+    unit = vec / np.maximum(length, 1e-6)[..., None]
+    t = np.linspace(0.0, 1.0, PAF_SAMPLES)
+    pts = a[:, None, None, :2] + vec[:, :, None] * t[:, None]                             # (n, m, S, 2)
+    cx = np.clip(np.rint((pts[..., 0] - (STRIDE - 1) / 2.0) / STRIDE).astype(int), 0, W - 1)
+    cy = np.clip(np.rint((pts[..., 1] - (STRIDE - 1) / 2.0) / STRIDE).astype(int), 0, H - 1)
+    field = np.stack([pafs[channels[0], cy, cx], pafs[channels[1], cy, cx]], -1)        # (n, m, S, 2)
+    agree = (field * unit[:, :, None]).sum(-1)                                           # (n, m, S)
+    score = agree.mean(-1)
+    good = ((agree > PAF_MIN).mean(-1) >= PAF_FRACTION) & (length > 0)
+    return score, good
+
+
+def group(heatmaps, pafs, max_people=32):
+    """People (n, 18, 3) x_px, y_px, score (NaN, 0 where missing) from one image's heat maps and
+    PAFs: each limb type paired greedily by PAF score (one candidate of each end per limb), the
+    limbs joined into people where they share a keypoint."""
+    candidates = peaks(heatmaps)
+    owner = [np.full(len(c), -1) for c in candidates]    # candidate -> person
+    people = []                                          # per person: (18,) candidate index or -1
+    for (ka, kb), channels in zip(LIMBS, LIMB_PAF):
+        a, b = candidates[ka], candidates[kb]
+        if len(a) == 0 or len(b) == 0:
+            continue
+        score, good = _limb_scores(pafs, a, b, channels)
+        order = np.argsort(-np.where(good, score, -np.inf), axis=None)
+        used_a, used_b = set(), set()
+        for flat in order[:int(good.sum())]:
+            i, j = divmod(int(flat), len(b))
+            if i in used_a or j in used_b:
+                continue
+            used_a.add(i), used_b.add(j)
+            pa, pb = owner[ka][i], owner[kb][j]
+            if pa < 0 and pb < 0:
+                if len(people) >= max_people:
+                    continue
+                people.append(np.full(K18, -1))
+                pa = pb = len(people) - 1
+            elif pa < 0:
+                pa = pb
+            elif pb < 0:
+                pb = pa
+            elif pa != pb:  # two partial people joined by this limb: merge where they do not clash
+                if ((people[pa] >= 0) & (people[pb] >= 0)).any():
+                    continue
+                people[pa] = np.maximum(people[pa], people[pb])
+                owner = [np.where(o == pb, pa, o) for o in owner]
+                people[pb][:] = -1
+            people[pa][ka], people[pa][kb] = i, j
+            owner[ka][i] = owner[kb][j] = pa
+    out = []
+    for person in people:
+        if (person >= 0).sum() < 2:
+            continue
+        kp = np.full((K18, 3), np.nan)
+        kp[:, 2] = 0.0
+        for k in np.flatnonzero(person >= 0):
+            kp[k] = candidates[k][person[k]]
+        out.append(kp)
+    return np.array(out).reshape(-1, K18, 3)

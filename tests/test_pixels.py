@@ -1,0 +1,133 @@
+"""Pixels: the renderer against the world's sight, Lightweight OpenPose's published layout, its
+targets and grouping, the CNN and ONNX backends on rendered frames, and the frames' images."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from maopose import schema
+from maopose.backbones import keypoints as kp
+from maopose.backbones.openpose import PUBLISHED, LightweightOpenPose, NetConfig
+from maopose.errors import InputError
+from maopose.world.render import Camera, Renderer, decode_jpeg, encode_jpeg, visible_in_image
+from maopose.world.scenes import make_people
+from maopose.world.simulation import World
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "models" / "backbone-small.pt"
+
+
+@pytest.fixture(scope="module")
+def scene(hd_dome):
+    people = make_people("mafia", 3, 10.0, None, 0)
+    return World(people, hd_dome, seed=0)
+
+
+def test_the_image_hides_what_sight_hides(scene, hd_dome):
+    renderer = Renderer(seed=0)
+    joints, valid = scene.truth(0)
+    uv, _, inside, seen = scene.capture(0, np.arange(hd_dome.size))
+    agree = total = 0
+    for vp in range(0, hd_dome.size, 3):
+        camera = Camera.of(hd_dome, vp)
+        image, label = renderer.render(joints, valid, camera, vp, labels=True)
+        assert image.shape == (256, 456, 3) and image.dtype == np.uint8
+        shown = visible_in_image(label, uv[vp] * np.array(camera.size_px) / hd_dome.resolution[vp], joints, valid,
+                                 inside[vp], hd_dome.positions[vp])
+        agree += int((shown == seen[vp])[inside[vp] & valid].sum())
+        total += int((inside[vp] & valid).sum())
+        assert (label > 0).sum() > 500  # people are drawn, and take up room
+    assert agree / total > 0.93, agree / total  # `maopose bench render` measures it over more views
+
+
+def test_a_person_keeps_their_clothes_in_every_camera_and_the_image_round_trips_through_jpeg(scene, hd_dome):
+    renderer = Renderer(seed=0)
+    joints, valid = scene.truth(0)
+    a = renderer.render(joints, valid, Camera.of(hd_dome, 2), 2)
+    b = renderer.render(joints, valid, Camera.of(hd_dome, 2), 2)
+    assert np.array_equal(a, b)                                  # seeded: the same image twice
+    back = decode_jpeg(encode_jpeg(a))
+    assert back.shape == a.shape and np.abs(back.astype(int) - a).mean() < 6
+    assert decode_jpeg(b"not a jpeg") is None
+
+
+def test_the_network_has_the_published_checkpoints_keys_and_shapes():
+    table = [line.split("\t") for line in (ROOT / "tests/data/lightweight_openpose_state.tsv").read_text().splitlines()
+             if not line.startswith("#")]
+    ours = [(k, ",".join(map(str, v.shape))) for k, v in LightweightOpenPose(PUBLISHED).state_dict().items()]
+    assert ours == [(k, s) for k, s in table]
+    assert sum(p.numel() for p in LightweightOpenPose(PUBLISHED).parameters()) == 4_091_698  # the paper's 4.1 M
+
+
+def test_a_checkpoint_that_does_not_fit_is_refused_in_one_line(tmp_path):
+    import torch
+
+    from maopose.backbones.cnn import TorchNet
+    small = LightweightOpenPose(NetConfig(width=0.25, channels=32, refinement_stages=0))
+    torch.save({"state_dict": small.state_dict()}, tmp_path / "small-as-published.pth")
+    with pytest.raises(InputError, match=r"do not fit the network .* keys .*missing"):
+        TorchNet(tmp_path / "small-as-published.pth")
+    (tmp_path / "junk.pth").write_bytes(b"junk")
+    with pytest.raises(InputError, match="not a PyTorch checkpoint"):
+        TorchNet(tmp_path / "junk.pth")
+
+
+def test_targets_decode_back_into_the_people(scene, hd_dome):
+    vp = 2
+    camera = Camera.of(hd_dome, vp)
+    uv, _, inside, _ = scene.capture(0, np.array([vp]))
+    truth = kp.to_coco(uv[0] * np.array(camera.size_px) / hd_dome.resolution[vp])
+    heat, paf = kp.targets(truth, kp.to_coco(inside[0][..., None])[..., 0], camera.size_px)
+    people = kp.group(heat, paf)
+    assert len(people) == int((inside[0].sum(1) >= 4).sum())
+    for person in people:
+        found = person[:, 2] > 0
+        errors = np.linalg.norm(truth[:, found] - person[None, found, :2], axis=-1).mean(1)
+        assert errors.min() < 1.5  # px: sub-cell refinement of stride-8 maps
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped backbone")
+def test_onnx_gives_the_torch_detections(tmp_path, scene, hd_dome):
+    from maopose.backbones import make_backend
+    from maopose.backbones.export import export_onnx
+
+    export_onnx(None, tmp_path / "backbone.onnx")
+    joints, valid = scene.truth(0)
+    frames = [{"image": encode_jpeg(Renderer(0).render(joints, valid, Camera.of(hd_dome, vp), vp)),
+               "image_encoding": "jpeg", "resolution_px": [1920, 1080], "camera": i} for i, vp in enumerate((2, 4, 6))]
+    torch_out = make_backend("cnn").infer_batch(frames)
+    onnx_out = make_backend(f"onnx={tmp_path / 'backbone.onnx'}").infer_batch(frames)
+    for a, b in zip(torch_out, onnx_out):
+        assert a.people.shape == b.people.shape and len(a.people) > 0
+        assert np.nanmax(np.abs(a.people[..., :2] - b.people[..., :2])) < 1e-3     # px
+        assert a.feature.shape == (21, 14, 24) and np.abs(a.feature.astype(float) - b.feature).max() < 1e-2
+
+
+def test_a_frame_carries_its_image_and_a_bad_image_is_refused():
+    from maopose.backbones.cnn import image_of
+
+    fields = dict(tick=0, capture_ns=1, camera=0, viewpoint=2, seed=0, resolution_px=[1920, 1080], stage_s=0.0,
+                  uv_px=np.zeros((1, 19, 2)), depth_cm=np.ones((1, 19)), in_view=np.ones((1, 19), bool),
+                  seen=np.ones((1, 19), bool), valid=np.ones((1, 19), bool))
+    image = np.full((256, 456, 3), 90, np.uint8)
+    frame = schema.decode("frame", schema.encode("frame", **fields, image=encode_jpeg(image), image_encoding="jpeg",
+                                                 image_size_px=[456, 256]))
+    assert image_of(frame, (304, 176)).shape == (176, 304, 3)
+    plain = schema.decode("frame", schema.encode("frame", **fields))  # the sim backbone's frame: no image
+    assert plain["image"] is None
+    with pytest.raises(ValueError, match="carries no image"):
+        image_of(plain, (304, 176))
+    broken = dict(frame, image=b"\xff\xd8 not really")
+    with pytest.raises(ValueError, match="does not decode"):
+        image_of(broken, (304, 176))
+    with pytest.raises(schema.BadMessage, match="expected bytes"):
+        schema.encode("frame", **fields, image="text", image_encoding="jpeg", image_size_px=[456, 256])
+
+
+def test_bad_backend_specs_are_refused_in_one_line():
+    from maopose.backbones import check_backend
+    for spec, message in [("resnet", "expected sim | cnn"), ("onnx", "expected sim | cnn"),
+                          ("cnn=/nonexistent.pt", "no such file")]:
+        with pytest.raises(InputError, match=message):
+            check_backend(spec)
