@@ -1,4 +1,4 @@
-# make up | make test | make test-docker | make demo | make bench — each creates .venv and installs the project first.
+# make up | make test | make test-fast | make test-docker | make demo | make bench — each creates .venv and installs the project first.
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
@@ -8,7 +8,7 @@ PROMETHEUS := $(VENV)/opt/prometheus/usr/bin/prometheus
 FOXGLOVE_DECODE := $(VENV)/opt/foxglove-decode/node_modules/.package-lock.json
 FOXGLOVE_STUDIO := $(VENV)/opt/foxglove-studio/node_modules/.package-lock.json
 
-.PHONY: up demo test test-docker bench studio chromium clean
+.PHONY: up demo test test-fast test-docker bench studio chromium clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -55,6 +55,10 @@ studio: $(FOXGLOVE_STUDIO) chromium
 
 test: $(STAMP) $(PROMETHEUS) $(FOXGLOVE_DECODE) studio
 	$(BIN)/python -m pytest
+
+# the tests that start no stack, containers, browser or training (under a minute)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow"
 
 # compose.yaml under a Docker engine of your own: builds the image, pulls the router's and
 # Prometheus' images, runs the stack in containers (tests/test_docker.py)

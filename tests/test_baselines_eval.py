@@ -27,6 +27,7 @@ def short_world(hd_dome):
     return make_world(EvalSettings(scene="mafia", frames=12), seed=0, dome=hd_dome)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(BASELINES))
 def test_baselines_choose_distinct_viewpoints(short_world, name):
     ep = run_episode(short_world, make_baseline(name), 5, seed=0)
@@ -58,12 +59,13 @@ def test_episodes_are_deterministic(short_world):
     np.testing.assert_array_equal(a.mpjpe_mm, b.mpjpe_mm)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scene", ["mafia", "haggling"])
 def test_choosing_views_matters_beyond_spreading_them(scene):
     """The world's realism check, small: Greedy < AngleSpread < Random, Greedy < Fixed, with margins.
     (The full figures come from `maopose eval`; see docs/BENCHMARKS.md.)"""
     settings = EvalSettings(scene=scene, cameras=(5,), frames=25, seeds=2)
-    _, rows = evaluate(settings, make_baseline, jobs=2)
+    _, rows = evaluate(settings, jobs=2)
     m = {r["policy"]: r["mpjpe_mm"]["mean"] for r in rows}
     assert m["greedy"] < m["anglespread"] < m["random"]
     assert m["greedy"] < m["fixed"]
@@ -71,7 +73,7 @@ def test_choosing_views_matters_beyond_spreading_them(scene):
 
 
 def test_a_given_rig_holds_its_viewpoints(short_world):
-    from maopose.cli import make_planner
+    from maopose.policy.planner import make_planner
 
     episode = run_episode(short_world, make_planner("fixed=2,4,11,13,19"), 5, seed=0)
     assert (episode.viewpoints == [2, 4, 11, 13, 19]).all() and episode.camdist_cm.max() == 0.0
@@ -79,13 +81,14 @@ def test_a_given_rig_holds_its_viewpoints(short_world):
 
 def test_unknown_policy_is_refused_before_any_work():
     with pytest.raises(InputError, match="random, anglespread, greedy, greedy-expected, fixed"):
-        evaluate(EvalSettings(policies=("random", "smart")), make_baseline)
+        evaluate(EvalSettings(policies=("random", "smart")))
 
 
 def _maopose(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "maopose.cli", *args], capture_output=True, text=True, cwd=cwd)
 
 
+@pytest.mark.slow
 def test_eval_command_writes_json_markdown_and_plot(tmp_path):
     out = tmp_path / "out.json"
     r = _maopose("eval", "--scene", "haggling", "--cameras", "4", "5", "--frames", "6", "--seeds", "2",

@@ -28,6 +28,8 @@ from prometheus_client.parser import text_string_to_metric_families
 from maopose.bus import zenoh_config
 from maopose.stack import free_port
 
+pytestmark = pytest.mark.slow  # real services, a real bus: make test-fast leaves these out
+
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "compose.yaml").read_text())
 ONBOARD = yaml.safe_load((ROOT / "deploy/compose.onboard.yaml").read_text())

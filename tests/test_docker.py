@@ -22,8 +22,8 @@ from prometheus_client.parser import text_string_to_metric_families
 from maopose.bus import zenoh_config
 from test_compose import COMPOSE, OURS, ROOT, dashboard_queries, query, scrape, targets_up
 
-pytestmark = pytest.mark.skipif(os.environ.get("MAOPOSE_TEST_DOCKER") != "1",
-                                reason="compose.yaml under a Docker engine: `make test-docker`")
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(os.environ.get("MAOPOSE_TEST_DOCKER") != "1",
+                                                   reason="compose.yaml under a Docker engine: `make test-docker`")]
 
 PROJECT = "maopose-test"
 SERVICES = ["router", *OURS, "prometheus"]  # every one but Grafana

@@ -100,7 +100,8 @@ def test_onnx_gives_the_torch_detections(tmp_path, scene, hd_dome):
     onnx_out = make_backend(f"onnx={tmp_path / 'backbone.onnx'}").infer_batch(frames)
     for a, b in zip(torch_out, onnx_out):
         assert a.people.shape == b.people.shape and len(a.people) > 0
-        assert np.nanmax(np.abs(a.people[..., :2] - b.people[..., :2])) < 1e-3     # px
+        to_image = 456 / 1920  # the people come in the calibration's pixels; the test image is 456 wide
+        assert np.nanmax(np.abs(a.people[..., :2] - b.people[..., :2])) * to_image < 1e-3     # px
         assert a.feature.shape == (21, 14, 24) and np.abs(a.feature.astype(float) - b.feature).max() < 1e-2
 
 
@@ -131,3 +132,43 @@ def test_bad_backend_specs_are_refused_in_one_line():
                           ("cnn=/nonexistent.pt", "no such file")]:
         with pytest.raises(InputError, match=message):
             check_backend(spec)
+
+
+@pytest.mark.slow
+def test_a_session_shows_what_each_camera_saw(tmp_path):
+    """The world renders, the frames carry JPEG, the recorder writes each as a CompressedImage with
+    the camera's 2D skeletons drawn in the image's own pixels."""
+    from maopose.record.session import Session
+    from maopose.stack import StackOptions, run
+    from tests.test_record import foxglove_decoder
+
+    path = tmp_path / "session.mcap"
+    summary, _ = run(StackOptions(policy="random", frames=8, rate=0, images=True, record=str(path),
+                                  fusion_deadline_ms=5000.0))
+    session = Session(path)
+    messages, error = session.read_all()
+    assert error is None and summary["ticks"] == 8
+    images = [m for m in messages if m.topic == "/camera_0/image"]
+    assert len(images) == 8 and images[0].schema == "foxglove.CompressedImage"
+    decode = {name: foxglove_decoder(s) for name, s in session.schemas.items() if s.encoding == "protobuf"}
+    image = decode_jpeg(decode["foxglove.CompressedImage"].FromString(images[-1].data).data)
+    assert image.shape == (256, 456, 3)
+    points = [p for m in messages if m.topic == "/camera_0/keypoints"
+              for a in decode["foxglove.ImageAnnotations"].FromString(m.data).points for p in a.points]
+    inside = [0 <= p.x < 456 and 0 <= p.y < 256 for p in points]  # unscaled, most would fall past 456x256
+    assert points and np.mean(inside) > 0.8
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped backbone")
+def test_the_stack_runs_on_pixels_with_the_cnn_backbone():
+    """World renders, one backbone process runs the CNN on every camera's image, the learned agents
+    read its features, fusion associates its people (no identities) and is scored against the truth."""
+    from maopose.stack import StackOptions, run
+
+    summary, _ = run(StackOptions(policy="maopose=models/maopose-5cam.pt", frames=12, rate=0, backend="cnn",
+                                  cameras_per_backbone=5, ready_deadline_ms=5000.0, plan_deadline_ms=5000.0,
+                                  fusion_deadline_ms=5000.0))
+    assert summary["ticks"] == 12 and summary["mpjpe_ticks"] >= 11 and summary["bad_messages"] == 0
+    assert np.isfinite(summary["mpjpe_mm"]) and summary["fallbacks"] == 0
+    assert summary["latency_ms"]["backbone"]["p50"] > 0

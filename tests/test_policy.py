@@ -161,6 +161,7 @@ def test_checkpoints_round_trip_and_refuse_what_does_not_fit(hd_dome, tmp_path):
         checkpoint.load(tmp_path / "new.pt")
 
 
+@pytest.mark.slow
 def test_checkpoints_read_without_torch_as_torch_reads_them(hd_dome, tmp_path):
     """checkpoint.read (numpy, what the agent and coordinator processes use) against torch.load: every
     shipped checkpoint and one with an optimizer's state; then the planner refuses weights that do not
@@ -198,6 +199,7 @@ def test_checkpoints_read_without_torch_as_torch_reads_them(hd_dome, tmp_path):
         checkpoint.load(tmp_path / "wrong.pt")
 
 
+@pytest.mark.slow
 def test_the_stack_and_eval_of_the_agents_run_without_torch_and_training_says_it_needs_it(tmp_path):
     """With `import torch` failing as it does where PyTorch is not installed, in this process's
     children and the services they start: `maopose up` runs the shipped agents and `maopose eval`
@@ -232,6 +234,7 @@ def _tiny(tmp_path, **kw):
     return Args(**base)
 
 
+@pytest.mark.slow
 def test_training_writes_a_checkpoint_and_a_log_and_resumes(tmp_path):
     with pytest.raises(InputError, match=r"--resume: .*m\.pt\.last not found, so there is nothing to continue"):
         train(_tiny(tmp_path, resume=True))
@@ -260,6 +263,7 @@ def test_training_writes_a_checkpoint_and_a_log_and_resumes(tmp_path):
     assert _runs_line({"command": "a; b", "commit": "c"}) == "`a; b` at commit `c`"
 
 
+@pytest.mark.slow
 def test_training_can_start_from_another_checkpoint_and_its_concentrations(tmp_path):
     train(_tiny(tmp_path, kappa_az=7.0, kappa_el=9.0))
     first = torch.load(tmp_path / "m.pt", weights_only=False)
@@ -282,6 +286,7 @@ def test_training_can_start_from_another_checkpoint_and_its_concentrations(tmp_p
     assert s4["meta"]["cameras"] == 4 and all(torch.equal(w, s4["state_dict"][k]) for k, w in s3["state_dict"].items())
 
 
+@pytest.mark.slow
 def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path):
     from maopose import dome as dome_mod
     from maopose.train.imitate import IMITATION_KAPPA, collect, imitate, imitation_loss
@@ -314,6 +319,7 @@ def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path):
         actor.train(_tiny(tmp_path, variant="actor", imitate_rounds=1, out=str(tmp_path / "a.pt")))
 
 
+@pytest.mark.slow
 def test_difference_credit_trains_and_is_refused_where_it_has_no_meaning(tmp_path):
     assert math.isfinite(train(_tiny(tmp_path, credit="difference", iterations=2)))
     doc = torch.load(tmp_path / "m.pt", weights_only=False)
@@ -343,6 +349,7 @@ def test_returns_are_discounted_and_several_rollouts_of_a_scene_lose_what_the_sc
     assert not np.allclose(normalised_returns(easy_scene, 0.9), normalised_returns(actions_effect, 0.9), atol=1e-2)
 
 
+@pytest.mark.slow
 def test_training_with_several_rollouts_per_scene_starts_them_alike(tmp_path):
     from maopose.train.reinforce import make_env
     args = _tiny(tmp_path, rollouts_per_scene=2)
@@ -354,6 +361,7 @@ def test_training_with_several_rollouts_per_scene_starts_them_alike(tmp_path):
     assert math.isfinite(train(args))
 
 
+@pytest.mark.slow
 def test_training_on_a_list_of_scenes_alternates_them_with_one_people_count(tmp_path):
     from maopose import dome as dome_mod
     from maopose.train.reinforce import make_env
@@ -367,6 +375,7 @@ def test_training_on_a_list_of_scenes_alternates_them_with_one_people_count(tmp_
         np.testing.assert_array_equal(cache.truth, make_people(scene, 16, people=4, seed=seed).joints_cm)
 
 
+@pytest.mark.slow
 def test_training_sees_and_records_the_detector_it_is_given(tmp_path):
     from maopose import dome as dome_mod
     from maopose.report import write_model_card
@@ -382,6 +391,7 @@ def test_training_sees_and_records_the_detector_it_is_given(tmp_path):
     assert "mistakes held 4 ticks on a viewpoint" in (tmp_path / "m.md").read_text()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", ["maopose", "actor"])
 def test_training_records_the_encoder_activation_and_the_agent_service_runs_it(tmp_path, hd_dome, monkeypatch,
                                                                                  variant):
@@ -410,6 +420,7 @@ def test_training_records_the_encoder_activation_and_the_agent_service_runs_it(t
         trainer.train(_tiny(tmp_path, variant=variant, encoder_activation="tanh"))
 
 
+@pytest.mark.slow
 def test_training_that_goes_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     train(_tiny(tmp_path, iterations=2))
     good = (tmp_path / "m.pt").read_bytes()
@@ -420,6 +431,7 @@ def test_training_that_goes_nan_stops_and_keeps_the_last_good_checkpoint(tmp_pat
     assert (tmp_path / "m.pt").read_bytes() == good
 
 
+@pytest.mark.slow
 def test_trained_agents_and_actor_evaluate_from_the_command_line(tmp_path):
     train(_tiny(tmp_path, prophet=True))
     from maopose.train import actor
@@ -433,15 +445,15 @@ def test_trained_agents_and_actor_evaluate_from_the_command_line(tmp_path):
     assert r.returncode == 2 and "trained for 3 cameras" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_report_writes_results_and_model_cards(tmp_path):
     models = tmp_path / "models"
     train(_tiny(tmp_path, out=str(models / "maopose-5cam.pt"), cameras=5))
     train(_tiny(tmp_path, out=str(models / "maopose-3cam.pt"), cameras=3))
     from maopose.train import actor
     actor.train(_tiny(tmp_path, out=str(models / "actor-3cam.pt"), cameras=3, variant="actor"))
-    from maopose.cli import make_planner
     from maopose.report import build
-    build(make_planner, models, tmp_path / "RESULTS.md", tmp_path / "plots", cameras=5, frames=4, seeds=1, jobs=1)
+    build(models, tmp_path / "RESULTS.md", tmp_path / "plots", cameras=5, frames=4, seeds=1, jobs=1)
     text = (tmp_path / "RESULTS.md").read_text()
     assert "Table 3 analogue" in text and "| maopose |" in text and "| greedy |" in text
     by_count = text.split("by camera count")[1].split("##")[0]

@@ -29,6 +29,8 @@ from maopose.record.session import Session
 from maopose.record.studio import StudioServer, disagreements, open_in_studio, studio_dir
 from maopose.stack import StackOptions, free_port, run
 
+pytestmark = pytest.mark.slow  # real services, a real bus: make test-fast leaves these out
+
 FRAMES = 30
 ROOT = Path(__file__).resolve().parents[1]
 DRAWN = {"/pose3d": "foxglove.SceneUpdate", "/truth": "foxglove.SceneUpdate", "/dome": "foxglove.SceneUpdate",

@@ -25,6 +25,8 @@ from maopose.keys import Keys
 from maopose.link import DelayLine
 from maopose.stack import StackOptions, check_parity, run
 
+pytestmark = pytest.mark.slow  # real services, a real bus: make test-fast leaves these out
+
 SHIPPED = "maopose=models/maopose-5cam.pt"
 GENEROUS_MS = 5000.0  # parity: no agent may fall back for being slow on a loaded CI machine
 
@@ -136,7 +138,7 @@ def two_agents_with_tick_3_encoded(hd_dome):
     from maopose.policy.camera_agent import CameraAgent
     from maopose.policy.planner import load_planner
     from maopose.telemetry import Telemetry
-    from services.agent.__main__ import AgentService
+    from maopose.policy.answer import AgentService
 
     planner = load_planner("models/maopose-5cam.pt")
     shape = tuple(planner.meta["feature_shape"])
@@ -183,7 +185,7 @@ def test_an_agent_told_the_previous_answer_by_another_process_plans_ahead(hd_dom
 
 
 def test_fusion_waits_for_a_ticks_views_until_its_deadline_even_when_the_next_tick_has_begun():
-    from services.fusion.__main__ import due_ticks
+    from maopose.fusion.ticks import due_ticks
     views = {3: {0: "v", 1: "v"}, 4: {0: "v"}, 5: {0: "v", 1: "v", 2: "v"}}  # tick 3 lacks camera 2
     capture_ns = {3: 300, 4: 400, 5: 500}
     everyone = {0, 1, 2}

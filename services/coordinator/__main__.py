@@ -14,47 +14,13 @@ import time
 
 import numpy as np
 
-from maopose import schema
 from maopose.bus import Bus, now_ns, run_service, stop_event
-from maopose.cli import make_planner
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
 from maopose.fusion.triangulation import Cameras
 from maopose.node import parser, scene_frame, world_of
-from maopose.policy.planner import ActorPlanner, LearnedPlanner
+from maopose.policy.consensus_bus import Readiness, ask_round, warn_at_most_every_10_s
+from maopose.policy.planner import ActorPlanner, make_planner
 from maopose.settings import env
-
-
-class Readiness:
-    """Who reported for which tick (cameras their 2D poses, agents their `ready`), and when the
-    tick was captured."""
-
-    def __init__(self):
-        self.cond = threading.Condition()
-        self.ready, self.capture_ns = {}, {}
-
-    def mark(self, tick, who, capture_ns):
-        with self.cond:
-            self.ready.setdefault(tick, set()).add(who)
-            self.capture_ns.setdefault(tick, capture_ns)
-            self.cond.notify_all()
-
-    def wait(self, tick, expected, deadline_s, stop):
-        """Block until all of `expected()` reported for `tick`, the deadline passes or a stop."""
-        with self.cond:
-            while not stop.is_set():
-                have = self.ready.get(tick, set())
-                left = deadline_s - time.monotonic()
-                if expected() <= have or left <= 0:
-                    break
-                self.cond.wait(min(left, 0.05))
-            return set(self.ready.get(tick, set())), self.capture_time(tick)
-
-    def capture_time(self, tick):
-        """When `tick` was captured (None if no camera reported it); forgets older ticks."""
-        with self.cond:
-            for old in [t for t in self.ready if t < tick - 2]:
-                self.ready.pop(old), self.capture_ns.pop(old, None)
-            return self.capture_ns.get(tick)
 
 
 def main(argv=None):
@@ -77,7 +43,7 @@ def main(argv=None):
     args = p.parse_args(argv)
 
     planner = make_planner(args.policy)
-    learned = isinstance(planner, LearnedPlanner) and not isinstance(planner, ActorPlanner)
+    learned = planner.plans_in_agents
     # planners that look through every viewpoint of a tick (Greedy, ACTOR) keep them for the tick
     world = world_of(args, cache=planner.uses_truth or isinstance(planner, ActorPlanner))
     if hasattr(planner, "check"):
@@ -114,13 +80,15 @@ def main(argv=None):
         with lock:
             return {int(i) for i in alive[service] if str(i).isdigit()}
 
-    needed = "agent" if learned else "backbone"  # who must be up before the first tick
+    # who must be up before the first tick: every camera's backbone (a frame put before its backbone
+    # subscribed is lost: a CNN's takes seconds to load) and, for learned agents, every agent
+    needed = ("backbone", "agent") if learned else ("backbone",)
     start_wait = time.monotonic()
     while not stop.is_set() and time.monotonic() - start_wait < args.startup_timeout_s:
-        if alive["world"] and alive["fusion"] and live(needed) >= set(range(N)):
+        if alive["world"] and alive["fusion"] and all(live(n) >= set(range(N)) for n in needed):
             break
         time.sleep(0.05)
-    bus.log.info("starting: %s; %d live %ss", args.policy, len(live(needed)), needed)
+    bus.log.info("starting: %s; %s", args.policy, ", ".join(f"{len(live(n))} live {n}s" for n in needed))
 
     period_s = 1.0 / args.rate if args.rate > 0 else 0.0
     budget_s = period_s or 0.1
@@ -143,11 +111,11 @@ def main(argv=None):
                 agents_ready.wait(tick, lambda: live("agent") & set(range(N)),
                                   time.monotonic() + (features_due_ns - now_ns()) / 1e9, stop)
                 start = time.perf_counter()
-            targets, capture_ns, waited_s = consensus(bus, tick, current, live("agent"), world.dome.size,
-                                                      features_due_ns, args.plan_deadline_ms, plan_s, encode_s,
-                                                      fallbacks)
-            start += waited_s  # the round's own time: not the agents' waits for their features
-            capture_ns = capture_ns or readiness.capture_time(tick)
+            result = ask_round(bus, tick, current, live("agent"), world.dome.size, features_due_ns,
+                               args.plan_deadline_ms)
+            targets, plan_s, encode_s, fallbacks = result.targets, result.plan_s, result.encode_s, result.fallbacks
+            start += result.waited_s  # the round's own time: not the agents' waits for their features
+            capture_ns = result.capture_ns or readiness.capture_time(tick)
         else:
             ready, capture_ns = readiness.wait(tick, lambda: live("backbone") & set(range(N)),
                                                time.monotonic() + (features_due_ns - now_ns()) / 1e9, stop)
@@ -196,62 +164,6 @@ def main(argv=None):
             bus.log.info("committed %d ticks; done", tick)
             stop.wait()
     bus.close()
-
-
-_last_warned = {}
-
-
-def warn_at_most_every_10_s(log, what, message, *args):
-    """One line per `what` every 10 s at most (a dead agent or a cut-off host must not flood the log)."""
-    if time.monotonic() - _last_warned.get(what, -1e9) >= 10.0:
-        log.warning(message, *args)
-        _last_warned[what] = time.monotonic()
-
-
-def log_fallback(log, tick, agent, why):
-    warn_at_most_every_10_s(log, (agent, why), "tick %d: agent %d holds its position: %s", tick, agent, why)
-
-
-MIN_QUERY_TIMEOUT_S = 0.001
-
-
-def consensus(bus, tick, current, live_agents, dome_size, features_due_ns, plan_deadline_ms, plan_s, encode_s,
-              fallbacks):
-    """Algorithm 1 over the bus: agent i is asked with the plans of agents 0..i-1. An agent may wait
-    for its feature until `features_due_ns`, then has `plan_deadline_ms`. Returns the targets and
-    the tick's capture time (None when no agent answered) and how long, in all, the agents' plans
-    waited inside the agents for their features."""
-    targets, capture_ns, waited_s = [], None, 0.0
-    for i in range(len(current)):
-        viewpoint, why = None, "dead (no liveliness token)"
-        if i in live_agents:
-            why = "no reply by the deadline"
-            deadline_ns = max(features_due_ns, now_ns()) + int(plan_deadline_ms * 1e6)
-            request = schema.encode("plan_request", tick=tick, earlier=targets, deadline_ns=deadline_ns)
-            asked_ns = now_ns()
-            # a coordinator descheduled past the deadline still gives the agent a millisecond
-            timeout_s = max((deadline_ns - now_ns()) / 1e9, MIN_QUERY_TIMEOUT_S)
-            reply = bus.ask(bus.keys.plan(i), request, timeout_s)
-            if reply is not None and reply.ok is None:
-                why = (f"error reply: {reply.err.payload.to_string() if reply.err else '?'} after "
-                       f"{(now_ns() - asked_ns) / 1e6:.1f} ms")
-            elif reply is not None:
-                key = str(reply.ok.key_expr)
-                answer = bus.decode(key, "plan_reply", reply.ok.payload.to_bytes())
-                if answer is not None and answer["tick"] == tick and 0 <= answer["viewpoint"] < dome_size:
-                    waited_s += answer["waited_s"]
-                    viewpoint, capture_ns = answer["viewpoint"], answer["capture_ns"]
-                    plan_s[i], encode_s[i] = answer["compute_s"], answer["encode_s"]
-                else:
-                    why = "a bad plan reply"
-                    if answer is not None:
-                        bus.telemetry.bad_message(key, f"plan {answer} does not fit tick {tick}")
-        if viewpoint is None:  # late, dead, not ready or garbage: hold the position
-            viewpoint = int(current[i])
-            fallbacks.append(i)
-            log_fallback(bus.log, tick, i, why)
-        targets.append(int(viewpoint))
-    return np.array(targets), capture_ns, waited_s
 
 
 if __name__ == "__main__":

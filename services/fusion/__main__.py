@@ -8,30 +8,12 @@ import numpy as np
 
 from maopose.bus import Bus, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
-from maopose.fusion.views import fuse_views, people_of
-from maopose.metrics import MISSING_ERROR_MM, mpjpe_mm, visibility_per_person, visibility_reward
+from maopose.fusion.ticks import TickViews, due_ticks
+from maopose.fusion.views import fuse_views, known_ids, people_of
+from maopose.metrics import MISSING_ERROR_MM, match_people, mpjpe_mm, visibility_per_person, visibility_reward
 from maopose.node import add_fusion_args, dome_of, parser
 from maopose.schema import joints_to_wire
 from maopose.settings import env
-
-
-class TickViews:
-    """2D poses by tick and camera, and the truth by tick, as they arrive."""
-
-    def __init__(self):
-        self.cond = threading.Condition()
-        self.views, self.truth, self.capture_ns = {}, {}, {}
-
-    def add_view(self, m):
-        with self.cond:
-            self.views.setdefault(m["tick"], {})[m["camera"]] = m
-            self.capture_ns.setdefault(m["tick"], m["capture_ns"])
-            self.cond.notify_all()
-
-    def add_truth(self, m):
-        with self.cond:
-            self.truth[m["tick"]] = (m["joints_cm"], m["valid"])
-            self.cond.notify_all()
 
 
 def main(argv=None):
@@ -78,28 +60,20 @@ def main(argv=None):
                 pending.truth.pop(old)
             for old in [t for t in estimates if t < last_fused - 10]:
                 estimates.pop(old)
-        for t, truth, (estimate, viewpoints) in scored:
+        for t, truth, (estimate, viewpoints, identified) in scored:
+            if not identified:  # a CNN's people: scored against the truth person they match
+                estimate = match_people(estimate, *truth)
             error_mm = mpjpe_mm(estimate, *truth) if truth[0].shape == estimate.shape else MISSING_ERROR_MM
             bus.telemetry.mpjpe_mm.set(error_mm)
             bus.put(bus.keys.eval, "eval", tick=t, mpjpe_mm=error_mm, viewpoints=[int(v) for v in viewpoints])
         for t, views in due:
-            estimates[t] = fuse(bus, recon, dome, t, views)
             last_fused = t
+            try:
+                estimates[t] = (*fuse(bus, recon, dome, t, views), known_ids(views))
+            except Exception:  # a tick that cannot be fused is dropped and counted; the next is fused
+                bus.telemetry.bad_message(bus.keys.pose2d(), f"tick {t} could not be fused")
+                bus.log.exception("fusing tick %d failed", t)
     bus.close()
-
-
-def due_ticks(views, capture_ns, last_fused, expected, captured_before_ns):
-    """The ticks after `last_fused` to fuse now, in order: each has a view from every `expected`
-    camera or was captured before `captured_before_ns` (its deadline passed); the first tick that
-    is neither holds back the later ones. A later tick's views do not make a tick due: views from
-    different backbones may arrive out of order (free-running, the next tick's first view can come
-    before this tick's last)."""
-    due = []
-    for t in sorted(t for t in views if t > last_fused):
-        if not (views[t] and expected <= set(views[t])) and capture_ns[t] >= captured_before_ns:
-            break
-        due.append(t)
-    return due
 
 
 def fuse(bus, recon, dome, tick, views):

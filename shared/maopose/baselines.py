@@ -41,6 +41,7 @@ def snap_distinct(dome, azimuth, elevation):
 class Planner:
     name = "planner"
     uses_truth = False
+    plans_in_agents = False  # True: the stack runs it as one agent service per camera, else in the coordinator
 
     def reset(self, world, n_cameras, rng):
         self.world, self.dome, self.n, self.rng = world, world.dome, n_cameras, rng

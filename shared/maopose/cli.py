@@ -47,7 +47,7 @@ def _cmd_eval(args):
         check_writable(f"--{flag}", getattr(args, flag))
     total = len(settings.policies) * len(settings.cameras) * settings.seeds
     with tqdm(total=total, desc="episodes", disable=args.quiet or None, file=sys.stderr) as bar:
-        episodes, rows = evaluate(settings, make_planner, jobs=args.jobs, progress=bar)
+        episodes, rows = evaluate(settings, jobs=args.jobs, progress=bar)
     print(table(rows, "mpjpe_mm", settings.cameras))
     print()
     print(table(rows, "camdist_cm", settings.cameras))
@@ -59,23 +59,6 @@ def _cmd_eval(args):
     if args.plot:
         plot(args.plot, episodes, settings)
     return 0
-
-
-def make_planner(spec):
-    """A baseline's name, `fixed=V,V,...` for a given static rig, or `maopose=PATH` / `actor=PATH` for a
-    trained checkpoint (any variant)."""
-    from .baselines import fixed_rig, make_baseline
-
-    if spec.startswith("fixed="):
-        return fixed_rig(spec)
-    if "=" in spec:
-        kind, path = spec.split("=", 1)
-        if kind not in ("maopose", "actor"):
-            raise InputError(f"--policy {spec!r}: expected fixed=V,V,... (a rig), or maopose=PATH or "
-                             "actor=PATH (a checkpoint)")
-        from .policy.planner import load_planner
-        return load_planner(path)
-    return make_baseline(spec)
 
 
 def _cmd_train(args):
@@ -144,7 +127,7 @@ def _cmd_report(args):
 
     check_writable("--out", args.out)  # after half an hour of evaluation, not to be lost
     with tqdm(desc="episodes", file=sys.stderr, disable=args.quiet or None) as bar:
-        report.build(make_planner, args.models, args.out, args.plots, args.cameras, args.frames, args.seeds,
+        report.build(args.models, args.out, args.plots, args.cameras, args.frames, args.seeds,
                      args.jobs, bar, command_line(), args.sweep)
     print(open(args.out).read())
     return 0
@@ -156,6 +139,10 @@ def stack_options(args):
     from .world.detector import DetectorConfig
 
     DetectorConfig.from_overrides(args.detector)  # a bad --detector fails here, not in every service
+    hand_laid = args.cameras_per_backbone != 1 or args.agents_per_process != 1 or args.onboard_backbone
+    if args.layout and hand_laid:
+        raise InputError(f"--layout {args.layout}: leave out --cameras-per-backbone, --agents-per-process and "
+                         "--onboard-backbone, which lay the processes out by hand")
     return StackOptions(scene=args.scene, people=args.people, cameras=args.cameras, dome=args.dome,
                         calibration=args.calibration, detector=args.detector, seed=args.seed, fps=args.fps,
                         policy=args.policy, rate=args.rate, frames=args.frames, seconds=args.seconds,
@@ -166,7 +153,8 @@ def stack_options(args):
                         cameras_per_backbone=args.cameras_per_backbone, agents_per_process=args.agents_per_process,
                         onboard_backbone=args.onboard_backbone, low_latency=args.low_latency,
                         rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode, link_delay_ms=args.link_delay_ms,
-                        metrics_host=args.metrics_host, backend=args.backend, images=args.images)
+                        metrics_host=args.metrics_host, backend=args.backend, images=args.images,
+                        layout=args.layout or ("custom" if hand_laid else "auto"))
 
 
 def summary_line(summary):
@@ -176,7 +164,7 @@ def summary_line(summary):
     # said only when it happened: the MPJPE of fewer ticks than ran, views that fusion went without,
     # a stage that went quiet, a service restarted
     scored = f" over {summary['mpjpe_ticks']} of {summary['ticks']} ticks" \
-        if summary["mpjpe_ticks"] != summary["ticks"] else ""
+        if summary["mpjpe_ticks"] < summary["ticks"] else ""
     late = f"; late views {summary['late_messages']:.0f}" if summary["late_messages"] else ""
     down = "".join(f"; {name} down {o['count']}x, {o['total_s']:.1f} s" + (" (still)" if o["open"] else "")
                    for name, o in summary.get("outages", {}).items())
@@ -217,13 +205,10 @@ def _cmd_up(args):
 
     def started(running, monitor):
         if not args.quiet:
+            if running.policy.startswith("maopose="):
+                sys.stderr.write(stack.layout_line(options) + "\n")
             sys.stderr.write(f"policy {running.policy}; bus {running.endpoint}; logs {running.log_dir}\n")
             sys.stderr.write("metrics: " + "  ".join(f"{n} :{p}" for n, p in running.metrics.items()) + "\n")
-            cpus = os.cpu_count() or 1
-            if len(running.procs) > 2 * cpus and "agent-0" in running.procs and not options.onboard_backbone:
-                sys.stderr.write(f"{len(running.procs)} service processes on {cpus} CPUs: with --agents-per-process "
-                                 f"{options.cameras} --onboard-backbone one process serves every camera, and the "
-                                 "commits come sooner (docs/BENCHMARKS.md)\n")
             if options.record:
                 sys.stderr.write(f"recording to {options.record} (then: maopose inspect {options.record}, "
                                  f"maopose view {options.record})\n")
@@ -269,6 +254,10 @@ def _add_stack_args(p):
                         "(default), or at the clock's slot with each agent answering when its feature is in")
     p.add_argument("--fusion-deadline-ms", type=float, default=80.0)
     p.add_argument("--log-dir", default=None, help="where the services' logs go (default: a new temp dir)")
+    p.add_argument("--layout", default=None, choices=("auto", "per-camera", "one-process"),
+                   help="where the learned agents and their backbones run: a process each per camera, or all in "
+                        "one process (auto, the default: one process on a host with fewer cores than half the "
+                        "per-camera layout's services); the three flags below set it by hand")
     p.add_argument("--cameras-per-backbone", type=int, default=1, help="cameras served by one backbone process")
     p.add_argument("--agents-per-process", type=int, default=1, help="agents served by one agent process")
     p.add_argument("--onboard-backbone", action="store_true",

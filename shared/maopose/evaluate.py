@@ -10,6 +10,7 @@ from . import dome as dome_mod
 from .fusion.reconstruct import FusionConfig, Reconstructor
 from .fusion.triangulation import Cameras
 from .metrics import camdist_cm, collisions, mpjpe_mm, visibility_reward
+from .policy.planner import make_planner
 from .world.detector import DetectorConfig
 from .world.scenes import make_people, shift_floor
 from .world.simulation import World
@@ -93,13 +94,13 @@ def make_world(settings, seed, dome=None, cache=True, shift_cm=0.0):
 
 
 def _run_task(args):
-    settings, make_planner, seed, n = args
+    settings, seed, n = args
     world = make_world(settings, seed)  # one world per task, shared by every policy
     return {(spec, n, seed): run_episode(world, make_planner(spec), n, seed, settings.fusion)
             for spec in settings.policies}
 
 
-def evaluate(settings, make_planner, jobs=1, progress=None):
+def evaluate(settings, jobs=1, progress=None):
     """Every policy x camera count x seed, `jobs` processes in parallel. Returns the episodes by
     (policy, cameras, seed) and the summary rows."""
     dome = dome_mod.from_spec(settings.dome, settings.calibration)
@@ -110,7 +111,7 @@ def evaluate(settings, make_planner, jobs=1, progress=None):
         for n in settings.cameras:
             if hasattr(planner, "check"):
                 planner.check(dome, n)
-    tasks = [(settings, make_planner, settings.seed_base + k, n) for k in range(settings.seeds)
+    tasks = [(settings, settings.seed_base + k, n) for k in range(settings.seeds)
              for n in settings.cameras]
     episodes = {}
     if jobs > 1 and len(tasks) > 1:

@@ -100,6 +100,7 @@ def bench_faults(args):
     {"<service>": {"ticks_lost", "recovery_s", "misses", "restart_s", "own_ticks_lost"}}."""
     options = args.stack_options
     options.seconds = options.frames = None
+    options.layout = "per-camera"  # the victims are one camera's backbone and another's agent
     options.record = str(Path(tempfile.mkdtemp(prefix="maopose-faults-")) / "session.mcap")
     events, done, seen = {}, threading.Event(), {}
 

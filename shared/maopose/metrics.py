@@ -20,6 +20,25 @@ def mpjpe_mm(estimate_cm, truth_cm, valid):
     return float(np.nanmean(err)) if np.isfinite(err).any() else float("nan")
 
 
+def match_people(estimate_cm, truth_cm, valid):
+    """Estimated people (M, J, 3) of unknown identity in the truth's order (P, J, 3), NaN for a
+    truth person no estimate matches: the Hungarian assignment on mean joint distance, as
+    multi-person 3D benchmarks score a bottom-up estimator."""
+    from scipy.optimize import linear_sum_assignment  # here: only a CNN backbone's ticks need it
+
+    out = np.full(truth_cm.shape, np.nan)
+    if len(estimate_cm) == 0 or len(truth_cm) == 0:
+        return out
+    d = np.linalg.norm(estimate_cm[:, None] - truth_cm[None], axis=-1)             # (M, P, J)
+    both = np.isfinite(d) & valid[None]
+    cost = np.where(both, d, 0.0).sum(-1) / np.maximum(both.sum(-1), 1)
+    cost = np.where(both.any(-1), cost, 1e9)
+    rows, cols = linear_sum_assignment(cost)
+    keep = cost[rows, cols] < 1e9
+    out[cols[keep]] = estimate_cm[rows[keep]]
+    return out
+
+
 def camdist_cm(dome, previous, current):
     """Mean geodesic distance (cm) the cameras travelled between two frames."""
     return float(np.mean(dome.geodesic_cm(np.asarray(previous), np.asarray(current))))
@@ -40,7 +59,7 @@ def visibility_reward(detections, min_confidence=VISIBLE_CONFIDENCE):
     detects. Returns (...,); 0 where no view detects anyone.
     """
     fraction, detected = visibility_per_person(detections, min_confidence)
-    worst = np.where(detected, fraction, np.inf).min(-1)
+    worst = np.where(detected, fraction, np.inf).min(-1, initial=np.inf)  # no people: nobody to see
     return np.where(detected.any(-1), worst, 0.0)
 
 

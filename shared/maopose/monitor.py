@@ -72,15 +72,17 @@ def down_text(down):
 class Monitor:
     """What `maopose up` reads off the bus: commits, 3D poses, MPJPE and each stage's timing."""
 
-    def __init__(self, bus, expected_tokens=None, rate_hz=10.0):
+    def __init__(self, bus, expected_tokens=None, rate_hz=10.0, agents=True):
         """`expected_tokens`: the liveliness tokens of a whole stack (world, fusion, a backbone per
-        camera, an agent per camera where agents plan), for the status line while it starts."""
-        self.expected_tokens = expected_tokens
+        camera, an agent per camera where agents plan), for the status line while it starts;
+        `agents`: agent services plan (a camera that holds is then its agent's outage)."""
+        self.expected_tokens, self.agents = expected_tokens, agents
         self.lock = threading.Lock()
         self.commits, self.evals, self.pose3d = {}, {}, {}
         self.views = {}      # tick -> the cameras its 3D pose was fused from
         self.stage_s = {s: [] for s in STAGES}
-        self.first_tick_at = None
+        self.first_tick_at = None   # when the first frame's truth came
+        self.first_commit_at = None  # when the first tick's commit came
         self.joined = {}     # (service, id) -> monotonic times its liveliness token appeared
         self.outages = Outages(stale_after_s(rate_hz))
         self.last_eval_at = None
@@ -116,13 +118,15 @@ class Monitor:
         now = m["received_at"] = time.monotonic()
         with self.lock:
             self.commits[m["tick"]] = m
+            if m["tick"] >= 0 and self.first_commit_at is None:
+                self.first_commit_at = now
             if m["tick"] >= 0:
                 planned = [i for i, s in enumerate(m["plan_s"]) if i not in m["fallbacks"] and s > 0]
                 self.stage_s["agent_plan"].extend(m["plan_s"][planned])
                 self.stage_s["agent_encode"].extend(m["encode_s"][planned])
                 self.outages.seen("coordinator", now)
-                for i in set(range(len(m["targets"]))) - set(m["fallbacks"]):  # an agent that held is down
-                    self.outages.seen(f"agent {i}", now, upstream="coordinator")
+                for i in set(range(len(m["targets"]))) - set(m["fallbacks"]) if self.agents else ():
+                    self.outages.seen(f"agent {i}", now, upstream="coordinator")  # one that held is down
 
     def _on_pose3d(self, key, m):
         now = time.monotonic()

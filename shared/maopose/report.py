@@ -41,13 +41,13 @@ def sweep_counts(models_dir, cameras):
     return sorted(n for n in (int(m[1]) for m in found if m) if n != cameras)
 
 
-def evaluate_scenes(make_planner, policies, cameras, frames, seeds, jobs, progress, plots_dir=None):
+def evaluate_scenes(policies, cameras, frames, seeds, jobs, progress, plots_dir=None):
     """Rows of every policy on held-out seeds of each scene, by scene; with `plots_dir`, the
     per-frame plot of each scene there too."""
     rows = {}
     for scene in SCENES:
         settings = EvalSettings(scene=scene, cameras=(cameras,), frames=frames, seeds=seeds, seed_base=0, policies=policies)
-        episodes, rows[scene] = evaluate(settings, make_planner, jobs=jobs, progress=progress)
+        episodes, rows[scene] = evaluate(settings, jobs=jobs, progress=progress)
         if plots_dir is not None:
             plot(Path(plots_dir) / f"{scene}-{cameras}cam.png", episodes, settings)
     return rows
@@ -62,7 +62,7 @@ def scene_mean(rows, policy, metric="mpjpe_mm"):
     return sum(next(r for r in rows[s] if r["policy"] == policy)[metric]["mean"] for s in SCENES) / len(SCENES)
 
 
-def build(make_planner, models_dir="models", out="RESULTS.md", plots_dir="docs/results", cameras=5, frames=200,
+def build(models_dir="models", out="RESULTS.md", plots_dir="docs/results", cameras=5, frames=200,
           seeds=5, jobs=2, progress=None, command=None, sweep=None):
     """RESULTS.md for `cameras`, and a table of MAO-Pose against the baselines for each count in `sweep`
     (default: every other count with a shipped maopose-<N>cam.pt)."""
@@ -76,7 +76,7 @@ def build(make_planner, models_dir="models", out="RESULTS.md", plots_dir="docs/r
     policies = tuple(learned.values()) + BASELINES
     plots_dir = Path(plots_dir)
     plots_dir.mkdir(parents=True, exist_ok=True)
-    results = evaluate_scenes(make_planner, policies, cameras, frames, seeds, jobs, progress, plots_dir)
+    results = evaluate_scenes(policies, cameras, frames, seeds, jobs, progress, plots_dir)
     lines = []
     names = [r["policy"] for r in results[SCENES[0]]]
     label = {_path(spec).stem: name for name, spec in learned.items()}
@@ -114,7 +114,7 @@ def build(make_planner, models_dir="models", out="RESULTS.md", plots_dir="docs/r
         for fps in (10.0, 2.0, 1.0):
             settings = EvalSettings(scene="mafia", cameras=(cameras,), frames=frames, seeds=seeds, fps=fps,
                                     policies=(learned["maopose"], prophet))
-            _, rows = evaluate(settings, make_planner, jobs=jobs, progress=progress)
+            _, rows = evaluate(settings, jobs=jobs, progress=progress)
             table5[fps] = rows
         for k, name in enumerate(("MAO-Pose", "MAO-Pose + Prophet")):
             lines.append(f"| {name} | " + " | ".join(_fmt(table5[f][k]["mpjpe_mm"]) for f in (10.0, 2.0, 1.0)) + " |")
@@ -125,7 +125,7 @@ def build(make_planner, models_dir="models", out="RESULTS.md", plots_dir="docs/r
     by_count = {cameras: (results, learned)}
     for n in sweep:
         learned_n = checkpoints(models_dir, n)[0]
-        by_count[n] = (evaluate_scenes(make_planner, tuple(learned_n.values()) + BASELINES, n, frames, seeds, jobs,
+        by_count[n] = (evaluate_scenes(tuple(learned_n.values()) + BASELINES, n, frames, seeds, jobs,
                                        progress), learned_n)
         results[f"{n}cam"] = by_count[n][0]
     if sweep:

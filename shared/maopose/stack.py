@@ -82,8 +82,32 @@ class StackOptions:
     link_delay_ms: float = None    # backbones and agents on a second host behind their own router, this
                                    # far away one way (link.DelayLine); None: one host
     metrics_host: str = "127.0.0.1"  # where every service serves its metrics (0.0.0.0: every interface)
+    layout: str = "custom"         # auto | per-camera | one-process: set the three above for learned agents
+                                   # (auto: by the host's cores, fits_one_process); custom: as they are
     backend: str = "sim"           # the 2D backbone: sim | cnn[=PATH] | onnx=FILE (backbones.make_backend)
     images: bool = False           # the world renders every camera's image (on by itself for a CNN backbone)
+
+
+LAYOUTS = ("auto", "per-camera", "one-process", "custom")
+
+
+def fits_one_process(cameras, cpus=None):
+    """The layout for a host: with fewer cores than half the services a layout of one process per
+    camera (2 + 2 per camera, and the coordinator) spends its ticks waiting for a core, and every
+    camera's backbone and agent in one process commits sooner (docs/BENCHMARKS.md)."""
+    cpus = cpus or os.cpu_count() or 1
+    return cpus < (3 + 2 * cameras) / 2
+
+
+def layout_line(options):
+    """How the cameras' backbones and agents are laid out, in words (the first line of `maopose up`)."""
+    if options.onboard_backbone and options.agents_per_process >= options.cameras:
+        return (f"layout: every camera's backbone and agent in one process ({os.cpu_count()} CPUs: fewer cores "
+                f"than half of a per-camera layout's {3 + 2 * options.cameras} services)")
+    if options.agents_per_process == 1 and options.cameras_per_backbone == 1 and not options.onboard_backbone:
+        return f"layout: a backbone and an agent process per camera ({os.cpu_count()} CPUs)"
+    return (f"layout: {options.cameras_per_backbone} camera(s) per backbone process, {options.agents_per_process} "
+            f"agent(s) per process" + (", backbones on board" if options.onboard_backbone else ""))
 
 
 def default_policy(cameras, dome):
@@ -199,20 +223,32 @@ class Stack:
         scene = self.scene_args()
         self.spawn("fusion", "fusion", scene + ["--deadline-ms", str(o.fusion_deadline_ms)])
         detector = ["--detector", o.detector] if o.detector else []
+        per_process = o.agents_per_process if o.onboard_backbone else o.cameras_per_backbone
+        # a CNN's threads: the cores shared among the processes that run one
+        threads = ["--backend-threads", str(max(1, (os.cpu_count() or 1) // -(-o.cameras // per_process)))]
         if not o.onboard_backbone:  # on board: learned policies only (validate)
             for name, cams in groups("backbone", o.cameras, o.cameras_per_backbone):
                 self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))] + detector +
-                           ["--backend", o.backend])
+                           ["--backend", o.backend] + threads)
         if learned:
             path = self.policy.split("=", 1)[1]
             for name, ids in groups("agent", o.cameras, o.agents_per_process):
                 self.spawn(name, "agent", scene + [a for i in ids for a in ("--agent", str(i))] + ["--policy", path]
-                           + (["--backbone", o.backend] if o.onboard_backbone else []))
+                           + (["--backbone", o.backend] + threads if o.onboard_backbone else []))
         self.spawn("world", "world", scene + (["--images", "jpeg"] if o.images or needs_images(o.backend) else []))
         ticks = ["--ticks", str(o.frames)] if o.frames else []
         self.spawn("coordinator", "coordinator", scene + ticks + [
             "--policy", self.policy, "--rate", str(o.rate), "--ready-deadline-ms", str(o.ready_deadline_ms),
             "--plan-deadline-ms", str(o.plan_deadline_ms), "--round-start", o.round_start])
+
+    def cpu_seconds(self):
+        """{name: user + system CPU seconds} of every service process alive, and "up" (this process:
+        the router and the monitor), read from /proc."""
+        out = {"up": process_cpu_s(os.getpid())}
+        for name, proc in self.procs.items():
+            if proc.poll() is None:
+                out[name] = process_cpu_s(proc.pid)
+        return {name: cpu for name, cpu in out.items() if cpu is not None}
 
     def log_tail(self, name, lines):
         """The last `lines` lines of a service's log, a line repeated by each of its starts once."""
@@ -258,6 +294,24 @@ class Stack:
                                      f"was killed (log in {self.log_dir})\n")
 
 
+def process_cpu_s(pid):
+    """User + system CPU seconds of a process (/proc/PID/stat fields 14 and 15), or None if it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_per_tick(at_first, at_end, ticks):
+    """(ms per tick in all, {service: ms per tick}) between two Stack.cpu_seconds() samples; a
+    process restarted between them counts from its restart."""
+    by = {name: 1e3 * (at_end[name] - at_first.get(name, 0.0) if at_end[name] >= at_first.get(name, 0.0)
+                       else at_end[name]) / max(ticks, 1) for name in at_end}
+    return sum(by.values()), {name: round(ms, 3) for name, ms in sorted(by.items())}
+
+
 def counter_total(text, name):
     """The sum over labels of the counter `name` in a /metrics page."""
     from prometheus_client.parser import text_string_to_metric_families
@@ -270,8 +324,8 @@ def counter_total(text, name):
 
 def validate(options, policy):
     """Fail before starting anything on a bad scene, dome, camera count or checkpoint."""
-    from .cli import make_planner
     from .dome import from_spec
+    from .policy.planner import make_planner
     from .world.scenes import make_people
 
     dome = from_spec(options.dome, options.calibration)
@@ -303,8 +357,7 @@ def validate(options, policy):
     planner = make_planner(policy)
     if hasattr(planner, "check"):
         planner.check(dome, options.cameras)
-    from .policy.planner import ActorPlanner, LearnedPlanner
-    learned = isinstance(planner, LearnedPlanner) and not isinstance(planner, ActorPlanner)
+    learned = planner.plans_in_agents
     if options.onboard_backbone and not learned:
         raise InputError(f"--onboard-backbone: policy {policy} plans in the coordinator, with no agent process to "
                          "run a backbone in (it takes maopose=PATH)")
@@ -318,6 +371,12 @@ def run(options, status=None, stop=None, on_start=None, notice=None):
     from .dome import from_spec
 
     policy = options.policy or default_policy(options.cameras, from_spec(options.dome, options.calibration))
+    if options.layout not in LAYOUTS:
+        raise InputError(f"--layout {options.layout!r}: expected one of {', '.join(LAYOUTS)}")
+    if options.layout != "custom" and policy.startswith("maopose="):
+        one = options.layout == "one-process" or (options.layout == "auto" and fits_one_process(options.cameras))
+        options.agents_per_process = options.cameras if one else 1
+        options.cameras_per_backbone, options.onboard_backbone = 1, one
     dome, learned = validate(options, policy)
     with cpus_awake(options.low_latency):
         return _run(options, policy, dome, learned, status, stop, on_start, notice)
@@ -326,13 +385,15 @@ def run(options, status=None, stop=None, on_start=None, notice=None):
 def _run(options, policy, dome, learned, status, stop, on_start, notice):
     from .bus import Bus
 
+    command_started = time.monotonic()
     stack = Stack(options, policy)
     stack.metrics["up"] = free_port(taken={stack.router_port})  # its own: the restarts it made
     args = SimpleNamespace(log_level="WARNING", prefix=options.prefix, metrics_port=stack.metrics["up"],
                            metrics_host=options.metrics_host, mode="router", connect="", listen=stack.endpoint,
                            zenoh_config=None)
     bus = Bus("up", 0, args, tx_queue=16)  # the router forwards every burst of every service
-    monitor = Monitor(bus, expected_tokens=2 + options.cameras * (2 if learned else 1), rate_hz=options.rate)
+    monitor = Monitor(bus, expected_tokens=2 + options.cameras * (2 if learned else 1), rate_hz=options.rate,
+                      agents=learned)
 
     def say(text):
         with open(stack.log_dir / "up.log", "a") as log:
@@ -355,11 +416,13 @@ def _run(options, policy, dome, learned, status, stop, on_start, notice):
         stack.launch(learned)
         if on_start:
             on_start(stack, monitor)
-        last_status, committed_at = 0.0, None
+        last_status, committed_at, cpu_at_first, ticks_at_first = 0.0, None, None, 0
         started = time.monotonic()
         while not stop.is_set():
             time.sleep(0.05)
             supervisor.check()
+            if cpu_at_first is None and monitor.ticks():  # the start's CPU ends, the ticking's begins
+                cpu_at_first, ticks_at_first = stack.cpu_seconds(), monitor.ticks()
             if monitor.first_tick_at is None and time.monotonic() - started > 120:
                 raise InputError(f"no tick within 120 s of starting (logs in {stack.log_dir})")
             last_commit = monitor.last_commit_at()
@@ -378,8 +441,14 @@ def _run(options, policy, dome, learned, status, stop, on_start, notice):
             if status and time.monotonic() - last_status >= 1.0:
                 status(monitor.status_line())
                 last_status = time.monotonic()
+        cpu_at_end, ticks_at_end = stack.cpu_seconds(), monitor.ticks()
         summary = monitor.summary(dome)
         summary["policy"] = policy
+        if cpu_at_first is not None:
+            summary["startup_cpu_s"] = round(sum(cpu_at_first.values()), 3)
+            summary["first_tick_s"] = round(monitor.first_commit_at - command_started, 3)
+            summary["cpu_ms_per_tick"], summary["cpu_ms_per_tick_by_service"] = \
+                cpu_per_tick(cpu_at_first, cpu_at_end, ticks_at_end - ticks_at_first)
         summary["restarts"] = dict(supervisor.restarts)
         if options.record:
             summary["recordings"] = list(stack.recordings)
@@ -421,8 +490,8 @@ def second_host(stack, delay_ms):
 def check_parity(options, summary):
     """Run the same scene, seed, policy and frames in process (`maopose eval`'s run_episode) and
     compare camera paths and MPJPE with the distributed run."""
-    from .cli import make_planner
     from .evaluate import EvalSettings, make_world, run_episode
+    from .policy.planner import make_planner
     from .world.detector import DetectorConfig
 
     settings = EvalSettings(scene=options.scene, cameras=(options.cameras,), frames=options.frames, seeds=1,

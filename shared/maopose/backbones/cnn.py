@@ -102,8 +102,8 @@ def agent_feature(heat, paf, shape):
     unsure = np.where((top > 0.1) & (top < 0.5), top, 0.0)
     maps = np.concatenate([joint_maps, strength[None], unsure[None]]).clip(0, 1).astype(np.float32)
     C, H, W = shape
-    resized = cv2.resize(maps.transpose(1, 2, 0), (W, H), interpolation=cv2.INTER_AREA)
-    return resized.transpose(2, 0, 1).astype(features.WIRE_DTYPE)
+    # one resize per channel: OpenCV resizes at most 4 channels at once
+    return np.stack([cv2.resize(m, (W, H), interpolation=cv2.INTER_AREA) for m in maps]).astype(features.WIRE_DTYPE)
 
 
 class CnnBackend(Backend):

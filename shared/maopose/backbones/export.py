@@ -1,6 +1,8 @@
 """`maopose export-backbone --onnx FILE`: a CNN backbone's network as an ONNX graph, run by
 onnxruntime with `--backend onnx=FILE` (images in, the last stage's heat maps and PAFs out)."""
 
+import warnings
+
 import torch
 
 from .cnn import TorchNet
@@ -24,9 +26,13 @@ def export_onnx(checkpoint, path):
     net = TorchNet(checkpoint)
     w, h = net.config.input_size_px
     example = torch.zeros(1, 3, h, w)
-    torch.onnx.export(_LastStage(net.net), example, path, input_names=["images"], output_names=["heatmaps", "pafs"],
-                      dynamic_axes={"images": {0: "batch"}, "heatmaps": {0: "batch"}, "pafs": {0: "batch"}},
-                      opset_version=17, dynamo=False)
+    with warnings.catch_warnings():
+        # the TorchScript exporter, deprecated: the torch.export one needs onnxscript, one more dependency
+        # for a graph of plain convolutions that this one writes exactly (tests/test_pixels.py)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(_LastStage(net.net), example, path, input_names=["images"], output_names=["heatmaps", "pafs"],
+                          dynamic_axes={"images": {0: "batch"}, "heatmaps": {0: "batch"}, "pafs": {0: "batch"}},
+                          opset_version=17, dynamo=False)
     model = onnx.load(path)
     for key, value in {"input_size_px": f"{w},{h}", "source": str(checkpoint or "models/backbone-small.pt")}.items():
         entry = model.metadata_props.add()

@@ -63,13 +63,18 @@ class Reconstructor:
         self.memory = None      # (P, J, 3) last estimate of every joint, filled from earlier ticks
         self.tracker = Tracker()
 
-    def update(self, cams, detections):
+    def update(self, cams, detections, known_ids=None):
         """detections (V, P, J, 3), person index = identity (NaN rows for people a view missed), or,
-        without known ids, a list over views of (n_v, J, 3). Returns (P, J, 3) cm, NaN where never seen."""
-        if self.config.known_ids:
+        without known ids (`known_ids`, else the config's), a list over views of (n_v, J, 3) or the
+        (V, C, J, 3) of group_views. Returns (P, J, 3) cm, NaN where never seen."""
+        if self.config.known_ids if known_ids is None else known_ids:
             fresh = self.triangulate_people(cams, np.asarray(detections))
         else:
-            fresh = self._associate_and_triangulate(cams, detections)
+            grouped = detections if isinstance(detections, np.ndarray) else self.group_views(cams, detections)
+            X = self.triangulate_people(cams, grouped) if grouped.shape[1] else np.zeros((0, J, 3))
+            ids = self.tracker.assign(X)
+            fresh = np.full((len(self.tracker.last), J, 3), np.nan)
+            fresh[ids] = X
         return self.integrate(fresh)
 
     def integrate(self, fresh):
@@ -92,17 +97,16 @@ class Reconstructor:
         Xn = triangulate_normalized(cams.P, xy, w, cams.focal_px, self.config)
         return (Xn * cams.scale_cm + cams.center_cm).reshape(P, J, 3)
 
-    def _associate_and_triangulate(self, cams, people):
+    def group_views(self, cams, people):
+        """People of unknown identity, a list over views of (n_v, J, 3) -> (V, C, J, 3): the clusters
+        the epipolar association finds across views (NaN where a view has none of a cluster)."""
         people = [np.asarray(p, dtype=float).reshape(-1, J, 3) for p in people]
         xy = [undistort(p[..., :2].reshape(1, -1, 2), cams.K[v:v + 1], cams.dist[v:v + 1]).reshape(-1, J, 2)
               for v, p in enumerate(people)]
         clusters = associate(cams, xy)
         grouped = np.full((len(cams), len(clusters), J, 3), np.nan)
+        grouped[..., 2] = 0.0
         for c, members in enumerate(clusters):
             for v, k in members.items():
                 grouped[v, c] = people[v][k]
-        X = self.triangulate_people(cams, grouped) if clusters else np.zeros((0, J, 3))
-        ids = self.tracker.assign(X)
-        out = np.full((len(self.tracker.last), J, 3), np.nan)
-        out[ids] = X
-        return out
+        return grouped

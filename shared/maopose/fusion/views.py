@@ -8,6 +8,11 @@ from ..skeleton import J
 from .triangulation import Cameras
 
 
+def known_ids(views):
+    """Whether every view's people come with identities (the sim backbone's) or none do (a CNN's)."""
+    return all(v["id_space"] > 0 for v in views.values())
+
+
 def detections_of(views):
     """views {camera: pose2d fields} -> (cameras in order, detections (V, P, J, 3) with NaN where
     missing, viewpoints (V,)). People are placed by their identity."""
@@ -21,11 +26,17 @@ def detections_of(views):
 
 
 def fuse_views(recon, dome, views):
-    """Triangulate and filter one tick with `recon` (stateful: call it tick after tick).
-    Returns (cameras, detections, viewpoints, estimate (P, J, 3) cm with NaN where unknown)."""
-    cams, detections, viewpoints = detections_of(views)
-    estimate = recon.update(Cameras.from_dome(dome, viewpoints), detections)
-    return cams, detections, viewpoints, estimate
+    """Triangulate and filter one tick with `recon` (stateful: call it tick after tick); people
+    without identities are associated across views first. Returns (cameras, detections (V, P, J, 3)
+    as associated, viewpoints, estimate (P, J, 3) cm with NaN where unknown)."""
+    cams = sorted(views)
+    viewpoints = np.array([views[c]["viewpoint"] for c in cams])
+    cameras = Cameras.from_dome(dome, viewpoints)
+    if known_ids(views):
+        _, detections, _ = detections_of(views)
+        return cams, detections, viewpoints, recon.update(cameras, detections)
+    detections = recon.group_views(cameras, [joints_from_wire(views[c]["people"]) for c in cams])
+    return cams, detections, viewpoints, recon.update(cameras, detections, known_ids=False)
 
 
 def people_of(estimate):

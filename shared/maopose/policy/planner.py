@@ -7,7 +7,7 @@ so that an in-process evaluation and a distributed run choose the same viewpoint
 
 import numpy as np
 
-from ..baselines import Planner, match_identities
+from ..baselines import Planner, fixed_rig, make_baseline, match_identities
 from ..errors import InputError
 from ..world import features
 from . import checkpoint
@@ -17,7 +17,7 @@ from .consensus import consensus_round
 
 class LearnedPlanner(Planner):
     """The camera agents of a checkpoint, in numpy (no torch in the process)."""
-
+    plans_in_agents = True  # the stack runs them as agent services
     def __init__(self, path, doc=None):
         self.path = path
         self.doc = doc or checkpoint.read(path)
@@ -78,7 +78,7 @@ def camera_round(camera_agents, tick, wire_features, n_people, viewpoints, commu
 class ActorPlanner(LearnedPlanner):
     """ACTOR: at each frame one agent takes the N views one after another, looking through each (frozen
     time); the set is then matched to the previous frame's cameras, as for the other baselines."""
-
+    plans_in_agents = False  # one agent for all views: it plans in the coordinator
     def __init__(self, path, doc=None):
         super().__init__(path, doc)
         self.agents = checkpoint.networks(path, self.doc)  # ACTOR looks through views in torch
@@ -86,7 +86,7 @@ class ActorPlanner(LearnedPlanner):
     def select(self, tick, previous, reconstructor):
         import torch
 
-        from ..train.actor import choose_views
+        from .actor import choose_views  # torch: only ACTOR's planner loads it
 
         def look(vps):
             obs = self.world.observe(tick, vps)
@@ -103,3 +103,17 @@ def load_planner(path):
     doc = checkpoint.read(path)
     kind = ActorPlanner if doc["meta"]["variant"] == "actor" else LearnedPlanner
     return kind(path, doc)
+
+
+def make_planner(spec):
+    """A baseline's name, `fixed=V,V,...` for a given static rig, or `maopose=PATH` / `actor=PATH` for a
+    trained checkpoint (any variant)."""
+    if spec.startswith("fixed="):
+        return fixed_rig(spec)
+    if "=" in spec:
+        kind, path = spec.split("=", 1)
+        if kind not in ("maopose", "actor"):
+            raise InputError(f"--policy {spec!r}: expected fixed=V,V,... (a rig), or maopose=PATH or "
+                             "actor=PATH (a checkpoint)")
+        return load_planner(path)
+    return make_baseline(spec)

@@ -19,6 +19,7 @@ from ..backbones.openpose import LightweightOpenPose, NetConfig, normalise
 from ..backbones.scoring import score
 from ..backbones.views import PhotographedScenes
 from ..dome import load_panoptic
+from ..errors import InputError
 from ..world.photographs import ViewMix
 from .args import BackboneArgs
 
@@ -95,8 +96,12 @@ def train(args: BackboneArgs, command=""):
     optimizer = torch.optim.Adam(net.parameters(), lr=args.learning_rate)
     start_step, best, commands = 0, float("inf"), [command]
     if args.resume:
+        if not last.is_file():
+            raise InputError(f"--resume: {last} not found")
         state = torch.load(last, map_location="cpu", weights_only=False)
         net.load_state_dict(state["state_dict"]), optimizer.load_state_dict(state["optimizer"])
+        for group in optimizer.param_groups:  # --learning-rate holds from the resumed step on
+            group["lr"] = args.learning_rate
         start_step, best, commands = state["step"], state["best"], state["commands"] + [command]
     log_file = open(log_path, "a" if args.resume else "w", newline="")
     log = csv.writer(log_file)
@@ -148,4 +153,52 @@ def train(args: BackboneArgs, command=""):
         if args.max_minutes and time.monotonic() - started > 60 * args.max_minutes:
             break
     log_file.close()
-    return json.loads(json.dumps(torch.load(out, weights_only=False)["meta"]["validation"])) if out.exists() else {}
+    if not out.exists():
+        return {}
+    best_net = LightweightOpenPose(config)
+    saved = torch.load(out, weights_only=False)
+    best_net.load_state_dict(saved["state_dict"])
+    best_net.eval()
+    full = score(val_views, [scaled(p, size, v) for p, v in zip(detect(best_net, val_images), val_views)])
+    write_card(out, saved["meta"], config, full)
+    return saved["meta"]["validation"]
+
+
+def write_card(out, meta, config, validation):
+    """models/backbone-<name>.md: what the network is, what it was trained on, how it does."""
+    mix = meta["trained_on"]["view_mix"]
+
+    def fmt(x):
+        return "-" if x is None else f"{x:.2f}"
+
+    rows = "\n".join(f"| {b['elevation_deg'][0]} to {b['elevation_deg'][1]} | {b['people']} | "
+                     f"{fmt(b['visible_joint_error_px'])} | {fmt(b['hidden_joint_error_px'])} | {fmt(b['people_found'])} |"
+                     for b in validation["by_elevation"])
+    text = f"""# Backbone `{meta['name']}` ({Path(out).name})
+
+Lightweight OpenPose (`backbones/openpose.py`) at width {config.width}, {config.channels} CPM channels,
+{config.refinement_stages} refinement stage(s), input {config.input_size_px[0]}x{config.input_size_px[1]} px
+(frames are resized to it), trained from scratch by `maopose train-backbone` for {meta['step']} steps.
+
+**Data.** Rendered photographs (`world/photographs.py`, `world/render.py`) of the procedural scenes
+{', '.join(meta['trained_on']['scenes'])} at seeds {meta['trained_on']['seeds'][0]}-{meta['trained_on']['seeds'][1]}
+(never the evaluation seeds). **Viewpoint mix**: as ordinary photographs, most near eye level
+(elevation drawn from N({mix['eye_level_deg'][0]}, {mix['eye_level_deg'][1]}) degrees), a share of
+{mix['high_view_share']:.0%} from high above ({mix['high_view_deg'][0]}-{mix['high_view_deg'][1]} degrees), as the
+public 2D pose datasets are: the network is meant to be as unsure of steep top-down views as real
+backbones trained on photographs are.
+
+**Validation** ({validation['people']} people in held-out photographs, seeds 3900+, errors in px at
+456x256): visible joints {fmt(validation['visible_joint_error_px'])} px, hidden joints
+{fmt(validation['hidden_joint_error_px'])} px, people found {fmt(validation['people_found'])}.
+
+| elevation (deg) | people | visible joints (px) | hidden joints (px) | found |
+|---|---|---|---|---|
+{rows}
+
+On the rig's own cameras (the dome's viewpoints, evaluation seeds): `maopose bench backbone --backend
+cnn={out}` (docs/BENCHMARKS.md, "The CNN backbone").
+
+Commands: {'; '.join(c for c in meta['commands'] if c)} (commit {meta.get('commit', '')[:12]}).
+"""
+    Path(out).with_suffix(".md").write_text(text)

@@ -1,0 +1,111 @@
+"""Consensus across processes, the agents' half: one agent's state between its feature (read on
+the bus's reader thread) and the coordinator's plan query (on zenoh's query thread). A query that
+comes before its tick's feature is answered when the feature is in; once agent i has answered,
+agent i+1 plans ahead for the plans so far (the coordinator's half: policy/consensus_bus.py)."""
+
+import threading
+import time
+
+
+class AgentService:
+    """One agent's state between its feature (read on the bus's reader thread) and its plan query
+    (on zenoh's query thread)."""
+
+    def __init__(self, bus, agent, feature_shape, dome):
+        self.bus, self.agent, self.feature_shape, self.dome = bus, agent, feature_shape, dome
+        self.id = agent.index
+        self.state = threading.Condition()
+        self.encoded = {"tick": None, "capture_ns": 0, "encode_s": 0.0}
+        self.pending = None  # a plan query that came before its tick's feature: request, respond, arrival
+        self.next = None     # the next agent in Consensus order, when this process serves it too
+        self.tell_next = None   # tell_next(tick, plans): when another process serves it
+        self.speculated = None  # (tick, earlier plans, plan): this tick's plan, made ahead
+        self.answered = None    # the last tick answered (a hint that comes later is stale)
+
+    def plan(self, tick, earlier):
+        """This tick's plan after the `earlier` ones, and the seconds it took (0 if made ahead)."""
+        if self.speculated is not None and self.speculated[:2] == (tick, tuple(earlier)):
+            return self.speculated[2], 0.0
+        start = time.perf_counter()
+        plan = self.agent.plan(self.agent.heard(earlier))
+        compute_s = time.perf_counter() - start
+        self.bus.telemetry.observe_stage("agent_plan", compute_s)
+        return plan, compute_s
+
+    def speculate(self, tick, earlier):
+        """Plan ahead for the query the coordinator will send next, while our reply is on its way."""
+        with self.state:
+            if (self.encoded["tick"] == tick and self.answered != tick
+                    and (self.speculated is None or self.speculated[0] != tick)):
+                self.speculated = (tick, tuple(earlier), self.plan(tick, earlier)[0])
+
+    def earlier_problem(self, earlier):
+        """What is wrong with the plans said to come before this agent's, or None."""
+        if len(earlier) != self.id or not all(0 <= v < self.dome.size for v in earlier):
+            return f"agent {self.id} expected {self.id} earlier plans on the dome, got {earlier}"
+        return None
+
+    def on_planned(self, key, m):
+        """The previous agent's answer, told from another process."""
+        problem = self.earlier_problem(m["earlier"])
+        if problem:
+            self.bus.telemetry.bad_message(key, problem)
+            return
+        self.speculate(m["tick"], m["earlier"])
+
+    def answer(self, request, respond, arrived):
+        start = time.perf_counter()
+        plan, compute_s = self.plan(request["tick"], request["earlier"])
+        self.answered = request["tick"]
+        respond(dict(tick=request["tick"], capture_ns=self.encoded["capture_ns"], agent=self.id,
+                     viewpoint=plan.viewpoint, azimuth=plan.azimuth, elevation=plan.elevation, logp=plan.logp,
+                     compute_s=compute_s, encode_s=self.encoded["encode_s"], waited_s=start - arrived))
+        plans = list(request["earlier"]) + [plan.viewpoint]
+        if self.next is not None:
+            self.next.speculate(request["tick"], plans)
+        elif self.tell_next is not None:
+            self.tell_next(request["tick"], plans)
+
+    def fits(self, key, m):
+        """Whether a feature message fits the policy (else it is counted and dropped)."""
+        if m["feature"].shape != self.feature_shape or not 0 <= m["viewpoint"] < self.dome.size:
+            self.bus.telemetry.bad_message(key, f"feature {list(m['feature'].shape)} at viewpoint {m['viewpoint']}, "
+                                                f"the policy wants {list(self.feature_shape)} on a "
+                                                f"{self.dome.size}-viewpoint dome")
+            return False
+        return True
+
+    def on_feature(self, m, z, encoded_s):
+        """This tick's feature in, already encoded as `z` (in `encoded_s`, with the other agents' of
+        this process)."""
+        start = time.perf_counter()
+        with self.state:
+            self.agent.ingest(m["tick"], m["feature"], m["n_people"], m["viewpoint"], first=m["tick"] == 0, z=z)
+            stage_s = encoded_s + time.perf_counter() - start
+            self.encoded.update(tick=m["tick"], capture_ns=m["capture_ns"], encode_s=stage_s)
+            waiting, self.pending = self.pending, None
+            if waiting and waiting[0]["tick"] == m["tick"]:
+                self.answer(*waiting)
+            elif waiting and waiting[0]["tick"] > m["tick"]:
+                self.pending = waiting
+            elif waiting:
+                waiting[1](f"agent {self.id}: the feature of tick {waiting[0]['tick']} never came")
+        self.bus.telemetry.observe_stage("agent_encode", stage_s)
+        self.bus.put(self.bus.keys.ready(self.id), "ready", tick=m["tick"], capture_ns=m["capture_ns"], agent=self.id,
+                     viewpoint=m["viewpoint"], stage_s=stage_s)
+
+    def on_plan(self, request, respond):
+        tick, earlier = request["tick"], request["earlier"]
+        problem = self.earlier_problem(earlier)
+        if problem:
+            respond(problem)
+            return
+        with self.state:
+            if self.encoded["tick"] == tick:
+                self.answer(request, respond, time.perf_counter())
+            elif self.encoded["tick"] is not None and self.encoded["tick"] > tick:
+                respond(f"agent {self.id} is past tick {tick} (at {self.encoded['tick']})")
+            else:  # answered when the feature comes; a newer query replaces an older one
+                if self.pending:
+                    self.pending[1](f"agent {self.id}: superseded by the query of tick {tick}")
+                self.pending = (request, respond, time.perf_counter())

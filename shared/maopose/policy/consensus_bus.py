@@ -1,0 +1,111 @@
+"""Consensus across processes, the coordinator's half: who reported for which tick (Readiness), and
+one round of plan queries in ID order (ask_round), each carrying the earlier agents' plans; the
+agents' half, answering, is policy/answer.py's AgentService."""
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import schema
+from ..bus import now_ns
+
+
+class Readiness:
+    """Who reported for which tick (cameras their 2D poses, agents their `ready`), and when the
+    tick was captured."""
+
+    def __init__(self):
+        self.cond = threading.Condition()
+        self.ready, self.capture_ns = {}, {}
+
+    def mark(self, tick, who, capture_ns):
+        with self.cond:
+            self.ready.setdefault(tick, set()).add(who)
+            self.capture_ns.setdefault(tick, capture_ns)
+            self.cond.notify_all()
+
+    def wait(self, tick, expected, deadline_s, stop):
+        """Block until all of `expected()` reported for `tick`, the deadline passes or a stop."""
+        with self.cond:
+            while not stop.is_set():
+                have = self.ready.get(tick, set())
+                left = deadline_s - time.monotonic()
+                if expected() <= have or left <= 0:
+                    break
+                self.cond.wait(min(left, 0.05))
+            return set(self.ready.get(tick, set())), self.capture_time(tick)
+
+    def capture_time(self, tick):
+        """When `tick` was captured (None if no camera reported it); forgets older ticks."""
+        with self.cond:
+            for old in [t for t in self.ready if t < tick - 2]:
+                self.ready.pop(old), self.capture_ns.pop(old, None)
+            return self.capture_ns.get(tick)
+
+
+_last_warned = {}
+
+
+def warn_at_most_every_10_s(log, what, message, *args):
+    """One line per `what` every 10 s at most (a dead agent or a cut-off host must not flood the log)."""
+    if time.monotonic() - _last_warned.get(what, -1e9) >= 10.0:
+        log.warning(message, *args)
+        _last_warned[what] = time.monotonic()
+
+
+def log_fallback(log, tick, agent, why):
+    warn_at_most_every_10_s(log, (agent, why), "tick %d: agent %d holds its position: %s", tick, agent, why)
+
+
+MIN_QUERY_TIMEOUT_S = 0.001
+
+
+@dataclass
+class Round:
+    """One Consensus round over the bus."""
+    targets: np.ndarray     # (N,) each camera's next viewpoint (its current one where it fell back)
+    capture_ns: int         # the tick's capture time, from the agents' replies (None: no agent answered)
+    waited_s: float         # how long, in all, the plans waited inside the agents for their features
+    plan_s: np.ndarray      # (N,) each agent's planning time (0 where it fell back)
+    encode_s: np.ndarray    # (N,) each agent's encoding time
+    fallbacks: list         # the agents that held their position: late, dead or garbage
+
+
+def ask_round(bus, tick, current, live_agents, dome_size, features_due_ns, plan_deadline_ms):
+    """Algorithm 1 over the bus: agent i is asked with the plans of agents 0..i-1. An agent may wait
+    for its feature until `features_due_ns`, then has `plan_deadline_ms`."""
+    N = len(current)
+    targets, capture_ns, waited_s = [], None, 0.0
+    plan_s, encode_s, fallbacks = np.zeros(N), np.zeros(N), []
+    for i in range(len(current)):
+        viewpoint, why = None, "dead (no liveliness token)"
+        if i in live_agents:
+            why = "no reply by the deadline"
+            deadline_ns = max(features_due_ns, now_ns()) + int(plan_deadline_ms * 1e6)
+            request = schema.encode("plan_request", tick=tick, earlier=targets, deadline_ns=deadline_ns)
+            asked_ns = now_ns()
+            # a coordinator descheduled past the deadline still gives the agent a millisecond
+            timeout_s = max((deadline_ns - now_ns()) / 1e9, MIN_QUERY_TIMEOUT_S)
+            reply = bus.ask(bus.keys.plan(i), request, timeout_s)
+            if reply is not None and reply.ok is None:
+                why = (f"error reply: {reply.err.payload.to_string() if reply.err else '?'} after "
+                       f"{(now_ns() - asked_ns) / 1e6:.1f} ms")
+            elif reply is not None:
+                key = str(reply.ok.key_expr)
+                answer = bus.decode(key, "plan_reply", reply.ok.payload.to_bytes())
+                if answer is not None and answer["tick"] == tick and 0 <= answer["viewpoint"] < dome_size:
+                    waited_s += answer["waited_s"]
+                    viewpoint, capture_ns = answer["viewpoint"], answer["capture_ns"]
+                    plan_s[i], encode_s[i] = answer["compute_s"], answer["encode_s"]
+                else:
+                    why = "a bad plan reply"
+                    if answer is not None:
+                        bus.telemetry.bad_message(key, f"plan {answer} does not fit tick {tick}")
+        if viewpoint is None:  # late, dead, not ready or garbage: hold the position
+            viewpoint = int(current[i])
+            fallbacks.append(i)
+            log_fallback(bus.log, tick, i, why)
+        targets.append(int(viewpoint))
+    return Round(np.array(targets), capture_ns, waited_s, plan_s, encode_s, fallbacks)
