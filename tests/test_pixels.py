@@ -172,3 +172,88 @@ def test_the_stack_runs_on_pixels_with_the_cnn_backbone():
     assert summary["ticks"] == 12 and summary["mpjpe_ticks"] >= 11 and summary["bad_messages"] == 0
     assert np.isfinite(summary["mpjpe_mm"]) and summary["fallbacks"] == 0
     assert summary["latency_ms"]["backbone"]["p50"] > 0
+
+
+@pytest.mark.slow
+def test_render_panoptic_writes_the_official_layout_that_the_stack_then_runs_on(tmp_path, capsys):
+    import cv2
+
+    from maopose.cli import main
+    from maopose.stack import StackOptions, run
+    from maopose.world.people import load_panoptic_poses
+    from maopose.world.scenes import make_people
+
+    out = tmp_path / "seq"
+    assert main(["render-panoptic", "--scene", "haggling", "--seconds", "0.4", "--out", str(out), "--quiet"]) == 0
+    assert (out / "calibration_160906_band1.json").is_file()
+    videos = sorted((out / "hdVideos").glob("hd_00_*.mp4"))
+    assert len(videos) == 31
+    capture = cv2.VideoCapture(str(videos[2]))
+    assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 12 and capture.read()[1].shape == (256, 456, 3)
+    poses = load_panoptic_poses(out / "hdPose3d_stage1_coco19", fps=29.97)
+    truth = make_people("haggling", 12, 29.97, None, 0)
+    assert np.allclose(poses.joints_cm, truth.joints_cm, atol=1e-3)  # the official coco19 format, read back
+
+    summary, _ = run(StackOptions(scene=f"panoptic-video:{out}", policy="fixed=2,4,6,13,19", frames=4, rate=0,
+                                  backend="cnn" if SHIPPED.is_file() else "sim", images=True,
+                                  cameras_per_backbone=5, ready_deadline_ms=5000.0, fusion_deadline_ms=5000.0))
+    assert summary["ticks"] == 4 and summary["mpjpe_ticks"] >= 3 and summary["bad_messages"] == 0
+
+    videos[3].unlink()  # a camera without its video: refused in one line before anything starts
+    assert main(["up", "--quiet", "--scene", f"panoptic-video:{out}", "--frames", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "camera 00_03 has no video" in err[0], err
+
+
+@pytest.mark.slow
+def test_a_camera_service_puts_its_video_on_the_bus_at_each_commit(tmp_path):
+    """services.camera: a real video in, one frame per commit, the image the video's own frame."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    import cv2
+    import zenoh
+
+    from maopose.bus import zenoh_config
+    from maopose.keys import Keys
+    from maopose.stack import free_port
+
+    video = tmp_path / "camera.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (456, 256))
+    for k in range(5):
+        writer.write(np.full((256, 456, 3), 40 * k, np.uint8))
+    writer.release()
+    port = free_port()
+    session = zenoh.open(zenoh_config("router", listen=f"tcp/127.0.0.1:{port}"))
+    got = []
+    subscriber = session.declare_subscriber(Keys().frame(3),
+                                            lambda s: got.append(schema.decode("frame", s.payload.to_bytes())))
+    camera = subprocess.Popen([sys.executable, "-m", "services.camera", "--source", str(video), "--camera", "3",
+                               "--viewpoint", "2", "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0"],
+                              cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not list(session.liveliness().get(Keys().alive("camera", 3),
+                                                                               timeout=0.5)):
+            time.sleep(0.2)
+        for tick in range(3):
+            commit = dict(tick=tick - 1, capture_ns=0, targets=[0] * 4, fallbacks=[], next_capture_ns=0, commit_ns=0,
+                          consensus_s=0.0, plan_s=np.zeros(4), encode_s=np.zeros(4), deadline_missed=False, last=False)
+            session.put(Keys().commit, schema.encode("commit", **commit))
+            time.sleep(0.5)
+        assert [m["tick"] for m in got] == [0, 1, 2] and all(m["viewpoint"] == 2 for m in got)
+        image = decode_jpeg(got[1]["image"])
+        assert image.shape == (256, 456, 3) and abs(float(image.mean()) - 40) < 3  # the video's second frame
+        assert got[1]["resolution_px"] == [1920, 1080] and got[1]["valid"].shape == (0, 19)
+    finally:
+        camera.terminate()
+        camera.wait(10)
+        subscriber.undeclare()
+        session.close()
+    bad = subprocess.run([sys.executable, "-m", "services.camera", "--source", str(tmp_path / "none.mp4")],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT, env=dict(os.environ))
+    assert bad.returncode == 2 and bad.stderr.strip().splitlines() == [
+        f"camera: error: --source {tmp_path / 'none.mp4'}: the video does not open (expected a video file, a "
+        "stream URL or a capture device number)"]

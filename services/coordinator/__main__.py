@@ -57,7 +57,7 @@ def main(argv=None):
     for i in range(N):  # every agent's series exists from the start, at 0
         bus.telemetry.fallback.labels(agent=str(i))
     readiness = Readiness()
-    alive = {"agent": set(), "backbone": set(), "world": set(), "fusion": set()}
+    alive = {"agent": set(), "backbone": set(), "world": set(), "fusion": set(), "camera": set()}
     lock = threading.Lock()
 
     def watcher(service):
@@ -85,7 +85,8 @@ def main(argv=None):
     needed = ("backbone", "agent") if learned else ("backbone",)
     start_wait = time.monotonic()
     while not stop.is_set() and time.monotonic() - start_wait < args.startup_timeout_s:
-        if alive["world"] and alive["fusion"] and all(live(n) >= set(range(N)) for n in needed):
+        frames_come = alive["world"] or live("camera") >= set(range(N))  # the world, or a real camera each
+        if frames_come and alive["fusion"] and all(live(n) >= set(range(N)) for n in needed):
             break
         time.sleep(0.05)
     bus.log.info("starting: %s; %s", args.policy, ", ".join(f"{len(live(n))} live {n}s" for n in needed))

@@ -11,6 +11,7 @@ from maopose.errors import InputError
 from maopose.node import parser, scene_frame, world_of
 from maopose.settings import env
 from maopose.world.render import Camera, Renderer, encode_jpeg
+from maopose.world.video import folder_of, video_index
 
 
 PRECOMPUTE_MAX_BYTES = 256 * 2**20
@@ -46,7 +47,11 @@ def main(argv=None):
     args = p.parse_args(argv)
     world = world_of(args)
     exposures = Exposures(world)
-    renderer = Renderer(args.seed, image_size(args.image_size)) if args.images != "none" else None
+    images = None
+    if folder_of(args.scene):  # recorded cameras: each frame's image is its camera's video frame
+        images = VideoImages(folder_of(args.scene), world.dome, args.fps)
+    elif args.images != "none":
+        images = RenderedImages(Renderer(args.seed, image_size(args.image_size)), world)
     bus = Bus("world", 0, args, tx_queue=min(args.cameras + 4, 16))  # each tick: the truth, a frame per camera
     stop = stop_event()
     commits = queue.Queue()
@@ -66,7 +71,7 @@ def main(argv=None):
         wait_s = (commit["next_capture_ns"] - now_ns()) / 1e9
         if wait_s > 0 and stop.wait(wait_s):
             break
-        capture(bus, world, exposures, tick, np.asarray(commit["targets"]), world.frames, renderer)
+        capture(bus, world, exposures, tick, np.asarray(commit["targets"]), world.frames, images)
         captured = tick
     bus.close()
 
@@ -81,17 +86,43 @@ def image_size(text):
     return w, h
 
 
-def capture(bus, world, exposures, tick, viewpoints, frames, renderer=None):
-    """Simulate the exposure, then stamp it: capture_ns is when the frames exist, as a camera
-    stamps an image (the simulation's own cost, rendering included, is the `capture` stage)."""
+class RenderedImages:
+    """Each camera's image drawn by the renderer."""
+
+    def __init__(self, renderer, world):
+        self.renderer, self.world = renderer, world
+
+    def __call__(self, frame, vp):
+        joints, valid = self.world.truth(frame)
+        return self.renderer.render(joints, valid, Camera.of(self.world.dome, vp, self.renderer.size_px), vp)
+
+
+class VideoImages:
+    """Each camera's image read from the recorded video of the camera at its viewpoint."""
+
+    def __init__(self, folder, dome, fps):
+        folder.check_videos(dome.names)
+        self.folder, self.dome, self.fps = folder, dome, fps
+
+    def __call__(self, frame, vp):
+        return self.folder.frame(self.dome.names[vp], video_index(frame, self.fps))
+
+
+def capture(bus, world, exposures, tick, viewpoints, frames, images=None):
+    """Simulate the exposure (or read the recorded one), then stamp it: capture_ns is when the
+    frames exist, as a camera stamps an image (the capture's own cost, rendering or decoding
+    included, is the `capture` stage)."""
     start = time.perf_counter()
     frame = scene_frame(tick, frames)
     uv, depth, in_view, seen = exposures(frame, viewpoints)
     joints, valid = world.truth(frame)
-    images = [{}] * len(viewpoints)
-    if renderer is not None:
-        images = [{"image": encode_jpeg(renderer.render(joints, valid, Camera.of(world.dome, vp, renderer.size_px), vp)),
-                   "image_encoding": "jpeg", "image_size_px": list(renderer.size_px)} for vp in viewpoints]
+    pictures = [{}] * len(viewpoints)
+    if images is not None:
+        pictures = []
+        for vp in viewpoints:
+            image = images(frame, vp)
+            pictures.append({} if image is None else {"image": encode_jpeg(image), "image_encoding": "jpeg",
+                                                      "image_size_px": [image.shape[1], image.shape[0]]})
     stage_s = time.perf_counter() - start
     capture_ns = now_ns()
     bus.telemetry.observe_stage("capture", stage_s)
@@ -100,7 +131,7 @@ def capture(bus, world, exposures, tick, viewpoints, frames, renderer=None):
         bus.put(bus.keys.frame(camera), "frame", **header, camera=camera, viewpoint=int(vp), seed=world.seed,
                 resolution_px=[int(x) for x in world.dome.resolution[vp]],
                 uv_px=np.where(in_view[camera, ..., None], uv[camera], 0.0), depth_cm=depth[camera],
-                in_view=in_view[camera], seen=seen[camera], valid=valid, **images[camera])
+                in_view=in_view[camera], seen=seen[camera], valid=valid, **pictures[camera])
     bus.put(bus.keys.truth, "truth", **header, joints_cm=np.where(valid[..., None], joints, 0.0), valid=valid)
 
 

@@ -5,6 +5,7 @@ import contextlib
 import json
 import os
 import sys
+from pathlib import Path
 
 from .errors import InputError, ServiceFailed, check_writable
 from .fusion import TRIANGULATION_METHODS
@@ -35,9 +36,11 @@ def _cmd_eval(args):
     from .fusion.reconstruct import FusionConfig
     from .world.detector import DetectorConfig
 
+    from .world.video import calibration_for
+
     settings = EvalSettings(scene=args.scene, cameras=tuple(args.cameras), frames=args.frames, seeds=args.seeds,
                             seed_base=args.seed_base, fps=args.fps, people=args.people, dome=args.dome,
-                            calibration=args.calibration,
+                            calibration=calibration_for(args.scene, args.calibration),
                             policies=tuple(args.policy or ("random", "anglespread", "greedy", "fixed")),
                             detector=DetectorConfig.from_overrides(args.detector),
                             fusion=FusionConfig(method=args.triangulation))
@@ -116,6 +119,31 @@ def _cmd_export_backbone(args):
     check_writable("--onnx", args.onnx)
     size = export_onnx(args.checkpoint, args.onnx)
     print(f"wrote {args.onnx}: input images (B, 3, {size[1]}, {size[0]}), outputs heatmaps and pafs")
+    return 0
+
+
+def _cmd_render_panoptic(args):
+    from tqdm import tqdm
+
+    from .dome import DEFAULT_CALIBRATION, load_panoptic
+    from .world.people import PANOPTIC_FPS
+    from .world.scenes import make_people
+    from .world.video import write_panoptic
+
+    if not args.seconds > 0:
+        raise InputError(f"--seconds {args.seconds}: expected a duration above 0")
+    out = Path(args.out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(f"--out {out}: expected a new or empty folder")
+    check_writable("--out", str(out / "x") if out.exists() else str(out))
+    calibration = args.calibration or DEFAULT_CALIBRATION
+    dome = load_panoptic(calibration, "hd")
+    people = make_people(args.scene, int(round(args.seconds * PANOPTIC_FPS)), PANOPTIC_FPS, args.people, args.seed)
+    size = tuple(int(x) for x in args.image_size.lower().split("x"))
+    with tqdm(total=dome.size, desc="cameras", file=sys.stderr, disable=args.quiet or None) as bar:
+        write_panoptic(out, calibration, dome, people, args.seed, size, bar)
+    print(f"wrote {out}: {dome.size} HD videos of {people.frames} frames ({args.seconds:g} s at 29.97 fps), "
+          f"{people.joints_cm.shape[1]} people's 3D poses; run it with --scene panoptic-video:{out}")
     return 0
 
 
@@ -417,6 +445,18 @@ def build_parser():
     p.add_argument("--checkpoint", default=None, help="a maopose train-backbone checkpoint or the published "
                    "checkpoint_iter_370000.pth (default: the shipped models/backbone-small.pt)")
     p.set_defaults(func=_cmd_export_backbone)
+
+    p = sub.add_parser("render-panoptic", help="a Panoptic sequence folder of rendered HD video and its 3D poses "
+                       "(for --scene panoptic-video:DIR)")
+    p.add_argument("--calibration", default=None, help="Panoptic calibration_<seq>.json (default: the shipped one)")
+    p.add_argument("--scene", default="mafia", help=SCENE_HELP)
+    p.add_argument("--people", type=int, default=None, help="override the scene's number of people")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument("--image-size", default="456x256", help="the videos' WxH in px")
+    p.add_argument("--out", required=True, help="the folder to write (new or empty)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_render_panoptic)
 
     p = sub.add_parser("report", help="RESULTS.md: Tables 3, 4, 5 analogues for baselines and shipped checkpoints")
     p.add_argument("--models", default="models")

@@ -9,6 +9,7 @@ from .fusion import TRIANGULATION_METHODS
 from .settings import env
 from .world.detector import DETECTOR_HELP, DetectorConfig
 from .world.scenes import SCENE_HELP
+from .world.video import calibration_for
 
 DEFAULT_SCENE_FRAMES = 200
 
@@ -49,7 +50,8 @@ def settings_of(args):
     from .evaluate import EvalSettings
 
     return EvalSettings(scene=args.scene, cameras=(args.cameras,), frames=args.frames, seeds=1, seed_base=args.seed,
-                        fps=args.fps, people=args.people, dome=args.dome, calibration=args.calibration,
+                        fps=args.fps, people=args.people, dome=args.dome,
+                        calibration=calibration_for(args.scene, args.calibration),
                         detector=DetectorConfig.from_overrides(args.detector))
 
 
@@ -62,7 +64,7 @@ def world_of(args, cache=False):
 
 
 def dome_of(args):
-    return dome_mod.from_spec(args.dome, args.calibration)
+    return dome_mod.from_spec(args.dome, calibration_for(args.scene, args.calibration))
 
 
 def scene_frame(tick, frames):

@@ -327,9 +327,13 @@ def validate(options, policy):
     from .dome import from_spec
     from .policy.planner import make_planner
     from .world.scenes import make_people
+    from .world.video import folder_of
 
     dome = from_spec(options.dome, options.calibration)
     dome.check_cameras(options.cameras)
+    folder = folder_of(options.scene)
+    if folder:  # recorded cameras: every viewpoint must have its video
+        folder.check_videos(dome.names)
     make_people(options.scene, 2, options.fps, options.people, options.seed)
     if options.rate < 0:
         raise InputError(f"--rate {options.rate}: expected ticks per second >= 0 (0: free-running)")
@@ -369,7 +373,9 @@ def run(options, status=None, stop=None, on_start=None, notice=None):
     Returns (summary, stack); `on_start(stack, monitor)` is called once the processes are up,
     `status(line)` about once a second and `notice(line)` when a service is restarted."""
     from .dome import from_spec
+    from .world.video import calibration_for
 
+    options.calibration = calibration_for(options.scene, options.calibration)
     policy = options.policy or default_policy(options.cameras, from_spec(options.dome, options.calibration))
     if options.layout not in LAYOUTS:
         raise InputError(f"--layout {options.layout!r}: expected one of {', '.join(LAYOUTS)}")

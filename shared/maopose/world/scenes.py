@@ -6,6 +6,7 @@ things. Everything is vectorised over (time, person).
 """
 
 import zlib
+from pathlib import Path
 
 import numpy as np
 
@@ -15,12 +16,14 @@ from .people import People, body_sizes_cm, load_panoptic_poses
 
 SCENES = ("mafia", "ultimatum", "haggling", "walk", "groups")
 DEFAULT_PEOPLE = {"mafia": 7, "ultimatum": 7, "haggling": 3, "walk": 5, "groups": 7}
-SCENE_HELP = " | ".join(SCENES) + " | panoptic:DIR"  # what --scene takes, for every command's help
+SCENE_HELP = " | ".join(SCENES) + " | panoptic:DIR | panoptic-video:DIR"  # what --scene takes, for every command's help
 UP = np.array([0.0, -1.0, 0.0])  # Panoptic: y points down, the floor is y = 0
 
 
 def make_people(scene, frames, fps=10.0, people=None, seed=0):
     """People for a scene name or `panoptic:DIR` (real frames)."""
+    if scene.startswith("panoptic-video:"):  # a recorded sequence folder: its 3D poses are the truth
+        scene = "panoptic:" + str(Path(scene.split(":", 1)[1]) / "hdPose3d_stage1_coco19")
     if scene.startswith("panoptic:"):
         real = load_panoptic_poses(scene.split(":", 1)[1], fps=fps, frames=frames)
         if people is not None:
