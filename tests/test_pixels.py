@@ -1,6 +1,7 @@
 """Pixels: the renderer against the world's sight, Lightweight OpenPose's published layout, its
 targets and grouping, the CNN and ONNX backends on rendered frames, and the frames' images."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -198,6 +199,14 @@ def test_render_panoptic_writes_the_official_layout_that_the_stack_then_runs_on(
                                   backend="cnn" if SHIPPED.is_file() else "sim", images=True,
                                   cameras_per_backbone=5, ready_deadline_ms=5000.0, fusion_deadline_ms=5000.0))
     assert summary["ticks"] == 4 and summary["mpjpe_ticks"] >= 3 and summary["bad_messages"] == 0
+
+    if SHIPPED.is_file():  # maopose eval on the recorded cameras, the CNN reading them, beside the detector model
+        for backend in ("cnn", "sim"):
+            assert main(["eval", "--scene", f"panoptic-video:{out}", "--backend", backend, "--frames", "4", "--seeds",
+                         "1", "--cameras", "5", "--policy", "fixed=2,4,6,13,19", "--jobs", "1", "--quiet",
+                         "--json", str(tmp_path / f"{backend}.json")]) == 0
+            result = json.loads((tmp_path / f"{backend}.json").read_text())
+            assert result["settings"]["backend"] == backend and np.isfinite(result["results"][0]["mpjpe_mm"]["mean"])
 
     videos[3].unlink()  # a camera without its video: refused in one line before anything starts
     assert main(["up", "--quiet", "--scene", f"panoptic-video:{out}", "--frames", "2"]) == 2

@@ -11,7 +11,7 @@ from maopose.errors import InputError
 from maopose.node import parser, scene_frame, world_of
 from maopose.settings import env
 from maopose.world.render import Camera, Renderer, encode_jpeg
-from maopose.world.video import folder_of, video_index
+from maopose.world.video import video_frames
 
 
 PRECOMPUTE_MAX_BYTES = 256 * 2**20
@@ -47,10 +47,9 @@ def main(argv=None):
     args = p.parse_args(argv)
     world = world_of(args)
     exposures = Exposures(world)
-    images = None
-    if folder_of(args.scene):  # recorded cameras: each frame's image is its camera's video frame
-        images = VideoImages(folder_of(args.scene), world.dome, args.fps)
-    elif args.images != "none":
+    # recorded cameras: each frame's image is its camera's video frame; else rendered, if asked for
+    images = video_frames(args.scene, world.dome, args.fps)
+    if images is None and args.images != "none":
         images = RenderedImages(Renderer(args.seed, image_size(args.image_size)), world)
     bus = Bus("world", 0, args, tx_queue=min(args.cameras + 4, 16))  # each tick: the truth, a frame per camera
     stop = stop_event()
@@ -95,17 +94,6 @@ class RenderedImages:
     def __call__(self, frame, vp):
         joints, valid = self.world.truth(frame)
         return self.renderer.render(joints, valid, Camera.of(self.world.dome, vp, self.renderer.size_px), vp)
-
-
-class VideoImages:
-    """Each camera's image read from the recorded video of the camera at its viewpoint."""
-
-    def __init__(self, folder, dome, fps):
-        folder.check_videos(dome.names)
-        self.folder, self.dome, self.fps = folder, dome, fps
-
-    def __call__(self, frame, vp):
-        return self.folder.frame(self.dome.names[vp], video_index(frame, self.fps))
 
 
 def capture(bus, world, exposures, tick, viewpoints, frames, images=None):

@@ -43,7 +43,9 @@ def _cmd_eval(args):
                             calibration=calibration_for(args.scene, args.calibration),
                             policies=tuple(args.policy or ("random", "anglespread", "greedy", "fixed")),
                             detector=DetectorConfig.from_overrides(args.detector),
-                            fusion=FusionConfig(method=args.triangulation))
+                            fusion=FusionConfig(method=args.triangulation), backend=args.backend)
+    from .backbones import check_backend
+    check_backend(args.backend)
     if args.frames < 1 or args.seeds < 1:
         raise InputError("--frames and --seeds must be at least 1")
     for flag in ("json", "markdown", "plot"):
@@ -424,6 +426,8 @@ def build_parser():
                    help="random | anglespread | greedy | greedy-expected | fixed | fixed=V,V,... (a given rig's "
                         "viewpoints) | maopose=PATH | actor=PATH (repeatable)")
     p.add_argument("--triangulation", choices=TRIANGULATION_METHODS, default="dlt")
+    p.add_argument("--backend", default="sim", help="the 2D backbone: sim (the detector model) | cnn[=PATH] | "
+                   "onnx=FILE (on rendered images, or a panoptic-video scene's recorded ones)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
     p.add_argument("--json"), p.add_argument("--markdown"), p.add_argument("--plot")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -67,10 +67,11 @@ class EvalSettings:
     policies: tuple = ("random", "anglespread", "greedy", "fixed")
     detector: DetectorConfig = DetectorConfig()
     fusion: FusionConfig = FusionConfig()
+    backend: str = "sim"    # the 2D backbone: sim (the detector model) or a pixel one (cnn[=PATH], onnx=FILE)
 
     def as_dict(self):
         d = {k: getattr(self, k) for k in ("scene", "frames", "seeds", "seed_base", "fps", "people", "dome",
-                                             "calibration")}
+                                             "calibration", "backend")}
         d["cameras"] = list(self.cameras)
         d["policies"] = [policy_name(p) for p in self.policies]
         d["detector"] = self.detector.as_dict()
@@ -90,7 +91,19 @@ def make_world(settings, seed, dome=None, cache=True, shift_cm=0.0):
     people = make_people(settings.scene, settings.frames, settings.fps, settings.people, seed)
     if shift_cm:
         people = shift_floor(people, shift_cm, seed)
-    return World(people, dome, seed, settings.detector, cache)
+    return World(people, dome, seed, settings.detector, cache, pixels=pixels_of(settings, dome, seed))
+
+
+def pixels_of(settings, dome, seed):
+    """The in-process pixel backbone of settings.backend (None for the detector model)."""
+    if settings.backend == "sim":
+        return None
+    from .backbones import make_backend
+    from .backbones.in_process import PixelDetections
+    from .world.video import video_frames
+
+    return PixelDetections(make_backend(settings.backend, threads=1), seed,
+                           video_frames(settings.scene, dome, settings.fps))
 
 
 def _run_task(args):

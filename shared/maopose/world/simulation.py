@@ -22,8 +22,10 @@ class Observation:
 
 
 class World:
-    def __init__(self, people, dome, seed=0, detector=DetectorConfig(), cache=True):
-        self.people, self.dome, self.seed, self.detector = people, dome, seed, detector
+    def __init__(self, people, dome, seed=0, detector=DetectorConfig(), cache=True, pixels=None):
+        """`pixels(world, tick, viewpoints, uv_px)`: detections from images (backbones/in_process.py)
+        in place of the detector model."""
+        self.people, self.dome, self.seed, self.detector, self.pixels = people, dome, seed, detector, pixels
         self._cache = {} if cache else None
 
     @property
@@ -64,6 +66,9 @@ class World:
 
     def _observe(self, tick, vps):
         uv, z, inside, seen = self.capture(tick, vps)
-        dets = detect(uv, seen, inside, self.truth(tick)[1], self.dome.resolution[vps], self.seed, tick, vps,
-                      self.detector)
+        if self.pixels is not None:
+            dets = self.pixels(self, tick, vps, uv)
+        else:
+            dets = detect(uv, seen, inside, self.truth(tick)[1], self.dome.resolution[vps], self.seed, tick, vps,
+                          self.detector)
         return Observation(uv, z, inside, seen, dets)

@@ -66,6 +66,16 @@ def calibration_for(scene, calibration):
     return str(folder.calibration) if folder else calibration
 
 
+def video_frames(scene, dome, fps):
+    """frame(scene frame, viewpoint) -> RGB image of a `panoptic-video:DIR` scene's recorded camera at
+    that viewpoint (None past the video's end); None for any other scene."""
+    folder = folder_of(scene)
+    if folder is None:
+        return None
+    folder.check_videos(dome.names)
+    return lambda frame, vp: folder.frame(dome.names[vp], video_index(frame, fps))
+
+
 def video_index(scene_frame, fps):
     """The video frame (29.97 fps) shown at a scene frame sampled at `fps`, as load_panoptic_poses
     samples the poses."""
