@@ -266,3 +266,42 @@ def test_a_camera_service_puts_its_video_on_the_bus_at_each_commit(tmp_path):
     assert bad.returncode == 2 and bad.stderr.strip().splitlines() == [
         f"camera: error: --source {tmp_path / 'none.mp4'}: the video does not open (expected a video file, a "
         "stream URL or a capture device number)"]
+
+
+def test_rotated_keypoints_turn_back_and_each_person_is_kept_once():
+    from maopose.backbones.cnn import choose_people, unrotate
+
+    rng = np.random.default_rng(0)
+    w, h = 304, 176
+    people = np.concatenate([rng.uniform(0, [w - 1, h - 1], (3, 19, 2)), rng.uniform(0.2, 1, (3, 19, 1))], -1)
+    image = np.zeros((h, w))
+    for k in (1, 2, 3):
+        turned = np.rot90(image, k)
+        # where np.rot90 puts a pixel (x, y), by turning a one-hot image
+        x, y = 100, 40
+        one = np.zeros((h, w))
+        one[y, x] = 1
+        ty, tx = np.argwhere(np.rot90(one, k))[0]
+        back = unrotate(np.array([[[tx, ty, 1.0]]]), k, (w, h))
+        assert turned.shape == ((w, h) if k % 2 else (h, w)) and np.allclose(back[0, 0, :2], (x, y))
+    # the same three people found in two turns, less confidently in the second: each kept once, the better
+    noisy = people.copy()
+    noisy[..., :2] += 2.0
+    noisy[..., 2] *= 0.5
+    kept = choose_people([people, noisy], None, scale_px=h)
+    assert len(kept) == 3 and np.allclose(np.sort(kept[:, 0, 0]), np.sort(people[:, 0, 0]))
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped backbone")
+def test_rotation_tta_runs_the_turns_and_finds_people(scene, hd_dome):
+    from maopose.backbones import make_backend
+
+    joints, valid = scene.truth(0)
+    frames = [{"image": encode_jpeg(Renderer(0).render(joints, valid, Camera.of(hd_dome, vp), vp)),
+               "image_encoding": "jpeg", "resolution_px": [1920, 1080], "camera": i} for i, vp in enumerate((2, 4))]
+    backend = make_backend("cnn", tta="rotate")
+    first = backend.infer_batch(frames)
+    again = backend.infer_batch(frames)  # now with the previous frame to be coherent with
+    assert all(len(o.people) > 0 for o in first + again)
+    with pytest.raises(InputError, match="--tta 'mirror'"):
+        make_backend("cnn", tta="mirror")

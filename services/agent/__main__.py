@@ -33,6 +33,8 @@ def main(argv=None):
     p.add_argument("--policy", default=env("POLICY", DEFAULT_POLICY), help="trained checkpoint (any agents variant)")
     p.add_argument("--backend-threads", type=int, default=env("BACKEND_THREADS", 1, int),
                    help="threads an onboard CNN backbone computes with (env MAOPOSE_BACKEND_THREADS)")
+    p.add_argument("--tta", default=env("TTA", "none"), choices=("none", "rotate"),
+                   help="an onboard CNN's test-time augmentation (env MAOPOSE_TTA)")
     p.add_argument("--backbone", default=env("AGENT_BACKBONE", ""),
                    help="run this 2D backbone (sim | cnn[=PATH] | onnx=FILE) in this process on its cameras' frames "
                         "and take the features from it directly, as a camera's onboard computer would (it still "
@@ -56,8 +58,8 @@ def main(argv=None):
     encoders = {tuple(ids): Encoder([agents[i].weights for i in ids])}  # by the agents a tick's features are for
     warm_up(encoders[tuple(ids)], [agents[i] for i in ids], feature_shape)
 
-    backend = make_backend(args.backbone, threads=args.backend_threads, **backend_options(args)) if args.backbone \
-        else None
+    backend = make_backend(args.backbone, threads=args.backend_threads, tta=args.tta, **backend_options(args)) \
+        if args.backbone else None
     # each tick: a `ready` per agent served (and with the backbone on board, a pose2d and a feature)
     burst = len(ids) * (3 if backend else 1)
     bus = Bus("agent", ",".join(map(str, ids)), args, tx_queue=min(burst + 1, 16) if burst > 1 else None)

@@ -16,10 +16,13 @@ def main(argv=None):
                    help="2D backbone backend: sim | cnn[=PATH] | onnx=FILE (env MAOPOSE_BACKEND)")
     p.add_argument("--backend-threads", type=int, default=env("BACKEND_THREADS", 1, int),
                    help="threads a CNN backend computes with (env MAOPOSE_BACKEND_THREADS)")
+    p.add_argument("--tta", default=env("TTA", "none"), choices=("none", "rotate"),
+                   help="a CNN's test-time augmentation: rotate reads each image turned 0/90/180/270 degrees too "
+                        "(env MAOPOSE_TTA)")
     add_detector_arg(p)  # the sim backend's
     args = p.parse_args(argv)
     cameras = args.camera or env("BACKBONE_CAMERAS", [0], id_list)
-    backend = make_backend(args.backend, threads=args.backend_threads, **backend_options(args))
+    backend = make_backend(args.backend, threads=args.backend_threads, tta=args.tta, **backend_options(args))
     # each frame: a feature and a pose2d per camera served, put at once
     bus = Bus("backbone", ",".join(map(str, cameras)), args, tx_queue=min(2 * len(cameras) + 2, 16))
     stop = stop_event()

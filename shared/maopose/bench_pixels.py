@@ -79,7 +79,7 @@ def bench_backbone(args):
     seeds --seed-base ..., every viewpoint of the dome, 4 ticks each): accuracy as scoring.score
     gives it, and the time of one tick's 5 views in one batch, beside the published size's."""
     dome = from_spec(args.dome, args.calibration)
-    backend = make_backend(args.backend)
+    backend = make_backend(args.backend, tta=args.tta)
     views = [(vp, tick, view) for scene in SCORED_SCENES
              for vp, tick, view in dome_views(dome, scene, args.seed_base, ticks=(0, 15, 30, 45))]
     detections = []
@@ -112,7 +112,7 @@ def bench_backbone(args):
         batch_s.append(time.perf_counter() - start)
     result["batch5_ms"] = percentiles_ms(batch_s[2:])
     result["full_size_batch5_ms"] = _published_size_ms(repeats)
-    result.update(backend=args.backend, views=len(views), seed_base=args.seed_base,
+    result.update(backend=args.backend, tta=args.tta, views=len(views), seed_base=args.seed_base,
                   note="batch5_ms: one tick's 5 JPEG frames decoded, inferred in one batch and grouped into people, "
                        "this backend; full_size_batch5_ms: the published Lightweight OpenPose (width 1, 1 "
                        "refinement stage, 456x256) forward on the same batch in PyTorch, untrained weights; errors in "

@@ -184,7 +184,7 @@ def stack_options(args):
                         onboard_backbone=args.onboard_backbone, low_latency=args.low_latency,
                         rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode, link_delay_ms=args.link_delay_ms,
                         metrics_host=args.metrics_host, backend=args.backend, images=args.images,
-                        layout=args.layout or ("custom" if hand_laid else "auto"))
+                        layout=args.layout or ("custom" if hand_laid else "auto"), tta=args.tta)
 
 
 def summary_line(summary):
@@ -306,6 +306,8 @@ def _add_stack_args(p):
                         "to this one delayed this much each way (with --zenoh-mode client)")
     p.add_argument("--backend", default="sim", help="the 2D backbone: sim (the detector model), cnn[=PATH] "
                    "(Lightweight OpenPose on rendered images; default models/backbone-small.pt) or onnx=FILE")
+    p.add_argument("--tta", default="none", choices=("none", "rotate"), help="a CNN backbone's test-time "
+                   "augmentation: rotate also reads each image turned 90, 180 and 270 degrees")
     p.add_argument("--images", action="store_true", help="render every camera's image into its frame (on by "
                    "itself for a CNN backbone; a recording then shows what each camera saw)")
     p.add_argument("--metrics-host", default=env("METRICS_HOST", "127.0.0.1"),

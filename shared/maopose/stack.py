@@ -86,6 +86,7 @@ class StackOptions:
                                    # (auto: by the host's cores, fits_one_process); custom: as they are
     backend: str = "sim"           # the 2D backbone: sim | cnn[=PATH] | onnx=FILE (backbones.make_backend)
     images: bool = False           # the world renders every camera's image (on by itself for a CNN backbone)
+    tta: str = "none"              # a CNN backbone's test-time augmentation: none | rotate
 
 
 LAYOUTS = ("auto", "per-camera", "one-process", "custom")
@@ -229,12 +230,12 @@ class Stack:
         if not o.onboard_backbone:  # on board: learned policies only (validate)
             for name, cams in groups("backbone", o.cameras, o.cameras_per_backbone):
                 self.spawn(name, "backbone", [a for c in cams for a in ("--camera", str(c))] + detector +
-                           ["--backend", o.backend] + threads)
+                           ["--backend", o.backend, "--tta", o.tta] + threads)
         if learned:
             path = self.policy.split("=", 1)[1]
             for name, ids in groups("agent", o.cameras, o.agents_per_process):
                 self.spawn(name, "agent", scene + [a for i in ids for a in ("--agent", str(i))] + ["--policy", path]
-                           + (["--backbone", o.backend] + threads if o.onboard_backbone else []))
+                           + (["--backbone", o.backend, "--tta", o.tta] + threads if o.onboard_backbone else []))
         self.spawn("world", "world", scene + (["--images", "jpeg"] if o.images or needs_images(o.backend) else []))
         ticks = ["--ticks", str(o.frames)] if o.frames else []
         self.spawn("coordinator", "coordinator", scene + ticks + [

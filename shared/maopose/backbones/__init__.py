@@ -62,7 +62,7 @@ def check_backend(spec):
     return name, path or None
 
 
-def make_backend(spec, threads=None, **options):
+def make_backend(spec, threads=None, tta="none", **options):
     """The backend of `spec`: sim (the detector model on the true projections), cnn or cnn=PATH
     (Lightweight OpenPose in PyTorch: the shipped models/backbone-small.pt, a train-backbone
     checkpoint or the published one) or onnx=FILE (an exported network in onnxruntime)."""
@@ -71,4 +71,4 @@ def make_backend(spec, threads=None, **options):
         from . import sim
         return sim.SimBackend(**options)
     from .cnn import make_cnn  # here: PyTorch or onnxruntime load only where a CNN runs
-    return make_cnn(path, onnx=name == "onnx", threads=threads)
+    return make_cnn(path, onnx=name == "onnx", threads=threads, tta=tta)

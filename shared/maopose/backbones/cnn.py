@@ -107,11 +107,18 @@ def agent_feature(heat, paf, shape):
 
 
 class CnnBackend(Backend):
-    """2D people from the frame's image: any network with (images -> heat maps, PAFs)."""
+    """2D people from the frame's image: any network with (images -> heat maps, PAFs).
+
+    `tta="rotate"` (the second paper's test-time augmentation for hard frames): the network also
+    reads the image turned 90, 180 and 270 degrees; each person found is taken from the turn whose
+    pose is most confident and most coherent with that camera's previous frame."""
     name = "cnn"
 
-    def __init__(self, net):
-        self.net = net
+    def __init__(self, net, tta="none"):
+        if tta not in TTA:
+            raise InputError(f"--tta {tta!r}: expected one of {', '.join(TTA)}")
+        self.net, self.tta = net, tta
+        self.previous = {}   # camera -> its last frame's people (n, J, 3), for the rotations' choice
 
     def feature_shape(self, resolution_px):
         return features.feature_shape(tuple(resolution_px)).as_tuple()
@@ -120,18 +127,80 @@ class CnnBackend(Backend):
         return self.infer_batch([frame])[0]
 
     def infer_batch(self, frames):
-        """One forward pass over the tick's images; each frame's people in its calibration's pixels."""
+        """One forward pass over the tick's images (two more with --tta rotate); each frame's people
+        in its calibration's pixels."""
         size = tuple(self.net.config.input_size_px)
         images = np.stack([image_of(f, size) for f in frames])
         heat, paf = self.net(images)
+        found = [from_coco(group(h, p)) for h, p in zip(heat, paf)]            # (n, J, 3) input px
+        if self.tta == "rotate":
+            found = [self._rotations(image, people, self.previous.get(f["camera"]), size)
+                     for image, people, f in zip(images, found, frames)]
         out = []
-        for frame, h, p in zip(frames, heat, paf):
-            people = from_coco(group(h, p))                                       # (n, J, 3) input px
-            scale = np.asarray(frame["resolution_px"], float) / np.asarray(size, float)
-            people[..., :2] *= scale
+        for frame, people, h, p in zip(frames, found, heat, paf):
+            self.previous[frame["camera"]] = people
+            people = people.copy()
+            people[..., :2] *= np.asarray(frame["resolution_px"], float) / np.asarray(size, float)
             feature = agent_feature(h, p, self.feature_shape(frame["resolution_px"]))
             out.append(Inference(people, np.full(len(people), -1, np.int32), 0, feature, len(people)))
         return out
+
+    def _rotations(self, image, upright, previous, size):
+        """The people of `image` from its four turns: for each person, the turn that scores best."""
+        w, h = size
+        candidates = [upright]
+        for k in (1, 2, 3):  # turned k quarter turns counter-clockwise; points turned back
+            turned = np.ascontiguousarray(np.rot90(image, k))
+            heat, paf = self.net(turned[None])
+            people = from_coco(group(heat[0], paf[0]))
+            candidates.append(unrotate(people, k, (w, h)))
+        return choose_people(candidates, previous, scale_px=h)
+
+
+TTA = ("none", "rotate")
+SAME_PERSON_PX = 0.15   # of the image height: two turns' poses this close (mean over joints) are one person
+
+
+def unrotate(people, k, size_px):
+    """Keypoints found in the image turned k quarter turns counter-clockwise (np.rot90) -> in the
+    upright image of size (w, h)."""
+    w, h = size_px
+    out = people.copy()
+    x, y = people[..., 0], people[..., 1]
+    if k == 1:      # turned (h', w') = (w, h): x' = y, y' = w - 1 - x
+        out[..., 0], out[..., 1] = w - 1 - y, x
+    elif k == 2:
+        out[..., 0], out[..., 1] = w - 1 - x, h - 1 - y
+    elif k == 3:
+        out[..., 0], out[..., 1] = y, h - 1 - x
+    return out
+
+
+def _pose_distance(a, b):
+    """(len(a), len(b)) mean distance over the joints both have."""
+    d = np.linalg.norm(a[:, None, :, :2] - b[None, :, :, :2], axis=-1)
+    both = np.isfinite(d)
+    return np.where(both.any(-1), np.where(both, d, 0.0).sum(-1) / np.maximum(both.sum(-1), 1), np.inf)
+
+
+def choose_people(candidates, previous, scale_px):
+    """One pose per person from the turns' poses: those of one person (close to each other) are
+    compared by mean confidence less their distance to the camera's previous frame (in image
+    heights), the best kept."""
+    pool = np.concatenate([c for c in candidates if len(c)]) if any(len(c) for c in candidates) else candidates[0]
+    if len(pool) == 0:
+        return pool
+    score = np.nanmean(np.where(pool[..., 2] > 0, pool[..., 2], np.nan), -1)
+    if previous is not None and len(previous):
+        score = score - np.nan_to_num(_pose_distance(pool, previous).min(1) / scale_px, posinf=1.0)
+    order = np.argsort(-np.nan_to_num(score, nan=-np.inf))
+    close = _pose_distance(pool, pool) < SAME_PERSON_PX * scale_px
+    kept, taken = [], np.zeros(len(pool), bool)
+    for i in order:  # best first; a pose close to one kept is that person's, not another's
+        if not taken[i]:
+            kept.append(i)
+            taken |= close[i]
+    return pool[kept]
 
 
 def image_of(frame, size_px):
@@ -147,7 +216,7 @@ def image_of(frame, size_px):
     return image
 
 
-def make_cnn(spec_path=None, onnx=False, threads=None):
-    return CnnBackend(OnnxNet(spec_path, threads) if onnx else TorchNet(spec_path, threads))
+def make_cnn(spec_path=None, onnx=False, threads=None, tta="none"):
+    return CnnBackend(OnnxNet(spec_path, threads) if onnx else TorchNet(spec_path, threads), tta)
 
 
