@@ -4,8 +4,7 @@ feature map (to the camera's agent)."""
 from maopose.backbones import backend_options, make_backend
 from maopose.backbones.worker import BackboneWorker
 from maopose.bus import Bus, run_service, service_parser, stop_event
-from maopose.node import add_detector_arg
-from maopose.settings import env, id_list
+from maopose.settings import add_detector_flag, env, id_list
 
 
 def main(argv=None):
@@ -19,7 +18,7 @@ def main(argv=None):
     p.add_argument("--tta", default=env("TTA", "none"), choices=("none", "rotate"),
                    help="a CNN's test-time augmentation: rotate reads each image turned 0/90/180/270 degrees too "
                         "(env MAOPOSE_TTA)")
-    add_detector_arg(p)  # the sim backend's
+    add_detector_flag(p)  # the sim backend's
     args = p.parse_args(argv)
     cameras = args.camera or env("BACKBONE_CAMERAS", [0], id_list)
     backend = make_backend(args.backend, threads=args.backend_threads, tta=args.tta, **backend_options(args))

@@ -28,7 +28,8 @@ def open_source(source):
 
 def main(argv=None):
     p = service_parser(__doc__)
-    p.add_argument("--source", default=env("CAMERA_SOURCE"), help="video file, URL or device (env MAOPOSE_CAMERA_SOURCE)")
+    p.add_argument("--source", default=env("CAMERA_SOURCE"),
+                   help="video file, URL or device (env MAOPOSE_CAMERA_SOURCE)")
     p.add_argument("--calibration", default=env("CALIBRATION"), help="Panoptic calibration JSON (default: shipped)")
     p.add_argument("--camera", type=int, default=env("CAMERA", 0, int), help="this camera's id on the bus")
     p.add_argument("--viewpoint", type=int, default=None,

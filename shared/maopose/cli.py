@@ -9,8 +9,7 @@ from pathlib import Path
 
 from .errors import InputError, ServiceFailed, check_writable
 from .fusion import TRIANGULATION_METHODS
-from .settings import env
-from .world.detector import DETECTOR_HELP
+from .settings import add_scene_flags, env
 from .world.scenes import SCENE_HELP
 
 
@@ -18,15 +17,6 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse would print the usage too)
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         sys.exit(2)
-
-
-def _add_scene_args(p):
-    p.add_argument("--scene", default="mafia", help=SCENE_HELP)
-    p.add_argument("--people", type=int, default=None, help="override the scene's number of people")
-    p.add_argument("--fps", type=float, default=10.0, help="control rate the scene is sampled at")
-    p.add_argument("--dome", default="hd", help="hd | vga (from --calibration) | WxH synthetic sphere")
-    p.add_argument("--calibration", default=None, help="Panoptic calibration_<seq>.json (default: shipped 160906_band1)")
-    p.add_argument("--detector", default="", metavar="KEY=VALUE,...", help=DETECTOR_HELP)
 
 
 def _cmd_eval(args):
@@ -268,7 +258,7 @@ def _cmd_up(args):
 
 
 def _add_stack_args(p):
-    _add_scene_args(p)
+    add_scene_flags(p)
     p.add_argument("--cameras", type=int, default=5)
     p.add_argument("--seed", type=int, default=0, help="the scene `maopose eval --seeds 1 --seed-base N` runs")
     p.add_argument("--policy", default=None,
@@ -419,7 +409,7 @@ def build_parser():
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("eval", help="policies x camera counts x seeds on a scene -> MPJPE / CamDist tables")
-    _add_scene_args(p)
+    add_scene_flags(p)
     p.add_argument("--cameras", type=int, nargs="+", default=[5])
     p.add_argument("--frames", type=int, default=200)
     p.add_argument("--seeds", type=int, default=5)

@@ -120,9 +120,9 @@ def bench_faults(args):
         e = events[name]
         ticks = _window_ticks(monitor, e["killed_at"], kills[i + 1])
         others, own, misses = cost_of(name, ticks, monitor, recorded)
+        since_kill = {k: None if e[k] is None else round(e[k] - e["killed_at"], 3) for k in ("back_at", "restarted_at")}
         result[name] = {"ticks_lost": others, "own_ticks_lost": own, "misses": misses,
-                        "recovery_s": None if e["back_at"] is None else round(e["back_at"] - e["killed_at"], 3),
-                        "restart_s": None if e["restarted_at"] is None else round(e["restarted_at"] - e["killed_at"], 3)}
+                        "recovery_s": since_kill["back_at"], "restart_s": since_kill["restarted_at"]}
     return {**result, "run": {"ticks": summary["ticks"], "rate_hz": summary["rate_hz"],
                               "deadline_misses": summary["deadline_misses"], "restarts": summary["restarts"],
                               "outages": summary["outages"], "recordings": summary.get("recordings", [])},

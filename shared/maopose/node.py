@@ -6,31 +6,20 @@ import numpy as np
 from . import dome as dome_mod
 from .bus import service_parser
 from .fusion import TRIANGULATION_METHODS
-from .settings import env
-from .world.detector import DETECTOR_HELP, DetectorConfig
-from .world.scenes import SCENE_HELP
+from .settings import add_scene_flags, env
+from .world.detector import DetectorConfig
 from .world.video import calibration_for
 
 DEFAULT_SCENE_FRAMES = 200
 
 
 def add_scene_args(parser):
-    g = parser.add_argument_group("scene")
-    g.add_argument("--scene", default=env("SCENE", "mafia"), help=SCENE_HELP)
-    g.add_argument("--people", type=int, default=env("PEOPLE", 0, int) or None, help="override the scene's people")
+    g = add_scene_flags(parser.add_argument_group("scene"))
     g.add_argument("--frames", type=int, default=env("FRAMES", DEFAULT_SCENE_FRAMES, int),
                    help="frames of the scene (ticks past the end play it backwards and forwards again)")
     g.add_argument("--seed", type=int, default=env("SEED", 0, int), help="the scene `maopose eval --seed-base N` runs")
-    g.add_argument("--fps", type=float, default=env("FPS", 10.0, float), help="rate the scene is sampled at")
-    g.add_argument("--dome", default=env("DOME", "hd"), help="hd | vga | WxH synthetic")
-    g.add_argument("--calibration", default=env("CALIBRATION"), help="Panoptic calibration JSON")
     g.add_argument("--cameras", type=int, default=env("CAMERAS", 5, int), help="number of moving cameras")
-    add_detector_arg(g)
     return parser
-
-
-def add_detector_arg(parser):
-    parser.add_argument("--detector", default=env("DETECTOR", ""), metavar="KEY=VALUE,...", help=DETECTOR_HELP)
 
 
 def add_fusion_args(parser):

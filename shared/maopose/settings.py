@@ -26,3 +26,29 @@ def env(name, default=None, convert=None):
         return convert(text)
     except ValueError:
         raise InputError(f"MAOPOSE_{name}={text!r}: expected {_EXPECTED[convert]}") from None
+
+
+def add_scene_flags(parser):
+    """The scene flags every command and service takes (`maopose eval`, `up`, the services), each
+    defaulting to its MAOPOSE_* variable: defined here once."""
+    from .world.scenes import SCENE_HELP
+
+    parser.add_argument("--scene", default=env("SCENE", "mafia"), help=f"{SCENE_HELP} (env MAOPOSE_SCENE)")
+    parser.add_argument("--people", type=int, default=env("PEOPLE", 0, int) or None,
+                        help="override the scene's number of people (env MAOPOSE_PEOPLE)")
+    parser.add_argument("--fps", type=float, default=env("FPS", 10.0, float),
+                        help="control rate the scene is sampled at (env MAOPOSE_FPS)")
+    parser.add_argument("--dome", default=env("DOME", "hd"),
+                        help="hd | vga (from --calibration) | WxH synthetic sphere (env MAOPOSE_DOME)")
+    parser.add_argument("--calibration", default=env("CALIBRATION"),
+                        help="Panoptic calibration_<seq>.json (default: shipped 160906_band1; env MAOPOSE_CALIBRATION)")
+    return add_detector_flag(parser)
+
+
+def add_detector_flag(parser):
+    """--detector, the sim backbone's changes to the detector model (a backbone service takes it alone)."""
+    from .world.detector import DETECTOR_HELP
+
+    parser.add_argument("--detector", default=env("DETECTOR", ""), metavar="KEY=VALUE,...",
+                        help=f"{DETECTOR_HELP} (env MAOPOSE_DETECTOR)")
+    return parser

@@ -77,7 +77,8 @@ class OnnxNet:
         try:
             self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         except Exception as exc:
-            raise InputError(f"--backend onnx={path}: not an ONNX model onnxruntime runs ({type(exc).__name__})") from None
+            raise InputError(f"--backend onnx={path}: not an ONNX model onnxruntime runs "
+                             f"({type(exc).__name__})") from None
         meta = self.session.get_modelmeta().custom_metadata_map
         w, h = (int(x) for x in meta.get("input_size_px", "456,256").split(","))
         self.config = type("Sizes", (), {"input_size_px": (w, h)})

@@ -61,7 +61,8 @@ def targets(keypoints_px, present, size_px):
     heat = np.zeros((19, H, W), np.float32)
     pts, ok = keypoints_px.reshape(-1, K18, 2), present.reshape(-1, K18)
     if ok.any():
-        d2 = (ys[None, None, :, None] - pts[..., 1, None, None]) ** 2 + (xs[None, None, None] - pts[..., 0, None, None]) ** 2
+        d2 = (ys[None, None, :, None] - pts[..., 1, None, None]) ** 2 + \
+            (xs[None, None, None] - pts[..., 0, None, None]) ** 2
         g = np.exp(-d2 / (2 * SIGMA_PX ** 2)) * ok[..., None, None]                   # (P, 18, H, W)
         heat[:K18] = g.max(0)
     heat[K18] = 1.0 - heat[:K18].max(0)

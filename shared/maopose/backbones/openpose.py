@@ -67,7 +67,8 @@ class Cpm(nn.Module):
 
 def _heads(cin, hidden):
     def head(cout):
-        return nn.Sequential(_conv(cin, hidden, kernel=1, bn=False), _conv(hidden, cout, kernel=1, bn=False, relu=False))
+        return nn.Sequential(_conv(cin, hidden, kernel=1, bn=False),
+                             _conv(hidden, cout, kernel=1, bn=False, relu=False))
     return head(HEATMAPS), head(PAFS)
 
 

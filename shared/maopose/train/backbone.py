@@ -172,7 +172,8 @@ def write_card(out, meta, config, validation):
         return "-" if x is None else f"{x:.2f}"
 
     rows = "\n".join(f"| {b['elevation_deg'][0]} to {b['elevation_deg'][1]} | {b['people']} | "
-                     f"{fmt(b['visible_joint_error_px'])} | {fmt(b['hidden_joint_error_px'])} | {fmt(b['people_found'])} |"
+                     f"{fmt(b['visible_joint_error_px'])} | {fmt(b['hidden_joint_error_px'])} | "
+                     f"{fmt(b['people_found'])} |"
                      for b in validation["by_elevation"])
     text = f"""# Backbone `{meta['name']}` ({Path(out).name})
 
