@@ -18,7 +18,8 @@ RUN if [ -n "${TORCH_INDEX}" ]; then python -m pip install --index-url ${TORCH_I
 COPY pyproject.toml README.md ./
 COPY shared shared
 COPY services services
-RUN python -m pip install -e .
+# onnxruntime: the CNN backbone as --backend onnx=models/backbone-small.onnx, without PyTorch
+RUN python -m pip install -e . "onnxruntime>=1.20"
 # the shipped calibrations, pose samples and checkpoints: services find them next to the code
 COPY data data
 COPY models models

@@ -13,12 +13,12 @@ from maopose.fusion.views import fuse_views, known_ids, people_of
 from maopose.metrics import MISSING_ERROR_MM, match_people, mpjpe_mm, visibility_per_person, visibility_reward
 from maopose.node import add_fusion_args, dome_of, parser
 from maopose.schema import joints_to_wire
-from maopose.settings import env
+from maopose.settings import DEFAULT_FUSION_DEADLINE_MS, env
 
 
 def main(argv=None):
     p = parser(__doc__)
-    p.add_argument("--deadline-ms", type=float, default=env("FUSION_DEADLINE_MS", 80.0, float),
+    p.add_argument("--deadline-ms", type=float, default=env("FUSION_DEADLINE_MS", DEFAULT_FUSION_DEADLINE_MS, float),
                    help="fuse a tick this long after its capture even if some views are missing")
     args = add_fusion_args(p).parse_args(argv)
     dome = dome_of(args)

@@ -155,6 +155,8 @@ def _cmd_report(args):
 
 def stack_options(args):
     """The StackOptions of `maopose up`'s (and `maopose bench`'s) flags."""
+    from dataclasses import fields
+
     from .stack import StackOptions
     from .world.detector import DetectorConfig
 
@@ -163,18 +165,9 @@ def stack_options(args):
     if args.layout and hand_laid:
         raise InputError(f"--layout {args.layout}: leave out --cameras-per-backbone, --agents-per-process and "
                          "--onboard-backbone, which lay the processes out by hand")
-    return StackOptions(scene=args.scene, people=args.people, cameras=args.cameras, dome=args.dome,
-                        calibration=args.calibration, detector=args.detector, seed=args.seed, fps=args.fps,
-                        policy=args.policy, rate=args.rate, frames=args.frames, seconds=args.seconds,
-                        log_dir=args.log_dir,
-                        ready_deadline_ms=args.ready_deadline_ms, plan_deadline_ms=args.plan_deadline_ms,
-                        round_start=args.round_start, fusion_deadline_ms=args.fusion_deadline_ms,
-                        record=args.record, live=args.live, live_port=args.live_port,
-                        cameras_per_backbone=args.cameras_per_backbone, agents_per_process=args.agents_per_process,
-                        onboard_backbone=args.onboard_backbone, low_latency=args.low_latency,
-                        rt_priority=args.rt_priority, zenoh_mode=args.zenoh_mode, link_delay_ms=args.link_delay_ms,
-                        metrics_host=args.metrics_host, backend=args.backend, images=args.images,
-                        layout=args.layout or ("custom" if hand_laid else "auto"), tta=args.tta)
+    values = {f.name: getattr(args, f.name) for f in fields(StackOptions) if hasattr(args, f.name)}
+    values["layout"] = args.layout or ("custom" if hand_laid else "auto")
+    return StackOptions(**values)
 
 
 def summary_line(summary):
@@ -258,54 +251,28 @@ def _cmd_up(args):
 
 
 def _add_stack_args(p):
+    """`maopose up`'s and `maopose bench`'s flags: the scene's, then one per StackOptions field, its
+    docstring the help."""
+    from dataclasses import MISSING, fields
+
+    from .stack import CHOICES, StackOptions
+    from .train.args import field_help
+
     add_scene_flags(p)
-    p.add_argument("--cameras", type=int, default=5)
-    p.add_argument("--seed", type=int, default=0, help="the scene `maopose eval --seeds 1 --seed-base N` runs")
-    p.add_argument("--policy", default=None,
-                   help="maopose=PATH (agents) | random | anglespread | greedy | greedy-expected | fixed | "
-                        "fixed=V,V,... | actor=PATH; default: the shipped models/maopose-<N>cam.pt")
-    p.add_argument("--rate", type=float, default=10.0, help="ticks per second; 0 free-running")
-    p.add_argument("--seconds", type=float, default=None, help="stop this long after the first tick")
-    p.add_argument("--frames", type=int, default=None, help="stop after this many ticks")
-    p.add_argument("--ready-deadline-ms", type=float, default=60.0)
-    p.add_argument("--plan-deadline-ms", type=float, default=10.0)
-    p.add_argument("--round-start", default="ready", choices=("ready", "slot"),
-                   help="when the coordinator starts Consensus: once every agent's feature is encoded "
-                        "(default), or at the clock's slot with each agent answering when its feature is in")
-    p.add_argument("--fusion-deadline-ms", type=float, default=80.0)
-    p.add_argument("--log-dir", default=None, help="where the services' logs go (default: a new temp dir)")
-    p.add_argument("--layout", default=None, choices=("auto", "per-camera", "one-process"),
-                   help="where the learned agents and their backbones run: a process each per camera, or all in "
-                        "one process (auto, the default: one process on a host with fewer cores than half the "
-                        "per-camera layout's services); the three flags below set it by hand")
-    p.add_argument("--cameras-per-backbone", type=int, default=1, help="cameras served by one backbone process")
-    p.add_argument("--agents-per-process", type=int, default=1, help="agents served by one agent process")
-    p.add_argument("--onboard-backbone", action="store_true",
-                   help="each agent process runs its cameras' backbone itself, as a camera's onboard computer "
-                        "would, instead of reading their features from backbone processes (learned policies)")
-    p.add_argument("--low-latency", action="store_true",
-                   help="keep the CPUs out of idle states during the run (Linux PM QoS) and, at a clocked "
-                        "rate, run world, backbones, agents and coordinator under SCHED_FIFO (needs root)")
-    p.add_argument("--rt-priority", type=int, default=None,
-                   help="SCHED_FIFO priority of world, backbones, agents and coordinator, 1-99; 0: the normal "
-                        "scheduler (default: 10 with --low-latency at a --rate above 0, else 0)")
-    p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"),
-                   help="services join the bus as peers (default) or as clients of this process's router")
-    p.add_argument("--link-delay-ms", type=float, default=None,
-                   help="run the backbones and agents as a second host behind their own router, its link "
-                        "to this one delayed this much each way (with --zenoh-mode client)")
-    p.add_argument("--backend", default="sim", help="the 2D backbone: sim (the detector model), cnn[=PATH] "
-                   "(Lightweight OpenPose on rendered images; default models/backbone-small.pt) or onnx=FILE")
-    p.add_argument("--tta", default="none", choices=("none", "rotate"), help="a CNN backbone's test-time "
-                   "augmentation: rotate also reads each image turned 90, 180 and 270 degrees")
-    p.add_argument("--images", action="store_true", help="render every camera's image into its frame (on by "
-                   "itself for a CNN backbone; a recording then shows what each camera saw)")
-    p.add_argument("--metrics-host", default=env("METRICS_HOST", "127.0.0.1"),
-                   help="the address every service serves its metrics on (default 127.0.0.1, this machine only; "
-                        "0.0.0.0 for a Prometheus elsewhere; env MAOPOSE_METRICS_HOST)")
-    p.add_argument("--record", metavar="FILE.mcap", help="record the session to this MCAP file")
-    p.add_argument("--live", action="store_true", help="serve a live Foxglove view (WebSocket, foxglove-sdk)")
-    p.add_argument("--live-port", type=int, default=8765)
+    helps = field_help(StackOptions)
+    for f in fields(StackOptions):
+        if f.name not in helps:  # the scene's flags, and the prefix (no flag)
+            continue
+        flag, default = "--" + f.name.replace("_", "-"), None if f.default is MISSING else f.default
+        kwargs = {"help": " ".join(helps[f.name].split())}
+        if f.name == "layout":
+            default = None  # auto, unless the processes are laid out by hand (stack_options)
+        if f.name == "metrics_host":
+            default = env("METRICS_HOST", default)
+        if f.type is bool:
+            p.add_argument(flag, action="store_true", **kwargs)
+            continue
+        p.add_argument(flag, type=f.type, default=default, choices=CHOICES.get(f.name), **kwargs)
 
 
 def _cmd_bench(args):

@@ -5,6 +5,12 @@ import os
 
 from .errors import InputError
 
+# the tick's defaults: `maopose up`'s, and the coordinator's and fusion's when they run alone
+DEFAULT_RATE_HZ = 10.0
+DEFAULT_READY_DEADLINE_MS = 60.0
+DEFAULT_PLAN_DEADLINE_MS = 10.0
+DEFAULT_FUSION_DEADLINE_MS = 80.0
+
 
 def id_list(text):
     """'0,1,2' -> [0, 1, 2]: the cameras or agents one process serves."""

@@ -27,6 +27,8 @@ from .backbones import check_backend, needs_images
 from .errors import InputError, check_writable
 from .monitor import Monitor
 from .realtime import check_realtime, cpus_awake
+from .settings import (DEFAULT_FUSION_DEADLINE_MS, DEFAULT_PLAN_DEADLINE_MS, DEFAULT_RATE_HZ,
+                       DEFAULT_READY_DEADLINE_MS)
 from .supervisor import Supervisor
 from .timing import percentiles_ms
 
@@ -52,41 +54,83 @@ def rt_priority(options):
 
 @dataclass
 class StackOptions:
+    """A run of the stack; every field but the scene's (settings.add_scene_flags) and `prefix` is a
+    flag of `maopose up` and `maopose bench`, its docstring the flag's help (cli.add_stack_flags)."""
     scene: str = "mafia"
     people: int = None
     cameras: int = 5
+    """number of moving cameras"""
     dome: str = "hd"
     calibration: str = None
-    detector: str = ""          # DetectorConfig overrides, KEY=VALUE,... (maopose eval --detector)
+    detector: str = ""
     seed: int = 0
+    """the scene `maopose eval --seeds 1 --seed-base N` runs"""
     fps: float = 10.0
-    policy: str = None          # default: the shipped checkpoint for this camera count, else random
-    rate: float = 10.0
-    frames: int = None          # stop after this many ticks (and the scene has this many frames)
-    seconds: float = None       # stop this long after the first tick
-    ready_deadline_ms: float = 60.0
-    plan_deadline_ms: float = 10.0
-    round_start: str = "ready"  # when the coordinator starts Consensus: ready | slot
-    fusion_deadline_ms: float = 80.0
+    policy: str = None
+    """maopose=PATH (agents) | random | anglespread | greedy | greedy-expected | fixed | fixed=V,V,... |
+    actor=PATH; default: the shipped models/maopose-<N>cam.pt"""
+    rate: float = DEFAULT_RATE_HZ
+    """ticks per second; 0 free-running"""
+    frames: int = None
+    """stop after this many ticks (and the scene has this many frames)"""
+    seconds: float = None
+    """stop this long after the first tick"""
+    ready_deadline_ms: float = DEFAULT_READY_DEADLINE_MS
+    """how long after a tick's slot an agent may still be waiting for its feature"""
+    plan_deadline_ms: float = DEFAULT_PLAN_DEADLINE_MS
+    """how long one agent may take to answer its plan query, after that"""
+    round_start: str = "ready"
+    """when the coordinator starts Consensus: once every agent's feature is encoded (ready), or at the
+    clock's slot with each agent answering when its feature is in (slot)"""
+    fusion_deadline_ms: float = DEFAULT_FUSION_DEADLINE_MS
+    """fusion fuses a tick this long after its capture even if some views are missing"""
     log_dir: str = None
+    """where the services' logs go (default: a new temp dir)"""
     prefix: str = "maopose"
-    record: str = None          # an MCAP file the recorder writes
-    live: bool = False          # a live Foxglove WebSocket view
+    record: str = None
+    """record the session to this MCAP file"""
+    live: bool = False
+    """serve a live Foxglove view (WebSocket, foxglove-sdk)"""
     live_port: int = 8765
-    cameras_per_backbone: int = 1  # several cameras in one backbone process
-    agents_per_process: int = 1    # several agents in one agent process
-    onboard_backbone: bool = False  # each agent process runs its cameras' backbone (learned policies)
-    low_latency: bool = False      # keep the CPUs out of idle states during the run (realtime.py)
-    rt_priority: int = None        # SCHED_FIFO priority of REALTIME_SERVICES; None: see rt_priority()
-    zenoh_mode: str = "peer"       # how the services join the bus: peer or client (of this router)
-    link_delay_ms: float = None    # backbones and agents on a second host behind their own router, this
-                                   # far away one way (link.DelayLine); None: one host
-    metrics_host: str = "127.0.0.1"  # where every service serves its metrics (0.0.0.0: every interface)
-    layout: str = "custom"         # auto | per-camera | one-process: set the three above for learned agents
-                                   # (auto: by the host's cores, fits_one_process); custom: as they are
-    backend: str = "sim"           # the 2D backbone: sim | cnn[=PATH] | onnx=FILE (backbones.make_backend)
-    images: bool = False           # the world renders every camera's image (on by itself for a CNN backbone)
-    tta: str = "none"              # a CNN backbone's test-time augmentation: none | rotate
+    """the live view's port"""
+    layout: str = "custom"
+    """where the learned agents and their backbones run: a process each per camera (per-camera), or all in
+    one process (one-process); auto (the command's default): one process on a host with fewer cores
+    than half the per-camera layout's services; custom: as the three flags below lay them out"""
+    cameras_per_backbone: int = 1
+    """cameras served by one backbone process"""
+    agents_per_process: int = 1
+    """agents served by one agent process"""
+    onboard_backbone: bool = False
+    """each agent process runs its cameras' backbone itself, as a camera's onboard computer would,
+    instead of reading their features from backbone processes (learned policies)"""
+    low_latency: bool = False
+    """keep the CPUs out of idle states during the run (Linux PM QoS) and, at a clocked rate, run
+    world, backbones, agents and coordinator under SCHED_FIFO (needs root)"""
+    rt_priority: int = None
+    """SCHED_FIFO priority of world, backbones, agents and coordinator, 1-99; 0: the normal scheduler
+    (default: 10 with --low-latency at a --rate above 0, else 0)"""
+    zenoh_mode: str = "peer"
+    """services join the bus as peers (peer) or as clients of this process's router (client)"""
+    link_delay_ms: float = None
+    """run the backbones and agents as a second host behind their own router, its link to this one
+    delayed this much each way (with --zenoh-mode client; link.DelayLine)"""
+    metrics_host: str = "127.0.0.1"
+    """the address every service serves its metrics on (127.0.0.1: this machine only; 0.0.0.0 for a
+    Prometheus elsewhere; env MAOPOSE_METRICS_HOST)"""
+    backend: str = "sim"
+    """the 2D backbone: sim (the detector model), cnn[=PATH] (Lightweight OpenPose on rendered images;
+    default models/backbone-small.pt) or onnx=FILE"""
+    tta: str = "none"
+    """a CNN backbone's test-time augmentation: rotate also reads each image turned 90, 180 and 270 degrees"""
+    images: bool = False
+    """render every camera's image into its frame (on by itself for a CNN backbone; a recording then
+    shows what each camera saw)"""
+
+
+# the flags' choices, where a field takes only some values
+CHOICES = {"round_start": ("ready", "slot"), "zenoh_mode": ("peer", "client"),
+           "layout": ("auto", "per-camera", "one-process"), "tta": ("none", "rotate")}
 
 
 LAYOUTS = ("auto", "per-camera", "one-process", "custom")
