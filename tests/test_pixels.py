@@ -305,3 +305,18 @@ def test_rotation_tta_runs_the_turns_and_finds_people(scene, hd_dome):
     assert all(len(o.people) > 0 for o in first + again)
     with pytest.raises(InputError, match="--tta 'mirror'"):
         make_backend("cnn", tta="mirror")
+
+
+@pytest.mark.slow
+def test_bench_render_and_bench_backbone_report_what_they_measured(capsys):
+    from maopose.cli import main
+
+    assert main(["bench", "render", "--frames", "1", "--json"]) == 0
+    render = json.loads(capsys.readouterr().out)
+    assert render["views"] == 31 and render["views_per_s"] > 0 and 0.9 < render["sight_agreement"] <= 1.0
+    assert main(["bench", "backbone", "--backend", "sim", "--frames", "1", "--repeats", "3", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["views"] == 3 * 31 and 0 < result["people_found"] <= 1
+    assert 0 < result["visible_joint_error_px"] < result["hidden_joint_error_px"]  # the detector model's
+    assert [b["elevation_deg"] for b in result["by_elevation"]][0] == [-90, 15] and result["by_height_px"]
+    assert result["batch5_ms"]["p50"] > 0 and result["full_size_batch5_ms"]["p50"] > 0

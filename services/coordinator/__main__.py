@@ -28,9 +28,11 @@ def main(argv=None):
     p.add_argument("--policy", default=env("POLICY", "random"),
                    help="random | anglespread | greedy | greedy-expected | fixed | fixed=V,V,... | "
                         "actor=PATH (planned here) | maopose=PATH (agents)")
-    p.add_argument("--rate", type=float, default=env("RATE", DEFAULT_RATE_HZ, float), help="ticks per second; 0 free-running")
+    p.add_argument("--rate", type=float, default=env("RATE", DEFAULT_RATE_HZ, float),
+                   help="ticks per second; 0 free-running")
     p.add_argument("--ticks", type=int, default=env("TICKS", 0, int), help="stop after this many ticks (0: never)")
-    p.add_argument("--ready-deadline-ms", type=float, default=env("READY_DEADLINE_MS", DEFAULT_READY_DEADLINE_MS, float),
+    p.add_argument("--ready-deadline-ms", type=float,
+                   default=env("READY_DEADLINE_MS", DEFAULT_READY_DEADLINE_MS, float),
                    help="how long after capture to wait for the agents' features")
     p.add_argument("--plan-deadline-ms", type=float, default=env("PLAN_DEADLINE_MS", DEFAULT_PLAN_DEADLINE_MS, float),
                    help="how long one agent may take to answer its plan query")

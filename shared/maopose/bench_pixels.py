@@ -76,17 +76,20 @@ def _frames_of(views, dome, world=None):
 
 def bench_backbone(args):
     """The backend of --backend on held-out rendered views (scenes mafia, ultimatum and haggling at
-    seeds --seed-base ..., every viewpoint of the dome, 4 ticks each): accuracy as scoring.score
-    gives it, and the time of one tick's 5 views in one batch, beside the published size's."""
+    seed --seed-base, every viewpoint of the dome, at --frames ticks 1.5 s apart, 4 by default):
+    accuracy as scoring.score gives it, and the time of one tick's 5 views in one batch, beside the
+    published size's."""
     dome = from_spec(args.dome, args.calibration)
     backend = make_backend(args.backend, tta=args.tta)
+    ticks = tuple(range(0, 15 * (args.frames or 4), 15))  # 1.5 s apart: other poses, not the same one again
     views = [(vp, tick, view) for scene in SCORED_SCENES
-             for vp, tick, view in dome_views(dome, scene, args.seed_base, ticks=(0, 15, 30, 45))]
+             for vp, tick, view in dome_views(dome, scene, args.seed_base, ticks=ticks)]
     detections = []
     if args.backend == "sim":  # the detector model on the same views' true projections
         worlds = {}
         for scene in SCORED_SCENES:
-            worlds[scene] = World(make_people(scene, 46, 10.0, None, args.seed_base), dome, seed=args.seed_base)
+            worlds[scene] = World(make_people(scene, ticks[-1] + 1, 10.0, None, args.seed_base), dome,
+                                  seed=args.seed_base)
         for i, (vp, tick, view) in enumerate(views):
             scene = SCORED_SCENES[i // (len(views) // len(SCORED_SCENES))]
             found = worlds[scene].observe(tick, [vp]).detections[0]
@@ -102,7 +105,8 @@ def bench_backbone(args):
                 detections.append(people)
     result = score([v for _, _, v in views], detections)
     repeats = min(args.repeats, 40)
-    first_world = World(make_people(SCORED_SCENES[0], 46, 10.0, None, args.seed_base), dome, seed=args.seed_base)
+    first_world = World(make_people(SCORED_SCENES[0], ticks[-1] + 1, 10.0, None, args.seed_base), dome,
+                        seed=args.seed_base)
     tick = views[0][1]
     five = _frames_of([(vp, tick, v) for vp, t, v in views if t == tick][:5], dome, first_world)
     batch_s = []
