@@ -25,7 +25,7 @@ import yaml
 import zenoh
 from prometheus_client.parser import text_string_to_metric_families
 
-from maopose.bus import zenoh_config
+from maopose.plumbing.bus import zenoh_config
 from maopose.stack import free_port
 
 pytestmark = pytest.mark.slow  # real services, a real bus: make test-fast leaves these out

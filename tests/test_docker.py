@@ -19,7 +19,7 @@ import pytest
 import zenoh
 from prometheus_client.parser import text_string_to_metric_families
 
-from maopose.bus import zenoh_config
+from maopose.plumbing.bus import zenoh_config
 from test_compose import COMPOSE, OURS, ROOT, dashboard_queries, query, scrape, targets_up
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(os.environ.get("MAOPOSE_TEST_DOCKER") != "1",

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from maopose import schema
+from maopose.plumbing import schema
 from maopose.backbones import keypoints as kp
 from maopose.backbones.openpose import PUBLISHED, LightweightOpenPose, NetConfig
 from maopose.errors import InputError
@@ -225,8 +225,8 @@ def test_a_camera_service_puts_its_video_on_the_bus_at_each_commit(tmp_path):
     import cv2
     import zenoh
 
-    from maopose.bus import zenoh_config
-    from maopose.keys import Keys
+    from maopose.plumbing.bus import zenoh_config
+    from maopose.plumbing.keys import Keys
     from maopose.stack import free_port
 
     video = tmp_path / "camera.mp4"

@@ -20,7 +20,7 @@ import pytest
 import zenoh
 from websockets.sync.client import connect
 
-from maopose.bus import zenoh_config
+from maopose.plumbing.bus import zenoh_config
 from maopose.errors import InputError
 from maopose.record.inspect import inspect_session
 from maopose.record.replay import fusion_only

@@ -4,8 +4,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from maopose import schema
-from maopose.keys import Keys
+from maopose.plumbing import schema
+from maopose.plumbing.keys import Keys
 from maopose.skeleton import J
 
 

@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from maopose import schema
-from maopose.bus import zenoh_config
-from maopose.keys import Keys
-from maopose.link import DelayLine
+from maopose.plumbing import schema
+from maopose.plumbing.bus import zenoh_config
+from maopose.plumbing.keys import Keys
+from maopose.plumbing.link import DelayLine
 from maopose.stack import StackOptions, check_parity, run
 
 pytestmark = pytest.mark.slow  # real services, a real bus: make test-fast leaves these out
@@ -137,7 +137,7 @@ def two_agents_with_tick_3_encoded(hd_dome):
 
     from maopose.policy.camera_agent import CameraAgent
     from maopose.policy.planner import load_planner
-    from maopose.telemetry import Telemetry
+    from maopose.plumbing.telemetry import Telemetry
     from maopose.policy.answer import AgentService
 
     planner = load_planner("models/maopose-5cam.pt")
@@ -413,7 +413,7 @@ def test_up_refuses_bad_input_before_starting_anything(args, message, capsys):
 
 def test_low_latency_holds_the_pm_qos_request_for_the_run_and_says_when_it_cannot(tmp_path):
     from maopose.errors import InputError
-    from maopose.realtime import cpus_awake
+    from maopose.plumbing.realtime import cpus_awake
 
     request = tmp_path / "cpu_dma_latency"
     request.write_bytes(b"")
@@ -445,7 +445,7 @@ def test_a_service_refuses_bad_input_in_one_line(command, variable, expected):
 
 def test_a_service_runs_every_thread_under_sched_fifo_at_its_rt_priority_and_refuses_a_bad_one(tmp_path):
     from maopose.errors import InputError
-    from maopose.realtime import check_realtime
+    from maopose.plumbing.realtime import check_realtime
 
     bad = subprocess.run([sys.executable, "-m", "services.world", "--rt-priority", "120"], capture_output=True,
                          text=True, timeout=60)

@@ -121,3 +121,28 @@ def test_a_service_that_dies_at_every_start_stops_the_run_in_one_line_naming_it(
         "MAOPOSE_FUSION_DEADLINE_MS='80ms': expected a number" in errors[0], errors[0]
     assert out.stderr.count("service fusion exited with code 2; restarting it") == 2
     assert took_s < 60, took_s  # not a timing: it must stop well before --seconds would have
+
+
+def test_a_service_killed_behind_a_delayed_link_is_restarted_and_the_run_reports_its_link():
+    """With --link-delay-ms the backbones and agents sit behind a second router; one killed there is
+    restarted onto it, and the summary still reports the link (its relay is not confused with the
+    log lines the supervisor reads)."""
+    killed = {}
+
+    def on_start(stack, monitor):
+        def go():
+            while monitor.ticks() < 15:
+                time.sleep(0.02)
+            killed["at"] = time.monotonic()
+            os.kill(stack.procs["backbone-1"].pid, 9)
+            while monitor.outages.last.get("backbone 1", 0.0) < killed["at"] and time.monotonic() - killed["at"] < 30:
+                time.sleep(0.05)
+            killed["back"] = monitor.outages.last.get("backbone 1", 0.0) > killed["at"]
+            done.set()
+        threading.Thread(target=go, daemon=True).start()
+
+    done = threading.Event()
+    summary, _ = run(StackOptions(policy=SHIPPED, rate=10, zenoh_mode="client", link_delay_ms=2.0), stop=done,
+                     on_start=on_start)
+    assert killed["back"] and summary["restarts"] == {"backbone-1": 1}
+    assert summary["link"]["delay_ms"] == 2.0 and summary["link"]["chunks"] > 0

@@ -15,13 +15,13 @@ import numpy as np
 
 from maopose.backbones import backend_options, make_backend
 from maopose.backbones.worker import BATCH_WAIT_S, BackboneWorker
-from maopose.bus import Bus, run_service, stop_event
+from maopose.plumbing.bus import Bus, run_service, stop_event
 from maopose.errors import InputError
-from maopose.node import dome_of, parser
+from maopose.plumbing.node import dome_of, parser
 from maopose.policy.answer import AgentService
 from maopose.policy.camera_agent import CameraAgent, Encoder
 from maopose.policy.planner import load_planner
-from maopose.settings import env, id_list
+from maopose.plumbing.settings import env, id_list
 
 DEFAULT_POLICY = os.path.join("models", "maopose-5cam.pt")
 

@@ -3,8 +3,8 @@ feature map (to the camera's agent)."""
 
 from maopose.backbones import backend_options, make_backend
 from maopose.backbones.worker import BackboneWorker
-from maopose.bus import Bus, run_service, service_parser, stop_event
-from maopose.settings import add_detector_flag, env, id_list
+from maopose.plumbing.bus import Bus, run_service, service_parser, stop_event
+from maopose.plumbing.settings import add_detector_flag, env, id_list
 
 
 def main(argv=None):

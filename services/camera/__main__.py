@@ -9,10 +9,10 @@ import queue
 import cv2
 import numpy as np
 
-from maopose.bus import Bus, now_ns, run_service, service_parser, stop_event
+from maopose.plumbing.bus import Bus, now_ns, run_service, service_parser, stop_event
 from maopose.dome import DEFAULT_CALIBRATION, load_panoptic
 from maopose.errors import InputError
-from maopose.settings import env
+from maopose.plumbing.settings import env
 from maopose.skeleton import J
 from maopose.world.render import encode_jpeg
 

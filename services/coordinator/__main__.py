@@ -14,13 +14,13 @@ import time
 
 import numpy as np
 
-from maopose.bus import Bus, now_ns, run_service, stop_event
+from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
 from maopose.fusion.triangulation import Cameras
-from maopose.node import parser, scene_frame, world_of
+from maopose.plumbing.node import parser, scene_frame, world_of
 from maopose.policy.consensus_bus import Readiness, ask_round, warn_at_most_every_10_s
 from maopose.policy.planner import ActorPlanner, make_planner
-from maopose.settings import DEFAULT_PLAN_DEADLINE_MS, DEFAULT_RATE_HZ, DEFAULT_READY_DEADLINE_MS, env
+from maopose.plumbing.settings import DEFAULT_PLAN_DEADLINE_MS, DEFAULT_RATE_HZ, DEFAULT_READY_DEADLINE_MS, env
 
 
 def main(argv=None):

@@ -6,14 +6,14 @@ import time
 
 import numpy as np
 
-from maopose.bus import Bus, now_ns, run_service, stop_event
+from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
 from maopose.fusion.ticks import TickViews, due_ticks
 from maopose.fusion.views import fuse_views, known_ids, people_of
 from maopose.metrics import MISSING_ERROR_MM, match_people, mpjpe_mm, visibility_per_person, visibility_reward
-from maopose.node import add_fusion_args, dome_of, parser
-from maopose.schema import joints_to_wire
-from maopose.settings import DEFAULT_FUSION_DEADLINE_MS, env
+from maopose.plumbing.node import add_fusion_args, dome_of, parser
+from maopose.plumbing.schema import joints_to_wire
+from maopose.plumbing.settings import DEFAULT_FUSION_DEADLINE_MS, env
 
 
 def main(argv=None):

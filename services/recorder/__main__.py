@@ -15,14 +15,14 @@ from pathlib import Path
 
 from prometheus_client import Counter, Gauge
 
-from maopose.bus import Bus, now_ns, run_service, stop_event
+from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig
-from maopose.node import add_fusion_args, dome_of, parser
+from maopose.plumbing.node import add_fusion_args, dome_of, parser
 from maopose.record.live import LiveView
 from maopose.record.scene import TOPIC_STATS, SceneDrawer, drawn_topics
 from maopose.record.session import RecordingError, SessionWriter
-from maopose.schema import SCHEMA_VERSION, BadMessage, decode
-from maopose.settings import env
+from maopose.plumbing.schema import SCHEMA_VERSION, BadMessage, decode
+from maopose.plumbing.settings import env
 
 VIEWPOINTS_EVERY_TICKS = 10  # the dome is redrawn once a second, for viewers that join late
 STATS_SCHEMA = {"title": "maopose.stats", "type": "object",

@@ -6,10 +6,10 @@ import time
 
 import numpy as np
 
-from maopose.bus import Bus, now_ns, run_service, stop_event
+from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.errors import InputError
-from maopose.node import parser, scene_frame, world_of
-from maopose.settings import env
+from maopose.plumbing.node import parser, scene_frame, world_of
+from maopose.plumbing.settings import env
 from maopose.world.render import Camera, Renderer, encode_jpeg
 from maopose.world.video import video_frames
 

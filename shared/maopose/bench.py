@@ -173,7 +173,7 @@ def _echo_agent(key, ready, stop):
     """A process that answers plan-sized queries on `key` at once: an agent with no work."""
     import zenoh
 
-    from .bus import zenoh_config
+    from .plumbing.bus import zenoh_config
 
     session = zenoh.open(zenoh_config())
     reply = b"x" * 120  # a plan reply's size
@@ -197,8 +197,8 @@ def bench_bus(args):
 
     import zenoh
 
-    from .bus import zenoh_config
-    from .realtime import cpus_awake
+    from .plumbing.bus import zenoh_config
+    from .plumbing.realtime import cpus_awake
 
     agents_n = 5
     ctx = multiprocessing.get_context("spawn")
@@ -228,7 +228,7 @@ def bench_bus(args):
 
 def _ask_in_turn(session, keys, rounds, gap_s):
     """`rounds` rounds of one query to each key in turn, `gap_s` apart: their times."""
-    from .bus import first_reply
+    from .plumbing.bus import first_reply
 
     request = b"y" * 60  # a plan request's size
     gets, whole = [], []
@@ -255,7 +255,7 @@ def bench_host(args):
     """The floor this machine sets under any tick: a thread that asks to wake every millisecond
     (cyclictest's measurement) reports how late it woke, and /proc/stat how long the hypervisor
     kept the CPUs. With --low-latency it runs as the tick's services then do (PM QoS, SCHED_FIFO)."""
-    from .realtime import cpus_awake, realtime_thread
+    from .plumbing.realtime import cpus_awake, realtime_thread
     from .stack import RT_PRIORITY
 
     seconds = args.seconds or 30.0

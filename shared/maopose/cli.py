@@ -9,7 +9,7 @@ from pathlib import Path
 
 from .errors import InputError, ServiceFailed, check_writable
 from .fusion import TRIANGULATION_METHODS
-from .settings import add_scene_flags, env
+from .plumbing.settings import add_scene_flags, env
 from .world.scenes import SCENE_HELP
 
 
@@ -190,7 +190,7 @@ def summary_line(summary):
 
 def _cmd_up(args):
     from . import stack
-    from .bus import stop_event
+    from .plumbing.bus import stop_event
 
     options = stack_options(args)
     check_writable("--summary-json", args.summary_json)
@@ -318,7 +318,7 @@ def _cmd_replay(args):
             print(f"fusion on the recorded 2D poses of {result['ticks']} ticks: max |difference| from the "
                   f"recorded 3D poses {result['max_abs_diff_mm']:.3g} mm")
         return 0
-    from .bus import Bus, stop_event
+    from .plumbing.bus import Bus, stop_event
 
     _, meta = replay.read_whole(args.file, lambda m: False)  # a bad file fails before the bus opens
     stop = stop_event()
@@ -334,7 +334,7 @@ def _cmd_replay(args):
 
 
 def _cmd_view(args):
-    from .bus import stop_event
+    from .plumbing.bus import stop_event
     from .record.inspect import inspect_session
     from .record.studio import StudioServer, disagreements, open_in_studio
 
@@ -472,7 +472,7 @@ def build_parser():
     p.add_argument("--fusion-only", action="store_true",
                    help="no bus: fuse the recorded 2D poses again and compare with the recorded 3D poses")
     p.add_argument("--json", action="store_true")
-    from .bus import add_bus_args
+    from .plumbing.bus import add_bus_args
     add_bus_args(p)  # --prefix: the prefix published under (the recorded one is replaced)
     p.set_defaults(func=_cmd_replay)
 

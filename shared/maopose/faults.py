@@ -10,7 +10,7 @@ import threading
 import time
 from pathlib import Path
 
-from . import schema
+from .plumbing import schema
 from .record.session import Session
 from .stack import run
 

@@ -26,15 +26,15 @@ import numpy as np
 from .backbones import check_backend, needs_images
 from .errors import InputError, check_writable
 from .monitor import Monitor
-from .realtime import check_realtime, cpus_awake
-from .settings import (DEFAULT_FUSION_DEADLINE_MS, DEFAULT_PLAN_DEADLINE_MS, DEFAULT_RATE_HZ,
+from .plumbing.realtime import check_realtime, cpus_awake
+from .plumbing.settings import (DEFAULT_FUSION_DEADLINE_MS, DEFAULT_PLAN_DEADLINE_MS, DEFAULT_RATE_HZ,
                        DEFAULT_READY_DEADLINE_MS)
 from .supervisor import Supervisor
 from .timing import percentiles_ms
 
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
 STALL_S = 10.0  # no commit for this long: a run is stuck, not slow
-# --low-latency: the services a tick's commit waits for run under SCHED_FIFO (realtime.py); fusion
+# --low-latency: the services a tick's commit waits for run under SCHED_FIFO (plumbing/realtime.py); fusion
 # and the recorder, which the commit does not wait for, stay under the normal scheduler (making
 # fusion real-time too measured worse: it then competes with the agents)
 REALTIME_SERVICES = ("world", "backbone", "agent", "coordinator")
@@ -434,7 +434,7 @@ def run(options, status=None, stop=None, on_start=None, notice=None):
 
 
 def _run(options, policy, dome, learned, status, stop, on_start, notice):
-    from .bus import Bus
+    from .plumbing.bus import Bus
 
     command_started = time.monotonic()
     stack = Stack(options, policy)
@@ -527,8 +527,8 @@ def second_host(stack, delay_ms):
     DelayLine; the services in REMOTE_SERVICES connect to it."""
     import zenoh
 
-    from .bus import zenoh_config
-    from .link import DelayLine
+    from .plumbing.bus import zenoh_config
+    from .plumbing.link import DelayLine
 
     line = DelayLine(("127.0.0.1", stack.router_port), delay_ms)
     port = free_port(taken={stack.router_port, line.port})

@@ -4,7 +4,7 @@ an agent process with its cameras' backbone on board runs it too and takes the f
 
 import time
 
-from ..schema import joints_to_wire
+from ..plumbing.schema import joints_to_wire
 
 # after a tick's first frame, how long the others may take to come before the batch goes without
 # them (the world puts a tick's frames back to back: they come within a fraction of a millisecond)

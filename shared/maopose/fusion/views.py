@@ -3,7 +3,7 @@ live and `maopose replay --fusion-only` runs again on a recorded session."""
 
 import numpy as np
 
-from ..schema import joints_from_wire
+from ..plumbing.schema import joints_from_wire
 from ..skeleton import J
 from .triangulation import Cameras
 

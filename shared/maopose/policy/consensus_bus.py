@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import schema
-from ..bus import now_ns
+from ..plumbing import schema
+from ..plumbing.bus import now_ns
 
 
 class Readiness:

@@ -3,8 +3,8 @@ the ticks kept time."""
 
 import numpy as np
 
-from ..keys import Keys
-from ..schema import BadMessage, decode
+from ..plumbing.keys import Keys
+from ..plumbing.schema import BadMessage, decode
 from ..timing import commit_timing
 from .session import SESSION_METADATA, Session, TruncatedSession
 

@@ -5,8 +5,8 @@ import numpy as np
 
 from ..dome import from_spec
 from ..errors import InputError
-from ..keys import Keys
-from ..schema import BadMessage, decode, joints_from_wire
+from ..plumbing.keys import Keys
+from ..plumbing.schema import BadMessage, decode, joints_from_wire
 from ..skeleton import BONES
 from .replay import read_whole
 from .session import SessionError

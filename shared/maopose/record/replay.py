@@ -9,8 +9,8 @@ from ..dome import from_spec
 from ..errors import InputError
 from ..fusion.reconstruct import FusionConfig, Reconstructor
 from ..fusion.views import fuse_views, people_of
-from ..keys import Keys
-from ..schema import BadMessage, decode, joints_to_wire
+from ..plumbing.keys import Keys
+from ..plumbing.schema import BadMessage, decode, joints_to_wire
 from .session import SESSION_METADATA, Session, SessionError
 
 MM_PER_CM = 10.0

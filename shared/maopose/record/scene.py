@@ -13,7 +13,7 @@ import numpy as np
 from foxglove import messages as fg
 from scipy.spatial.transform import Rotation
 
-from ..schema import joints_from_wire
+from ..plumbing.schema import joints_from_wire
 from ..skeleton import BONES
 
 WORLD, DOME = "world", "dome"

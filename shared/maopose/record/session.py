@@ -15,7 +15,7 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from .. import schema
+from ..plumbing import schema
 from ..errors import InputError
 
 PROFILE = "maopose"

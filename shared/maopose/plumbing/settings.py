@@ -3,7 +3,7 @@
 
 import os
 
-from .errors import InputError
+from ..errors import InputError
 
 # the tick's defaults: `maopose up`'s, and the coordinator's and fusion's when they run alone
 DEFAULT_RATE_HZ = 10.0
@@ -37,7 +37,7 @@ def env(name, default=None, convert=None):
 def add_scene_flags(parser):
     """The scene flags every command and service takes (`maopose eval`, `up`, the services), each
     defaulting to its MAOPOSE_* variable: defined here once."""
-    from .world.scenes import SCENE_HELP
+    from ..world.scenes import SCENE_HELP
 
     parser.add_argument("--scene", default=env("SCENE", "mafia"), help=f"{SCENE_HELP} (env MAOPOSE_SCENE)")
     parser.add_argument("--people", type=int, default=env("PEOPLE", 0, int) or None,
@@ -53,7 +53,7 @@ def add_scene_flags(parser):
 
 def add_detector_flag(parser):
     """--detector, the sim backbone's changes to the detector model (a backbone service takes it alone)."""
-    from .world.detector import DETECTOR_HELP
+    from ..world.detector import DETECTOR_HELP
 
     parser.add_argument("--detector", default=env("DETECTOR", ""), metavar="KEY=VALUE,...",
                         help=f"{DETECTOR_HELP} (env MAOPOSE_DETECTOR)")

@@ -10,7 +10,7 @@ import math
 import msgpack
 import numpy as np
 
-from .skeleton import J
+from ..skeleton import J
 
 SCHEMA_VERSION = 1
 ARRAY_TAG = "__nd__"

@@ -3,12 +3,12 @@ world they describe, and the mapping from an endless tick count to the scene's f
 
 import numpy as np
 
-from . import dome as dome_mod
+from .. import dome as dome_mod
 from .bus import service_parser
-from .fusion import TRIANGULATION_METHODS
+from ..fusion import TRIANGULATION_METHODS
 from .settings import add_scene_flags, env
-from .world.detector import DetectorConfig
-from .world.video import calibration_for
+from ..world.detector import DetectorConfig
+from ..world.video import calibration_for
 
 DEFAULT_SCENE_FRAMES = 200
 
@@ -36,7 +36,7 @@ def parser(description):
 def settings_of(args):
     # here, not at the top: the evaluation pulls in fusion and scipy.optimize (0.7 s), which a
     # backbone process, that never builds a world, would import at every start
-    from .evaluate import EvalSettings
+    from ..evaluate import EvalSettings
 
     return EvalSettings(scene=args.scene, cameras=(args.cameras,), frames=args.frames, seeds=1, seed_base=args.seed,
                         fps=args.fps, people=args.people, dome=args.dome,
@@ -47,7 +47,7 @@ def settings_of(args):
 def world_of(args, cache=False):
     """The same World `maopose eval` builds for this scene and seed (no cache by default: a service
     looks at a few viewpoints per tick)."""
-    from .evaluate import make_world
+    from ..evaluate import make_world
 
     return make_world(settings_of(args), args.seed, cache=cache)
 

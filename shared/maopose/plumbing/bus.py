@@ -19,7 +19,7 @@ from pathlib import Path
 import zenoh
 
 from . import schema
-from .errors import InputError
+from ..errors import InputError
 from .keys import DEFAULT_PREFIX, Keys
 from .realtime import run_realtime
 from .settings import env

@@ -21,7 +21,7 @@ import os
 import struct
 from contextlib import contextmanager
 
-from .errors import InputError
+from ..errors import InputError
 
 CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
 
