@@ -89,7 +89,7 @@ def targets(keypoints_px, present, size_px):
 
 def peaks(heatmaps):
     """Keypoint candidates of heat maps (19, H, W) at stride 8: a list per COCO keypoint of (n, 3)
-    x_px, y_px (input pixels, refined between cells by a parabola through the neighbours), score."""
+    x_px, y_px (input pixels, refined between cells by a Gaussian through the neighbours), score."""
     hm = heatmaps[:K18]
     padded = np.pad(hm, ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
     centre = padded[:, 1:-1, 1:-1]
@@ -100,9 +100,12 @@ def peaks(heatmaps):
     val = centre[c, y, x]
 
     def offset(lo, hi):
+        """The peak of a Gaussian through the three log values: exact for the targets' Gaussians, and
+        stable (a flat-topped raw parabola turns float noise into shifts)."""
         lo, hi = np.where(np.isfinite(lo), lo, val), np.where(np.isfinite(hi), hi, val)
-        curve = lo - 2 * val + hi
-        return np.where(curve < 0, np.clip(0.5 * (lo - hi) / np.where(curve < 0, curve, -1.0), -0.5, 0.5), 0.0)
+        ln_lo, ln_c, ln_hi = (np.log(np.maximum(v, 1e-4)) for v in (lo, val, hi))
+        curve = ln_lo - 2 * ln_c + ln_hi
+        return np.where(curve < 0, np.clip(0.5 * (ln_lo - ln_hi) / np.where(curve < 0, curve, -1.0), -0.5, 0.5), 0.0)
 
     dx = offset(left[c, y, x], right[c, y, x])
     dy = offset(up[c, y, x], down[c, y, x])

@@ -3,7 +3,6 @@ photographs of the training scenes (heat-map and PAF regression, L2 at every sta
 progress bar, a CSV log, validation on held-out photographs and a checkpoint of the best."""
 
 import csv
-import json
 import subprocess
 import sys
 import time
@@ -100,8 +99,8 @@ def train(args: BackboneArgs, command=""):
             raise InputError(f"--resume: {last} not found")
         state = torch.load(last, map_location="cpu", weights_only=False)
         net.load_state_dict(state["state_dict"]), optimizer.load_state_dict(state["optimizer"])
-        for group in optimizer.param_groups:  # --learning-rate holds from the resumed step on
-            group["lr"] = args.learning_rate
+        for param_group in optimizer.param_groups:  # --learning-rate holds from the resumed step on
+            param_group["lr"] = args.learning_rate
         start_step, best, commands = state["step"], state["best"], state["commands"] + [command]
     log_file = open(log_path, "a" if args.resume else "w", newline="")
     log = csv.writer(log_file)
