@@ -87,3 +87,24 @@ def test_keys_name_every_kind():
                                     k.commit, k.truth, k.pose3d, k.quality, k.eval, "lab/other")] == \
         ["frame", "feature", "pose2d", "ready", "plan_reply", "planned", "commit", "truth", "pose3d", "quality",
          "eval", None]
+
+
+def test_thousands_of_generated_bad_messages_are_refused_and_counted_never_a_crash():
+    """A bounded sample of `maopose bench fuzz` (which sends 10,000 a kind): every kind's decoder."""
+    pytest.importorskip("hypothesis")
+    from maopose.fuzz import fuzz
+
+    for kind, r in fuzz(150).items():
+        assert r["crashes"] == 0, (kind, r["first_crash"])
+        assert r["sent"] >= 100 and r["counted"] + r["accepted"] == r["sent"], (kind, r)
+        assert r["counted"] > 0.8 * r["sent"], (kind, r)  # bad, nearly all: a valid one is by chance
+
+
+def test_a_pose2d_with_identities_out_of_range_is_refused():
+    from maopose.fuzz import good_fields
+
+    fields = good_fields("pose2d")
+    schema.decode("pose2d", schema.encode("pose2d", **fields))
+    with pytest.raises(schema.BadMessage, match="pose2d.ids: expected identities 0 to"):
+        schema.encode("pose2d", **dict(fields, ids=np.array([0, 7], np.int32)))
+    schema.encode("pose2d", **dict(fields, ids=np.array([-1, -1], np.int32), id_space=0))  # a CNN's: unknown

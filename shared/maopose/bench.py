@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from . import dome as dome_mod
+from .errors import InputError
 from .evaluate import EvalSettings, make_world
 from .bench_pixels import bench_backbone, bench_render
 from .faults import bench_faults
@@ -276,6 +277,15 @@ def bench_host(args):
             "steal_s": steal_s}
 
 
+def bench_fuzz(args):
+    """--n bad messages of every kind through the services' decoder (fuzz.py)."""
+    from .fuzz import fuzz
+
+    if args.n < 1:
+        raise InputError(f"--n {args.n}: expected at least 1")
+    return fuzz(args.n)
+
+
 def machine():
     """The CPU a result was measured on: the same commit runs 1.5-3 times slower on one 2-core host
     than on another (docs/BENCHMARKS.md), so a figure without it cannot be compared."""
@@ -290,7 +300,7 @@ def machine():
 def run(what, args):
     result = {"fusion": bench_fusion, "env": bench_env, "consensus": bench_consensus,
               "pipeline": bench_pipeline, "bus": bench_bus,
-              "host": bench_host, "faults": bench_faults, "render": bench_render,
+              "host": bench_host, "faults": bench_faults, "fuzz": bench_fuzz, "render": bench_render,
               "backbone": bench_backbone}[what](args)
     return dict(result, machine=machine())
 
@@ -314,6 +324,9 @@ def describe(what, result):
                 f"{late['p99']:.2f}, p99.9 {late['p999']:.2f}, max {late['max']:.1f} ms; {result['stalls_over_5ms']} "
                 f"stalls over 5 ms, {result['stalls_over_20ms']} over 20 ms; stolen by the hypervisor "
                 f"{result['steal_s']:.2f} s")
+    if what == "fuzz":
+        return "\n".join(f"{kind}: {r['sent']} sent, {r['crashes']} crashes, {r['counted']} counted as bad, "
+                         f"{r['accepted']} valid by chance" for kind, r in result.items() if kind != "machine")
     if what == "render":
         return (f"{result['views_per_s']:.0f} views/s on one core (render and JPEG, {result['size_px'][0]}x"
                 f"{result['size_px'][1]}, {result['people']} people); agreement with sight "

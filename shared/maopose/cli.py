@@ -477,9 +477,10 @@ def build_parser():
     p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser("bench", help="benchmarks: fusion | env | consensus | bus | pipeline | host | faults | "
-                       "render | backbone")
-    p.add_argument("what", choices=("fusion", "env", "consensus", "bus", "pipeline", "host", "faults", "render",
-                                    "backbone"))
+                       "fuzz | render | backbone")
+    p.add_argument("what", choices=("fusion", "env", "consensus", "bus", "pipeline", "host", "faults", "fuzz",
+                                    "render", "backbone"))
+    p.add_argument("--n", type=int, default=10000, help="fuzz: bad messages per message kind")
     p.add_argument("--seed-base", type=int, default=0, help="backbone: the held-out scenes' seed")
     p.add_argument("--json", action="store_true", help="print the JSON result")
     p.add_argument("--out", help="also write the JSON here")

@@ -97,9 +97,18 @@ def decode(kind, payload):
     return validate(kind, _unpack(payload))
 
 
+# msgpack reads with explicit limits (unpackb takes no buffer size: the payload's is checked first):
+# no message of ours comes near them, and garbage that claims more is refused before it is allocated
+MAX_PAYLOAD_BYTES = 16 * 2**20
+UNPACK_LIMITS = dict(max_bin_len=MAX_IMAGE_BYTES, max_str_len=2**16, max_array_len=2**16, max_map_len=256,
+                     max_ext_len=0)
+
+
 def _unpack(payload):
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise BadMessage(f"{len(payload)} bytes, expected at most {MAX_PAYLOAD_BYTES}")
     try:
-        message = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+        message = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, **UNPACK_LIMITS)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
         raise BadMessage(f"undecodable msgpack ({type(exc).__name__})") from None
     if not isinstance(message, dict):
@@ -120,6 +129,10 @@ def validate(kind, message):
         if name not in message:
             raise BadMessage(f"{kind}: missing field {name!r}")
         out[name] = _check(kind, name, spec, message[name], dims)
+    if kind == "pose2d" and out["ids"].size and not (((out["ids"] >= 0) & (out["ids"] < out["id_space"])).all() or
+                                                     (out["id_space"] == 0 and (out["ids"] == -1).all())):
+        raise BadMessage(f"pose2d.ids: expected identities 0 to id_space - 1 ({out['id_space'] - 1}), "
+                         "or all -1 with id_space 0")
     return out
 
 
