@@ -9,69 +9,17 @@ view and the rest of the stack go on.
 
 import os
 import queue
-import socket
 import time
-from pathlib import Path
 
-from prometheus_client import Counter, Gauge
-
-from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig
+from maopose.plumbing.bus import Bus, run_service, stop_event
 from maopose.plumbing.node import add_fusion_args, dome_of, parser
-from maopose.record.live import LiveView
-from maopose.record.scene import TOPIC_STATS, SceneDrawer, drawn_topics
-from maopose.record.session import RecordingError, SessionWriter
-from maopose.plumbing.schema import SCHEMA_VERSION, BadMessage, decode
+from maopose.plumbing.schema import BadMessage, decode
 from maopose.plumbing.settings import env
-
-VIEWPOINTS_EVERY_TICKS = 10  # the dome is redrawn once a second, for viewers that join late
-STATS_SCHEMA = {"title": "maopose.stats", "type": "object",
-                "properties": {"tick": {"type": "integer"}, "capture_to_commit_ms": {"type": "number"},
-                               "consensus_ms": {"type": "number"}, "fallbacks": {"type": "integer"},
-                               "mpjpe_mm": {"type": "number"}}}
-
-
-def session_metadata(args):
-    return {"scene": args.scene, "people": args.people or "", "frames": args.frames, "seed": args.seed,
-            "fps": args.fps, "dome": args.dome, "calibration": args.calibration or "", "cameras": args.cameras,
-            "prefix": args.prefix, "triangulation": args.triangulation,
-            "min_confidence": FusionConfig().min_confidence, "schema_version": SCHEMA_VERSION,
-            "started_ns": now_ns(), "host": socket.gethostname()}
-
-
-def session_path(out):
-    """`out` itself, or a new time-stamped file in it when it is a directory (a restarted recorder
-    starts a new file rather than overwrite the last)."""
-    if not out:
-        return None
-    path = Path(out)
-    if out.endswith("/") or path.is_dir():
-        path.mkdir(parents=True, exist_ok=True)
-        return path / time.strftime("session-%Y%m%d-%H%M%S.mcap")
-    return path
-
-
-def drawings(drawer, kind, m):
-    """(topic, Foxglove message or JSON) pairs for one good bus message."""
-    if kind == "frame":
-        return drawer.camera(m)
-    if kind == "pose2d":
-        return drawer.keypoints(m)
-    if kind == "pose3d":
-        return drawer.pose3d(m)
-    if kind == "truth":
-        return drawer.truth(m)
-    if kind == "commit":
-        stats = {"tick": m["tick"], "capture_to_commit_ms": (m["commit_ns"] - m["capture_ns"]) / 1e6,
-                 "consensus_ms": m["consensus_s"] * 1e3, "fallbacks": len(m["fallbacks"])}
-        out = [(TOPIC_STATS, stats)]
-        if m["tick"] % VIEWPOINTS_EVERY_TICKS == 0 or m["tick"] < 0:
-            out += drawer.viewpoints(m["capture_ns"], active=m["targets"])
-        return out
-    if kind == "eval":
-        return [(TOPIC_STATS, {"tick": m["tick"], "mpjpe_mm": m["mpjpe_mm"]})]
-    return []
-
+from maopose.plumbing.telemetry import RecorderMetrics
+from maopose.record.live import LiveView
+from maopose.record.scene import STATS_SCHEMA, TOPIC_STATS, SceneDrawer, drawings, drawn_topics
+from maopose.record.session import Recording, session_metadata, session_path
 
 def main(argv=None):
     p = add_fusion_args(parser(__doc__))
@@ -90,16 +38,11 @@ def main(argv=None):
     os.nice(max(args.nice, 0))
     drawer = SceneDrawer(dome_of(args))
     bus = Bus("recorder", 0, args)
-    registry = bus.telemetry.registry
-    recorded = Counter("maopose_recorded_messages", "good bus messages recorded, by kind", ["kind"],
-                       registry=registry)
-    dropped = Counter("maopose_recorder_dropped_messages", "messages the recorder could not keep up with",
-                      registry=registry)
-    recording = Gauge("maopose_recorder_recording", "1 while a session file is being written", registry=registry)
-    written = Gauge("maopose_recorder_file_bytes", "size of the session file so far", registry=registry)
+    metrics = RecorderMetrics(bus.telemetry)
     stop = stop_event()
-    session = Recording(session_path(args.out), session_metadata(args), args.chunk_size_kb * 1024, bus.log,
-                        recording, written)
+    metadata = session_metadata(args, FusionConfig().min_confidence, args.triangulation)
+    session = Recording(session_path(args.out), metadata, args.chunk_size_kb * 1024, bus.log,
+                        metrics.recording, metrics.written)
     live = LiveView(args.live_host, args.live_port, drawn_topics(args.cameras),
                     [(TOPIC_STATS, STATS_SCHEMA)]) if args.live else None
     if live:
@@ -113,7 +56,7 @@ def main(argv=None):
         try:
             pending.put_nowait((key, payload, received_ns))
         except queue.Full:
-            dropped.inc()
+            metrics.dropped.inc()
             drops += 1
             if drops % 1000 == 1:  # the first drop, then one line per thousand
                 bus.log.error("writing cannot keep up: %d messages dropped so far", drops)
@@ -132,7 +75,7 @@ def main(argv=None):
             bus.telemetry.bad_message(key, str(exc))  # kept in the file as it came, not drawn
             message = None
         if message is not None:
-            recorded.labels(kind=kind).inc()
+            metrics.recorded.labels(kind=kind).inc()
         if message is not None and (session.writer or live):
             for topic, drawn in drawings(drawer, kind, message):
                 if isinstance(drawn, dict):
@@ -156,32 +99,6 @@ def main(argv=None):
     if live:
         live.close()
     bus.close()
-
-
-class Recording:
-    """The session file, until a write fails: then one log line, and the stack goes on without it."""
-
-    def __init__(self, path, metadata, chunk_size, log, recording, written):
-        self.writer = SessionWriter(path, metadata, chunk_size) if path else None
-        self.log, self.recording, self.written = log, recording, written
-        recording.set(self.writer is not None)
-
-    def write(self, action):
-        if self.writer is None:
-            return
-        try:
-            action(self.writer)
-            self.written.set(self.writer.file.tell())
-        except RecordingError as exc:
-            self.log.error("recording stopped: %s; the stack goes on without it", exc)
-            self.writer.abandon()
-            self.writer = None
-            self.recording.set(0)
-
-    def close(self):
-        if self.writer:
-            self.writer.close()
-            self.log.info("closed %s: %d messages", self.writer.path, self.writer.messages)
 
 
 if __name__ == "__main__":

@@ -57,3 +57,16 @@ class Telemetry:
                              key, reason, count)
             count, last = 0, now
         self._bad_logged[key] = (count, last)
+
+
+class RecorderMetrics:
+    """The recorder's own series, on its service's registry."""
+
+    def __init__(self, telemetry):
+        r = telemetry.registry
+        self.recorded = Counter("maopose_recorded_messages", "good bus messages recorded, by kind", ["kind"],
+                                registry=r)
+        self.dropped = Counter("maopose_recorder_dropped_messages", "messages the recorder could not keep up with",
+                               registry=r)
+        self.recording = Gauge("maopose_recorder_recording", "1 while a session file is being written", registry=r)
+        self.written = Gauge("maopose_recorder_file_bytes", "size of the session file so far", registry=r)

@@ -193,3 +193,32 @@ class SceneDrawer:
                                                           for x, y in person[bones, :2]],
                                                   outline_color=rgba))
         return [(keypoints_topic(m["camera"]), fg.ImageAnnotations(points=points))]
+
+
+VIEWPOINTS_EVERY_TICKS = 10  # the dome is redrawn once a second, for viewers that join late
+STATS_SCHEMA = {"title": "maopose.stats", "type": "object",
+                "properties": {"tick": {"type": "integer"}, "capture_to_commit_ms": {"type": "number"},
+                               "consensus_ms": {"type": "number"}, "fallbacks": {"type": "integer"},
+                               "mpjpe_mm": {"type": "number"}}}
+
+
+def drawings(drawer, kind, m):
+    """(topic, Foxglove message or JSON) pairs for one good bus message."""
+    if kind == "frame":
+        return drawer.camera(m)
+    if kind == "pose2d":
+        return drawer.keypoints(m)
+    if kind == "pose3d":
+        return drawer.pose3d(m)
+    if kind == "truth":
+        return drawer.truth(m)
+    if kind == "commit":
+        stats = {"tick": m["tick"], "capture_to_commit_ms": (m["commit_ns"] - m["capture_ns"]) / 1e6,
+                 "consensus_ms": m["consensus_s"] * 1e3, "fallbacks": len(m["fallbacks"])}
+        out = [(TOPIC_STATS, stats)]
+        if m["tick"] % VIEWPOINTS_EVERY_TICKS == 0 or m["tick"] < 0:
+            out += drawer.viewpoints(m["capture_ns"], active=m["targets"])
+        return out
+    if kind == "eval":
+        return [(TOPIC_STATS, {"tick": m["tick"], "mpjpe_mm": m["mpjpe_mm"]})]
+    return []

@@ -8,6 +8,8 @@ disk) loses only its open chunk: the stream reader reads every complete chunk be
 """
 
 import json
+import socket
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,8 +17,8 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from ..plumbing import schema
 from ..errors import InputError
+from ..plumbing import schema
 
 PROFILE = "maopose"
 SESSION_METADATA = "maopose.session"
@@ -201,3 +203,50 @@ class Session:
             return out, exc
         return out, None
 
+
+def session_metadata(args, min_confidence, triangulation):
+    """What a recorder writes of its run: the scene flags, and how fusion ran, so that a replay
+    fuses the same way."""
+    return {"scene": args.scene, "people": args.people or "", "frames": args.frames, "seed": args.seed,
+            "fps": args.fps, "dome": args.dome, "calibration": args.calibration or "", "cameras": args.cameras,
+            "prefix": args.prefix, "triangulation": triangulation,
+            "min_confidence": min_confidence, "schema_version": schema.SCHEMA_VERSION,
+            "started_ns": time.time_ns(), "host": socket.gethostname()}
+
+
+def session_path(out):
+    """`out` itself, or a new time-stamped file in it when it is a directory (a restarted recorder
+    starts a new file rather than overwrite the last)."""
+    if not out:
+        return None
+    path = Path(out)
+    if out.endswith("/") or path.is_dir():
+        path.mkdir(parents=True, exist_ok=True)
+        return path / time.strftime("session-%Y%m%d-%H%M%S.mcap")
+    return path
+
+
+class Recording:
+    """The session file, until a write fails: then one log line, and the stack goes on without it."""
+
+    def __init__(self, path, metadata, chunk_size, log, recording, written):
+        self.writer = SessionWriter(path, metadata, chunk_size) if path else None
+        self.log, self.recording, self.written = log, recording, written
+        recording.set(self.writer is not None)
+
+    def write(self, action):
+        if self.writer is None:
+            return
+        try:
+            action(self.writer)
+            self.written.set(self.writer.file.tell())
+        except RecordingError as exc:
+            self.log.error("recording stopped: %s; the stack goes on without it", exc)
+            self.writer.abandon()
+            self.writer = None
+            self.recording.set(0)
+
+    def close(self):
+        if self.writer:
+            self.writer.close()
+            self.log.info("closed %s: %d messages", self.writer.path, self.writer.messages)
