@@ -10,7 +10,6 @@ from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.errors import InputError
 from maopose.plumbing.node import parser, scene_frame, world_of
 from maopose.plumbing.settings import env
-from maopose.world.render import Camera, Renderer, encode_jpeg
 from maopose.world.video import video_frames
 
 
@@ -50,7 +49,7 @@ def main(argv=None):
     # recorded cameras: each frame's image is its camera's video frame; else rendered, if asked for
     images = video_frames(args.scene, world.dome, args.fps)
     if images is None and args.images != "none":
-        images = RenderedImages(Renderer(args.seed, image_size(args.image_size)), world)
+        images = RenderedImages(args.seed, image_size(args.image_size), world)
     bus = Bus("world", 0, args, tx_queue=min(args.cameras + 4, 16))  # each tick: the truth, a frame per camera
     stop = stop_event()
     commits = queue.Queue()
@@ -88,10 +87,14 @@ def image_size(text):
 class RenderedImages:
     """Each camera's image drawn by the renderer."""
 
-    def __init__(self, renderer, world):
-        self.renderer, self.world = renderer, world
+    def __init__(self, seed, size_px, world):
+        from maopose.world.render import Renderer  # OpenCV: loaded only by a world that renders
+
+        self.renderer, self.world = Renderer(seed, size_px), world
 
     def __call__(self, frame, vp):
+        from maopose.world.render import Camera
+
         joints, valid = self.world.truth(frame)
         return self.renderer.render(joints, valid, Camera.of(self.world.dome, vp, self.renderer.size_px), vp)
 
@@ -106,6 +109,8 @@ def capture(bus, world, exposures, tick, viewpoints, frames, images=None):
     joints, valid = world.truth(frame)
     pictures = [{}] * len(viewpoints)
     if images is not None:
+        from maopose.world.render import encode_jpeg
+
         pictures = []
         for vp in viewpoints:
             image = images(frame, vp)

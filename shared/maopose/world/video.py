@@ -7,12 +7,10 @@ reading the recorded camera at its viewpoint; `maopose render-panoptic` writes o
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ..errors import InputError
 from .people import PANOPTIC_FPS
-from .render import Camera, Renderer
 
 PREFIX = "panoptic-video:"
 
@@ -44,6 +42,8 @@ class PanopticFolder:
 
     def frame(self, name, index):
         """Frame `index` of camera `name`'s video as RGB (h, w, 3) uint8; None past its end."""
+        import cv2  # here: every service reads the scene flags through this module, few read video
+
         capture, at = self._captures.get(name, (None, 0))
         if capture is None:
             capture = cv2.VideoCapture(str(self.video_path(name)))
@@ -86,6 +86,10 @@ def write_panoptic(out, calibration, dome, people, seed=0, size_px=(456, 256), p
     """A Panoptic sequence folder of rendered video: the calibration, every HD camera's video of
     `people` (sampled at 29.97 fps) and their 3D poses in the official `coco19` format."""
     out = Path(out)
+    import cv2
+
+    from .render import Camera, Renderer
+
     (out / "hdVideos").mkdir(parents=True, exist_ok=True)
     (out / "hdPose3d_stage1_coco19").mkdir(exist_ok=True)
     seq = Path(calibration).stem.split("calibration_", 1)[-1]
