@@ -83,6 +83,7 @@ def test_missing_joints_travel_as_zero_confidence():
 def test_keys_name_every_kind():
     k = Keys("lab")
     assert k.frame(3) == "lab/frame/3" and k.plan(2) == "lab/agent/2/plan"
+    assert k.kind_of(k.world_state) == "world_state"
     assert [k.kind_of(x) for x in (k.frame(1), k.feature(0), k.pose2d(4), k.ready(1), k.plan(1), k.planned(0),
                                     k.commit, k.truth, k.pose3d, k.quality, k.eval, "lab/other")] == \
         ["frame", "feature", "pose2d", "ready", "plan_reply", "planned", "commit", "truth", "pose3d", "quality",

@@ -78,6 +78,9 @@ def test_every_service_killed_is_restarted_the_gap_is_shown_and_counted_and_all_
 
     # each one restarted once, and producing again: the next kill waited for it
     assert summary["restarts"] == {name: 1 for name in VICTIMS}
+    # the coordinator resumed the run where the world was: no tick started again from 0
+    after = sorted(t for t, c in monitor.commits.items() if c["received_at"] > events["coordinator"]["killed_at"])
+    assert after[0] >= events["coordinator"]["last_tick"] and after == list(range(after[0], after[-1] + 1))
     assert all(events[name]["back_at"] is not None for name in VICTIMS), events
     page = stack.scrape("up")
     for name in VICTIMS:

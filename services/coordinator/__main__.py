@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from maopose.plumbing import schema
 from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
 from maopose.fusion.triangulation import Cameras
@@ -95,13 +96,17 @@ def main(argv=None):
 
     period_s = 1.0 / args.rate if args.rate > 0 else 0.0
     budget_s = period_s or 0.1
-    current = np.asarray(planner.select(0, None, recon))
-    slot0 = now_ns() + 20_000_000
-    last_commit = dict(tick=-1, capture_ns=slot0, targets=[int(v) for v in current], fallbacks=[],
+    resumed = resume_point(bus, N)  # a run in progress (this coordinator restarted): its tick and cameras
+    tick, repeated = resumed[0] if resumed else 0, False
+    current = np.asarray(resumed[1] if resumed else planner.select(0, None, recon))
+    slot0 = now_ns() + 20_000_000 - int(tick * period_s * 1e9)
+    last_commit = dict(tick=tick - 1, capture_ns=slot0, targets=[int(v) for v in current], fallbacks=[],
                        next_capture_ns=slot0, commit_ns=now_ns(), consensus_s=0.0, plan_s=np.zeros(N),
                        encode_s=np.zeros(N), deadline_missed=False, last=False)
-    bus.put(bus.keys.commit, "commit", **last_commit)
-    tick, repeated = 0, False
+    if resumed:  # the world has the last commit: the first is this tick's
+        bus.log.info("resuming the run at tick %d, the cameras at %s", tick, list(current))
+    else:
+        bus.put(bus.keys.commit, "commit", **last_commit)
     while not stop.is_set():
         slot_ns = slot0 + int(tick * period_s * 1e9) if period_s else last_commit["commit_ns"]
         if stop.wait(max(0.0, (slot_ns - now_ns()) / 1e9)):
@@ -167,6 +172,17 @@ def main(argv=None):
             bus.log.info("committed %d ticks; done", tick)
             stop.wait()
     bus.close()
+
+
+def resume_point(bus, cameras):
+    """(the tick to plan, the cameras' viewpoints) of a run the world is in, or None at a run's start."""
+    reply = bus.ask(bus.keys.world_state, schema.encode("state_request"), timeout_s=1.0)
+    if reply is None or reply.ok is None:
+        return None
+    state = bus.decode(bus.keys.world_state, "world_state", reply.ok.payload.to_bytes())
+    if state is None or state["tick"] < 0 or len(state["targets"]) != cameras:
+        return None
+    return state["tick"], state["targets"]
 
 
 if __name__ == "__main__":

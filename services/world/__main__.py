@@ -57,7 +57,10 @@ def main(argv=None):
     bus.announce()
     bus.log.info("scene %s seed %d: %d people, %d frames; waiting for commits", args.scene, args.seed,
                  world.people.joints_cm.shape[1], world.frames)
-    captured = -1
+    captured, where = -1, []
+    # a coordinator that (re)starts asks where the run is, and resumes from there
+    bus.queryable(bus.keys.world_state, lambda request, respond: respond({"tick": captured, "targets": where}),
+                  request_kind="state_request", reply_kind="world_state")
     while not stop.is_set():
         try:
             commit = commits.get(timeout=0.1)
@@ -70,7 +73,7 @@ def main(argv=None):
         if wait_s > 0 and stop.wait(wait_s):
             break
         capture(bus, world, exposures, tick, np.asarray(commit["targets"]), world.frames, images)
-        captured = tick
+        captured, where = tick, [int(v) for v in commit["targets"]]
     bus.close()
 
 

@@ -15,7 +15,8 @@ from .record.session import Session
 from .stack import run
 
 # the processes killed, in this order, and how each one's output is seen on the bus (Monitor.outages)
-VICTIMS = {"fusion": "fusion", "backbone-1": "backbone 1", "agent-2": "agent 2", "recorder": None}
+VICTIMS = {"fusion": "fusion", "backbone-1": "backbone 1", "agent-2": "agent 2", "recorder": None,
+           "coordinator": "coordinator"}
 SETTLE_TICKS = 30        # ticks before the first kill and between one kill and the next
 GIVE_UP_S = 20.0         # a service not producing again this long after its kill: recovery_s is None
 
@@ -84,13 +85,15 @@ def cost_of(name, ticks, monitor, recorded):
         own = unfused
     elif name == "recorder":
         own = [t for t in ticks if t not in recorded]
+    elif name == "coordinator":  # its own output is the commits: the ticks it did not commit
+        own = uncommitted
     elif name.startswith("backbone-"):
         camera = int(name.split("-")[1])
         own = [t for t in ticks if camera not in monitor.views.get(t, ())]
     else:  # an agent
         agent = int(name.split("-")[1])
         own = [t for t in ticks if agent in monitor.commits[t]["fallbacks"]]
-    others = len(uncommitted) + (0 if name == "fusion" else len(unfused))
+    others = (0 if name == "coordinator" else len(uncommitted)) + (0 if name == "fusion" else len(unfused))
     misses = sum(bool(monitor.commits[t]["deadline_missed"]) for t in ticks)
     return others, len(own), misses
 
@@ -128,7 +131,7 @@ def bench_faults(args):
                               "outages": summary["outages"], "recordings": summary.get("recordings", [])},
             "note": f"each service SIGKILLed in turn, {SETTLE_TICKS} ticks after the last one produced again, and "
                     "restarted by maopose up's supervisor. recovery_s: the kill to the service's next output (a "
-                    "3D pose; a camera's view in one; an agent's plan; the recorder's liveliness token); "
+                    "3D pose; a camera's view in one; an agent's plan; the recorder's liveliness token; a commit); "
                     "restart_s: the kill to the new process; ticks_lost: ticks from the kill to the next kill "
                     "that the rest of the stack did not commit or fuse; own_ticks_lost: those the service itself "
                     "produced nothing for (a recorder: ticks in neither file)"}

@@ -57,13 +57,17 @@ class Outages:
         return out
 
 
+# what each producer's output waits for: the world captures on a commit, fusion fuses the world's
+# frames, a camera's backbone is seen in fusion's 3D poses and an agent in the commits
+UPSTREAM = {"world": "coordinator", "fusion": "world", "backbone": "fusion", "agent": "coordinator"}
+
+
 def down_text(down):
-    """'fusion down 3.2 s, backbone 1 down 1.4 s' from Outages.down(): a camera's backbone or agent
-    is judged from fusion's and the coordinator's outputs, so it is left out while those are down."""
+    """'fusion down 3.2 s, backbone 1 down 1.4 s' from Outages.down(), leaving out a producer whose
+    upstream is down too (it is quiet because of that one)."""
     parts = []
     for name, seconds in sorted(down.items(), key=lambda item: -item[1]):
-        service = name.split(" ")[0]
-        if (service == "backbone" and "fusion" in down) or (service == "agent" and "coordinator" in down):
+        if UPSTREAM.get(name.split(" ")[0]) in down:
             continue
         parts.append(f"{name} down {seconds:.1f} s")
     return ", ".join(parts)
@@ -112,7 +116,7 @@ class Monitor:
             if self.first_tick_at is None:
                 self.first_tick_at = now
             self.stage_s["capture"].append(m["stage_s"])
-            self.outages.seen("world", now)
+            self.outages.seen("world", now, upstream=UPSTREAM["world"])
 
     def _on_commit(self, key, m):
         now = m["received_at"] = time.monotonic()
@@ -126,7 +130,7 @@ class Monitor:
                 self.stage_s["agent_encode"].extend(m["encode_s"][planned])
                 self.outages.seen("coordinator", now)
                 for i in set(range(len(m["targets"]))) - set(m["fallbacks"]) if self.agents else ():
-                    self.outages.seen(f"agent {i}", now, upstream="coordinator")  # one that held is down
+                    self.outages.seen(f"agent {i}", now, upstream=UPSTREAM["agent"])  # one that held is down
 
     def _on_pose3d(self, key, m):
         now = time.monotonic()
@@ -135,9 +139,9 @@ class Monitor:
             self.views[m["tick"]] = [int(c) for c in m["views"]]
             self.stage_s["fusion"].append(m["stage_s"])
             self.stage_s["backbone"].extend(m["backbone_s"])
-            self.outages.seen("fusion", now)
+            self.outages.seen("fusion", now, upstream=UPSTREAM["fusion"])
             for camera in m["views"]:
-                self.outages.seen(f"backbone {int(camera)}", now, upstream="fusion")
+                self.outages.seen(f"backbone {int(camera)}", now, upstream=UPSTREAM["backbone"])
 
     def ticks(self):
         with self.lock:

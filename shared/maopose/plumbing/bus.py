@@ -181,15 +181,15 @@ class Bus:
                 key, express=True, congestion_control=self._congestion)
         publisher.put(payload)
 
-    def queryable(self, key, handler):
-        """handler(request fields, respond) for every good plan request; respond(reply fields or an
-        error string) may be called at once or later, from another thread (the query stays open
-        until then)."""
+    def queryable(self, key, handler, request_kind="plan_request", reply_kind="plan_reply"):
+        """handler(request fields, respond) for every good request (a plan request by default);
+        respond(reply fields or an error string) may be called at once or later, from another thread
+        (the query stays open until then)."""
         def on_query(query):
             k = str(query.key_expr)
-            request = self.decode(k, "plan_request", query.payload.to_bytes() if query.payload else b"")
+            request = self.decode(k, request_kind, query.payload.to_bytes() if query.payload else b"")
             if request is None:
-                query.reply_err("bad plan request")
+                query.reply_err(f"bad {request_kind.replace('_', ' ')}")
                 query.drop()
                 return
 
@@ -197,7 +197,7 @@ class Bus:
                 if isinstance(result, str):
                     query.reply_err(result)
                 else:
-                    query.reply(key, schema.encode("plan_reply", **result), express=True)
+                    query.reply(key, schema.encode(reply_kind, **result), express=True)
                 query.drop()  # the query's end: the asker stops waiting
             handler(request, respond)
         self._keep.append(self.session.declare_queryable(key, on_query))

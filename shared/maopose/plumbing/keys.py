@@ -47,6 +47,12 @@ class Keys:
     def eval(self):
         return f"{self.prefix}/eval"
 
+    @property
+    def world_state(self):
+        """queryable: the world's last captured tick and the cameras' viewpoints (a restarted
+        coordinator resumes from it)"""
+        return f"{self.prefix}/world/state"
+
     def alive(self, service="*", ident="*"):
         return f"{self.prefix}/alive/{service}/{ident}"
 
@@ -63,4 +69,6 @@ class Keys:
             return {"ready": "ready", "plan": "plan_reply", "planned": "planned"}.get(parts[2])
         if len(parts) == 1 and parts[0] in ("truth", "commit", "pose3d", "quality", "eval"):
             return parts[0]
+        if parts == ["world", "state"]:
+            return "world_state"
         return None

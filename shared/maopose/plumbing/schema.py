@@ -67,6 +67,10 @@ SPECS = {
     "pose3d": {**HEADER, "people": _array(F64, ("m", J, 4)), "ids": _array(("int32", "int64"), ("m",)),
                "views": INTS, "backbone_s": _array(F64, ("V",)), "stage_s": FLOAT, "published_ns": INT},
     "quality": {"tick": INT, "visibility": _array(F64, ("P",)), "reward_q": FLOAT},
+    # the world's answer to a coordinator that starts: the last tick it captured (-1: none yet) and
+    # where the cameras were for it; the request is a bare "state_request"
+    "state_request": {},
+    "world_state": {"tick": INT, "targets": INTS},
     "eval": {"tick": INT, "mpjpe_mm": FLOAT, "viewpoints": INTS},
 }
 
