@@ -170,7 +170,7 @@ def test_checkpoints_read_without_torch_as_torch_reads_them(hd_dome, tmp_path):
 
     from maopose.policy.planner import load_planner
 
-    shipped = sorted(Path("models").glob("*.pt"))
+    shipped = sorted(p for p in Path("models").glob("*.pt") if not p.name.startswith("backbone-"))  # agents
     agents = _agents(hd_dome)
     optimizer = torch.optim.Adam(agents.parameters())
     agents.net(0).head(torch.ones(1, agents.net(0).state_size)).sum().backward()

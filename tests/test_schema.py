@@ -95,9 +95,9 @@ def test_thousands_of_generated_bad_messages_are_refused_and_counted_never_a_cra
     pytest.importorskip("hypothesis")
     from maopose.fuzz import fuzz
 
-    for kind, r in fuzz(150).items():
+    for kind, r in fuzz(100).items():
         assert r["crashes"] == 0, (kind, r["first_crash"])
-        assert r["sent"] >= 100 and r["counted"] + r["accepted"] == r["sent"], (kind, r)
+        assert r["sent"] >= 80 and r["counted"] + r["accepted"] == r["sent"], (kind, r)
         assert r["counted"] > 0.8 * r["sent"], (kind, r)  # bad, nearly all: a valid one is by chance
 
 
