@@ -122,9 +122,9 @@ def _unpack(payload):
 
 def validate(kind, message):
     if message.get("v") != SCHEMA_VERSION:
-        raise BadMessage(f"schema version {message.get('v')!r}, expected {SCHEMA_VERSION}")
+        raise BadMessage(f"schema version {repr(message.get('v'))[:40]}, expected {SCHEMA_VERSION}")
     if message.get("kind") != kind:
-        raise BadMessage(f"message kind {message.get('kind')!r}, expected {kind!r}")
+        raise BadMessage(f"message kind {repr(message.get('kind'))[:40]}, expected {kind!r}")
     dims, out = {}, {}
     for name, spec in SPECS[kind].items():
         if isinstance(spec, tuple) and spec[0] == "optional":
