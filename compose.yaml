@@ -67,6 +67,7 @@ services:
     command: ["python", "-m", "services.world"]
     environment:
       <<: *realtime_environment
+      MAOPOSE_IMAGES: ${MAOPOSE_IMAGES:-none}   # jpeg: render each camera's image (a pixel backbone reads it)
     ports: ["9100:9100"]
 
   coordinator:
