@@ -4,12 +4,11 @@ The camera stands at its calibration's viewpoint (`--viewpoint`, the calibration
 simulation behind it the frame carries no people's truth, and a backbone that reads pixels (`cnn`,
 `onnx`) finds them."""
 
-import queue
-
 import cv2
 import numpy as np
 
 from maopose.plumbing.bus import Bus, now_ns, run_service, service_parser, stop_event
+from maopose.plumbing.node import CommitClock
 from maopose.dome import DEFAULT_CALIBRATION, load_panoptic
 from maopose.errors import InputError
 from maopose.plumbing.settings import env
@@ -45,25 +44,13 @@ def main(argv=None):
     capture = open_source(args.source)
     bus = Bus("camera", args.camera, args, tx_queue=4)
     stop = stop_event()
-    commits = queue.Queue()
-    bus.subscribe(bus.keys.commit, "commit", lambda key, commit: commits.put(commit))
+    clock = CommitClock(bus)
     bus.announce()
     nobody = dict(uv_px=np.zeros((0, J, 2)), depth_cm=np.zeros((0, J)), in_view=np.zeros((0, J), bool),
                   seen=np.zeros((0, J), bool), valid=np.zeros((0, J), bool))
     bus.log.info("camera %d at viewpoint %d (%s) reading %s", args.camera, viewpoint, dome.names[viewpoint],
                  args.source)
-    captured = -1
-    while not stop.is_set():
-        try:
-            commit = commits.get(timeout=0.1)
-        except queue.Empty:
-            continue
-        tick = commit["tick"] + 1
-        if commit["last"] or tick <= captured:
-            continue
-        wait_s = (commit["next_capture_ns"] - now_ns()) / 1e9
-        if wait_s > 0 and stop.wait(wait_s):
-            break
+    for tick, _ in clock.ticks(stop):
         ok, image = capture.read()
         if not ok and args.loop:
             capture.set(cv2.CAP_PROP_POS_FRAMES, 0)
@@ -76,7 +63,6 @@ def main(argv=None):
         bus.put(bus.keys.frame(args.camera), "frame", tick=tick, capture_ns=now_ns(), stage_s=0.0, camera=args.camera,
                 viewpoint=viewpoint, seed=0, resolution_px=[int(x) for x in dome.resolution[viewpoint]], **nobody,
                 image=data, image_encoding="jpeg", image_size_px=[image.shape[1], image.shape[0]])
-        captured = tick
     bus.close()
 
 

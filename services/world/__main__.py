@@ -1,14 +1,13 @@
 """The world: captures each tick at the committed camera positions and publishes one frame per
 camera (and, in simulation, the truth), then waits for the next commit and the clock's slot."""
 
-import queue
 import time
 
 import numpy as np
 
 from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.errors import InputError
-from maopose.plumbing.node import parser, scene_frame, world_of
+from maopose.plumbing.node import CommitClock, parser, scene_frame, world_of
 from maopose.plumbing.settings import env
 from maopose.world.video import video_frames
 
@@ -52,28 +51,17 @@ def main(argv=None):
         images = RenderedImages(args.seed, image_size(args.image_size), world)
     bus = Bus("world", 0, args, tx_queue=min(args.cameras + 4, 16))  # each tick: the truth, a frame per camera
     stop = stop_event()
-    commits = queue.Queue()
-    bus.subscribe(bus.keys.commit, "commit", lambda key, commit: commits.put(commit))
+    clock = CommitClock(bus)
     bus.announce()
     bus.log.info("scene %s seed %d: %d people, %d frames; waiting for commits", args.scene, args.seed,
                  world.people.joints_cm.shape[1], world.frames)
-    captured, where = -1, []
     # a coordinator that (re)starts asks where the run is, and resumes from there
-    bus.queryable(bus.keys.world_state, lambda request, respond: respond({"tick": captured, "targets": where}),
+    state = {"tick": -1, "targets": []}
+    bus.queryable(bus.keys.world_state, lambda request, respond: respond(dict(state)),
                   request_kind="state_request", reply_kind="world_state")
-    while not stop.is_set():
-        try:
-            commit = commits.get(timeout=0.1)
-        except queue.Empty:
-            continue
-        tick = commit["tick"] + 1
-        if commit["last"] or tick <= captured:  # the end, or a commit repeated for a tick already taken
-            continue
-        wait_s = (commit["next_capture_ns"] - now_ns()) / 1e9
-        if wait_s > 0 and stop.wait(wait_s):
-            break
+    for tick, commit in clock.ticks(stop):
         capture(bus, world, exposures, tick, np.asarray(commit["targets"]), world.frames, images)
-        captured, where = tick, [int(v) for v in commit["targets"]]
+        state.update(tick=tick, targets=[int(v) for v in commit["targets"]])
     bus.close()
 
 

@@ -20,22 +20,33 @@ def mpjpe_mm(estimate_cm, truth_cm, valid):
     return float(np.nanmean(err)) if np.isfinite(err).any() else float("nan")
 
 
+def mean_joint_distance(a, b, mask=None):
+    """(len(a), len(b)) mean distance between poses a (M, J, k) and b (P, J, k) over the joints both
+    have (and `mask` (P, J) allows of b's); inf where they share none."""
+    d = np.linalg.norm(a[:, None] - b[None], axis=-1)                              # (M, P, J)
+    both = np.isfinite(d) if mask is None else np.isfinite(d) & mask[None]
+    return np.where(both.any(-1), np.where(both, d, 0.0).sum(-1) / np.maximum(both.sum(-1), 1), np.inf)
+
+
+def assign(cost, max_cost=np.inf):
+    """(rows, cols) of the Hungarian assignment on `cost` (M, P), leaving out the pairs that cost
+    more than `max_cost` or are impossible (inf)."""
+    from scipy.optimize import linear_sum_assignment  # here: only people of unknown identity need it
+
+    rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e9))
+    keep = np.isfinite(cost[rows, cols]) & (cost[rows, cols] <= max_cost)
+    return rows[keep], cols[keep]
+
+
 def match_people(estimate_cm, truth_cm, valid):
     """Estimated people (M, J, 3) of unknown identity in the truth's order (P, J, 3), NaN for a
     truth person no estimate matches: the Hungarian assignment on mean joint distance, as
     multi-person 3D benchmarks score a bottom-up estimator."""
-    from scipy.optimize import linear_sum_assignment  # here: only a CNN backbone's ticks need it
-
     out = np.full(truth_cm.shape, np.nan)
     if len(estimate_cm) == 0 or len(truth_cm) == 0:
         return out
-    d = np.linalg.norm(estimate_cm[:, None] - truth_cm[None], axis=-1)             # (M, P, J)
-    both = np.isfinite(d) & valid[None]
-    cost = np.where(both, d, 0.0).sum(-1) / np.maximum(both.sum(-1), 1)
-    cost = np.where(both.any(-1), cost, 1e9)
-    rows, cols = linear_sum_assignment(cost)
-    keep = cost[rows, cols] < 1e9
-    out[cols[keep]] = estimate_cm[rows[keep]]
+    rows, cols = assign(mean_joint_distance(estimate_cm, truth_cm, valid))
+    out[cols] = estimate_cm[rows]
     return out
 
 

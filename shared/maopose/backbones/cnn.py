@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..metrics import mean_joint_distance
 from ..skeleton import INDEX
 from ..world import features
 from ..world.render import decode_jpeg
@@ -177,13 +178,6 @@ def unrotate(people, k, size_px):
     return out
 
 
-def _pose_distance(a, b):
-    """(len(a), len(b)) mean distance over the joints both have."""
-    d = np.linalg.norm(a[:, None, :, :2] - b[None, :, :, :2], axis=-1)
-    both = np.isfinite(d)
-    return np.where(both.any(-1), np.where(both, d, 0.0).sum(-1) / np.maximum(both.sum(-1), 1), np.inf)
-
-
 def choose_people(candidates, previous, scale_px):
     """One pose per person from the turns' poses: those of one person (close to each other) are
     compared by mean confidence less their distance to the camera's previous frame (in image
@@ -193,9 +187,9 @@ def choose_people(candidates, previous, scale_px):
         return pool
     score = np.nanmean(np.where(pool[..., 2] > 0, pool[..., 2], np.nan), -1)
     if previous is not None and len(previous):
-        score = score - np.nan_to_num(_pose_distance(pool, previous).min(1) / scale_px, posinf=1.0)
+        score = score - np.nan_to_num(mean_joint_distance(pool[..., :2], previous[..., :2]).min(1) / scale_px, posinf=1.0)
     order = np.argsort(-np.nan_to_num(score, nan=-np.inf))
-    close = _pose_distance(pool, pool) < SAME_PERSON_PX * scale_px
+    close = mean_joint_distance(pool[..., :2], pool[..., :2]) < SAME_PERSON_PX * scale_px
     kept, taken = [], np.zeros(len(pool), bool)
     for i in order:  # best first; a pose close to one kept is that person's, not another's
         if not taken[i]:

@@ -6,8 +6,8 @@ estimator is scored), so that the evaluation's fusion by identity runs on them. 
 associates them across views by epipolar geometry (fusion/association.py)."""
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from ..metrics import assign, mean_joint_distance
 from ..world.render import Camera, Renderer, encode_jpeg
 
 MATCH_PX = 120.0   # at 1080 lines: a detection further than this from every true person is nobody
@@ -35,13 +35,7 @@ class PixelDetections:
             people = inferred.people
             if len(people) == 0 or P == 0:
                 continue
-            d = np.linalg.norm(people[:, None, :, :2] - uv_px[v][None], axis=-1)           # (n, P, J)
-            both = np.isfinite(d) & valid[None]
-            cost = np.where(both, d, 0.0).sum(-1) / np.maximum(both.sum(-1), 1)
-            cost = np.where(both.any(-1), cost, np.inf)
-            rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e9))
             scale = world.dome.resolution[vps[v]][1] / 1080.0
-            for r, c in zip(rows, cols):
-                if cost[r, c] <= MATCH_PX * scale:
-                    out[v, c] = people[r]
+            rows, cols = assign(mean_joint_distance(people[..., :2], uv_px[v], valid), MATCH_PX * scale)
+            out[v, cols] = people[rows]
         return out

@@ -67,7 +67,6 @@ def targets(keypoints_px, present, size_px):
         heat[:K18] = g.max(0)
     heat[K18] = 1.0 - heat[:K18].max(0)
     paf = np.zeros((38, H, W), np.float32)
-    count = np.zeros((len(LIMBS), H, W), np.float32)
     a, b = pts[:, LIMBS[:, 0]], pts[:, LIMBS[:, 1]]                                     # (P, L, 2)
     limb_ok = ok[:, LIMBS[:, 0]] & ok[:, LIMBS[:, 1]]
     vec = b - a

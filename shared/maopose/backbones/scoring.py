@@ -3,7 +3,8 @@ joints of the people it found, the share of people found, and both by the camera
 by the person's height in pixels (the figures real backbones are judged by)."""
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
+
+from ..metrics import assign, mean_joint_distance
 
 ELEVATION_BINS_DEG = (-90, 15, 35, 55, 90)
 HEIGHT_BINS_PX = (0, 60, 100, 150, 10_000)
@@ -16,14 +17,9 @@ def match(view, people):
     present = view.in_image.sum(1) >= MIN_JOINTS
     if len(people) == 0 or not present.any():
         return []
-    w = view.image.shape[1]
-    d = np.linalg.norm(view.uv_px[None] - people[:, None, :, :2], axis=-1)         # (n, P, J)
-    shared = np.isfinite(d) & view.in_image[None]
-    cost = np.where(shared, d, 0.0).sum(-1) / np.maximum(shared.sum(-1), 1)
-    cost = np.where(shared.any(-1), cost, np.inf)
-    cost = np.where(np.isfinite(cost) & present[None], cost, 1e6)
-    rows, cols = linear_sum_assignment(cost)
-    return [(c, people[r]) for r, c in zip(rows, cols) if cost[r, c] <= MATCH_PX * w / 456]
+    cost = np.where(present[None], mean_joint_distance(people[..., :2], view.uv_px, view.in_image), np.inf)
+    rows, cols = assign(cost, MATCH_PX * view.image.shape[1] / 456)
+    return [(c, people[r]) for r, c in zip(rows, cols)]
 
 
 def score(views, detections):

@@ -1,14 +1,17 @@
 """What the services share besides the bus: the scene flags (as `maopose eval` takes them) and the
-world they describe, and the mapping from an endless tick count to the scene's frames."""
+world they describe, the mapping from an endless tick count to the scene's frames, and the clock a
+frame source (the world, a real camera) captures by."""
+
+import queue
 
 import numpy as np
 
 from .. import dome as dome_mod
-from .bus import service_parser
 from ..fusion import TRIANGULATION_METHODS
-from .settings import add_scene_flags, env
 from ..world.detector import DetectorConfig
 from ..world.video import calibration_for
+from .bus import now_ns, service_parser
+from .settings import add_scene_flags, env
 
 DEFAULT_SCENE_FRAMES = 200
 
@@ -63,3 +66,30 @@ def scene_frame(tick, frames):
     period = 2 * (frames - 1)
     k = int(tick) % period
     return int(np.where(k < frames, k, period - k))
+
+
+class CommitClock:
+    """The ticks a frame source captures: each commit's next tick, once, at the clock slot the
+    commit names. Subscribed when made, so make it before the source announces itself: a commit
+    sent as the coordinator sees the source appear is not missed."""
+
+    def __init__(self, bus):
+        self._commits = queue.Queue()
+        bus.subscribe(bus.keys.commit, "commit", lambda key, commit: self._commits.put(commit))
+        self.captured = -1   # the last tick captured
+
+    def ticks(self, stop):
+        """(tick, commit) of every tick due, once its slot has come; ends on a stop."""
+        while not stop.is_set():
+            try:
+                commit = self._commits.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            tick = commit["tick"] + 1
+            if commit["last"] or tick <= self.captured:  # the end, or a commit repeated for a tick already taken
+                continue
+            wait_s = (commit["next_capture_ns"] - now_ns()) / 1e9
+            if wait_s > 0 and stop.wait(wait_s):
+                return
+            yield tick, commit
+            self.captured = tick
