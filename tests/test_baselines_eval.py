@@ -80,7 +80,7 @@ def test_a_given_rig_holds_its_viewpoints(short_world):
 
 
 def test_unknown_policy_is_refused_before_any_work():
-    with pytest.raises(InputError, match="random, anglespread, greedy, greedy-expected, fixed"):
+    with pytest.raises(InputError, match="random, anglespread, greedy, greedy-expected, greedy-lagged, fixed, best-static"):
         evaluate(EvalSettings(policies=("random", "smart")))
 
 
@@ -101,7 +101,7 @@ def test_eval_command_writes_json_markdown_and_plot(tmp_path):
     assert doc["settings"]["scene"] == "haggling" and doc["settings"]["cameras"] == [4, 5]
     detector = doc["settings"]["detector"]
     assert detector["hidden_sigma_px"] == 60 and detector["hidden_confidence"] == [0.3, 0.9]
-    assert detector["hidden_miss_prob"] == DetectorConfig().hidden_miss_prob
+    assert detector["hidden_miss_prob"] == DetectorConfig.fitted().hidden_miss_prob   # the rest as fitted
     assert len(doc["results"]) == 4
     row = doc["results"][0]
     assert set(row) >= {"policy", "cameras", "mpjpe_mm", "camdist_cm"}
@@ -130,7 +130,10 @@ def test_eval_on_real_panoptic_frames(poses_dir, tmp_path):
     (["eval", "--dome", "huge"], "WxH"),
     (["eval", "--frames", "many"], "invalid int"),
     (["eval", "--detector", "hidden_sigma=5", "--frames", "2"], "expected KEY=VALUE with KEY one of"),
-    (["eval", "--detector", "hidden_confidence=0.3", "--frames", "2"], "expected LO:HI"),
+    (["eval", "--detector", "hidden_confidence=0.3", "--frames", "2"], "expected 2 numbers >= 0 as A:B:..."),
+    (["fit-detector", "--seeds", "1", "--ticks", "0", "--out", "/tmp/maopose-fit.json"], "expected at least 1 each"),
+    (["fit-detector", "--seeds", "1", "--ticks", "1", "--out", "/tmp/maopose-fit.json"], "are too few to fit"),
+    (["fit-detector", "--backend", "sim", "--out", "/tmp/maopose-fit.json"], "fit-detector --backend sim"),
     (["eval", "--detector", "outlier_prob=-1", "--frames", "2"], "expected one number >= 0"),
     (["up", "--policy", "greedy", "--onboard-backbone"], "--onboard-backbone: policy greedy plans in the coordinator"),
     (["report", "--models", "/nonexistent/models"], "--models /nonexistent/models: not a directory"),
@@ -145,3 +148,35 @@ def test_bad_input_is_one_line_and_exit_2(args, needle):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
+
+
+def test_the_best_static_rig_is_searched_on_other_seeds_and_never_moves(short_world):
+    from maopose.baselines import BestStaticPlanner, FixedPlanner, best_static_rig
+
+    rig = best_static_rig(short_world, 4, seeds=(1000,), frames=12, every=4)
+    assert len(set(rig.tolist())) == 4
+    # on the seed it was searched on, it does at least as well as the usual rig
+    searched = make_world(EvalSettings(scene="mafia", frames=12), seed=1000, dome=short_world.dome)
+    fixed = run_episode(searched, FixedPlanner(), 4, seed=0).mpjpe_mm[::4].mean()
+    planner = BestStaticPlanner()
+    planner.rig = rig
+    planner.reset = lambda world, n, rng: None   # the rig found above, not a search of its own
+    best = run_episode(searched, planner, 4, seed=0)
+    assert (best.viewpoints == rig).all() and best.camdist_cm.max() == 0
+    assert best.mpjpe_mm[::4].mean() <= 1.02 * fixed
+    from maopose.world.simulation import World
+    nameless = World(short_world.people, short_world.dome, 0)
+    with pytest.raises(InputError, match="best-static"):
+        BestStaticPlanner().reset(nameless, 4, np.random.default_rng(0))
+
+
+def test_the_frame_late_oracle_plans_on_the_last_frame(short_world):
+    from maopose.baselines import ExpectedGreedyPlanner, LaggedGreedyPlanner
+    from maopose.fusion.reconstruct import FusionConfig, Reconstructor
+
+    lagged, expected = LaggedGreedyPlanner(draws=2), ExpectedGreedyPlanner(draws=2)
+    for planner in (lagged, expected):
+        planner.reset(short_world, 4, np.random.default_rng(0))
+    recon = Reconstructor(FusionConfig(), short_world.people.fps)
+    np.testing.assert_array_equal(lagged.select(6, None, recon), expected.select(5, None, recon))
+    assert not np.array_equal(lagged.select(6, None, recon), expected.select(6, None, recon))

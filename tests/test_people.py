@@ -65,6 +65,33 @@ def test_scene_time_does_not_depend_on_fps():
     assert diff[..., 2, [0, 2]].max() < 0.5 and diff.max() < 5.0
 
 
+@pytest.mark.parametrize("scene", ["ultimatum", "walk", "mingle"])
+def test_nobody_walks_through_another_and_the_rate_still_changes_nothing(scene):
+    from maopose.world.scenes import PERSONAL_SPACE_CM
+    pelvis = INDEX["body_center"]
+    ten = make_people(scene, 301, fps=10, seed=2)
+    floor = ten.joints_cm[:, :, pelvis][..., [0, 2]]
+    apart = np.linalg.norm(floor[:, :, None] - floor[:, None], axis=-1)
+    apart[:, np.arange(ten.count), np.arange(ten.count)] = np.inf
+    assert apart.min() > PERSONAL_SPACE_CM - 5          # the relaxation leaves a few cm at worst
+    steps = np.linalg.norm(np.diff(floor, axis=0), axis=-1) * 10     # cm/s
+    assert steps.max() < 450                            # they step around each other: no jumps
+    two = make_people(scene, 61, fps=2, seed=2)
+    diff = np.abs(ten.joints_cm[::5, :, pelvis] - two.joints_cm[:, :, pelvis])[..., [0, 2]]
+    assert diff.max() < 2.0
+
+
+def test_mingling_groups_form_and_part_and_the_crowd_size_is_drawn_per_seed():
+    from maopose.world.scenes import CROWD_SIZES
+    sizes = {make_people("mingle", 2, seed=s).count for s in range(12)}
+    assert len(sizes) >= 3 and min(sizes) >= CROWD_SIZES[0] and max(sizes) < CROWD_SIZES[1]
+    assert make_people("mingle", 2, people=4, seed=0).count == 4
+    people = make_people("mingle", 600, seed=1)
+    floor = people.joints_cm[:, :, INDEX["body_center"]][..., [0, 2]]
+    span = np.linalg.norm(floor - floor[:1], axis=-1).max(0)
+    assert (span > 100).sum() >= people.count // 2      # most of them walk to another group within 60 s
+
+
 def test_people_override_and_bad_scene():
     assert make_people("mafia", 5, people=11).count == 11
     with pytest.raises(InputError, match="mafia, ultimatum"):

@@ -42,11 +42,12 @@ def test_consensus_tells_later_agents_the_earlier_plans(hd_dome):
 
 
 def test_rewards():
-    assert rewards.tau_dis(0.0) == 0 and rewards.tau_dis(4.9) == 0
-    d = np.array([10.0, 50, 100, 150, 300])
-    t = rewards.tau_dis(d)
-    assert np.all(np.diff(t) > 0) and t[2] == pytest.approx(0.5) and t[-1] > 0.99
-    assert rewards.movement_penalty(300.0) == pytest.approx(-0.2, abs=1e-6)
+    spacing = 125.0   # the HD dome's: a move to a neighbour costs little, across two half, three nearly all
+    assert rewards.tau_dis(0.0, spacing) == 0 and rewards.tau_dis(4.9, spacing) == 0
+    d = np.array([10.0, 125, 250, 375, 600])
+    t = rewards.tau_dis(d, spacing)
+    assert np.all(np.diff(t) > 0) and t[1] < 0.05 and t[2] == pytest.approx(0.5) and t[3] > 0.95
+    assert rewards.movement_penalty(900.0, spacing) == pytest.approx(-0.2, abs=1e-6)
     assert rewards.shared_reward("supervised", 0.3, np.array(100.0)) == pytest.approx(0.5)
     assert rewards.shared_reward("visibility", 0.3, 100.0) == 0.3
 
@@ -382,11 +383,11 @@ def test_training_sees_and_records_the_detector_it_is_given(tmp_path):
     from maopose.train.reinforce import make_env
     from maopose.world.detector import DetectorConfig
 
-    args = _tiny(tmp_path, detector="error_hold_ticks=4", iterations=1)
+    args = _tiny(tmp_path, detector="error_hold_px=40", iterations=1)
     env = make_env(args, [1000], dome_mod.from_spec("hd"), 6)
-    assert env.worlds[0].detector == DetectorConfig(error_hold_ticks=4)
+    assert env.worlds[0].detector == DetectorConfig.from_overrides("error_hold_px=40")
     train(args)
-    assert torch.load(tmp_path / "m.pt", weights_only=False)["meta"]["detector"]["error_hold_ticks"] == 4
+    assert torch.load(tmp_path / "m.pt", weights_only=False)["meta"]["detector"]["error_hold_px"] == 40
     write_model_card(tmp_path / "m.pt", {}, "RESULTS.md")
     assert "mistakes held 4 ticks on a viewpoint" in (tmp_path / "m.md").read_text()
 
@@ -469,6 +470,6 @@ def test_report_writes_results_and_model_cards(tmp_path):
     assert "training on this project" in card and "the run stopped after" in card and "| mafia |" in card
     from maopose.world.detector import DetectorConfig
     recorded = torch.load(models / "maopose-5cam.pt", map_location="cpu", weights_only=False)["meta"]["detector"]
-    assert recorded == DetectorConfig().as_dict()
-    assert f"the rest {DetectorConfig().hidden_sigma_px:g} px σ off" in card
+    assert recorded == DetectorConfig.from_overrides("").as_dict()   # the fitted default
+    assert f"the rest {recorded['hidden_sigma_px']:g} px σ off" in card
     assert (tmp_path / "plots" / "haggling-5cam.png").exists()

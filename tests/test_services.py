@@ -54,7 +54,7 @@ def test_distributed_run_has_the_paths_and_mpjpe_of_maopose_eval(policy, frames)
 def test_parity_holds_with_every_camera_in_one_backbone_and_one_agent_process_as_zenoh_clients():
     options = parity_options(SHIPPED, 12)
     options.cameras_per_backbone, options.agents_per_process, options.zenoh_mode = 5, 5, "client"
-    options.detector = "error_hold_ticks=3"  # the backbones and maopose eval draw the same held mistakes
+    options.detector = "error_hold_px=40"  # the backbones and maopose eval draw the same held mistakes
     summary, stack = run(options)
     assert {"backbone-0-4", "agent-0-4"} <= set(stack.procs)
     assert not any(n in stack.procs for n in ("backbone-1", "agent-1"))
@@ -395,7 +395,7 @@ def test_the_default_policy_is_the_shipped_checkpoint_only_where_its_features_fi
     (["--policy", "maopose=models/missing.pt"], "checkpoint not found"),
     (["--policy", "maopose=models/maopose-5cam.pt", "--cameras", "4"], "trained for 5 cameras"),
     (["--scene", "nowhere"], "--scene 'nowhere'"),
-    (["--detector", "error_hold_ticks=x"], "--detector 'error_hold_ticks=x'"),
+    (["--detector", "error_hold_px=x"], "--detector 'error_hold_px=x'"),
     (["--parity"], "--parity needs --frames"),
     (["--record", "/nonexistent/session.mcap"], "not a writable directory"),
     (["--agents-per-process", "0"], "--agents-per-process 0"),

@@ -5,7 +5,7 @@ import pytest
 from maopose.errors import InputError
 from maopose.skeleton import INDEX
 from maopose.world import features
-from maopose.world.detector import DetectorConfig, in_image, project
+from maopose.world.detector import JOINT_NOISE_SCALE, DetectorConfig, in_image, project
 from maopose.world.people import load_panoptic_poses
 from maopose.world.scenes import make_people
 from maopose.world.sight import occluded, point_segment_distance, segment_distance
@@ -113,22 +113,108 @@ def _kept(world, mask_of, ticks=12):
     return np.array(kept)
 
 
-def test_held_mistakes_last_on_a_viewpoint_and_change_joint_by_joint(hd_dome):
-    people = make_people("mafia", 12, seed=1)
+def test_mistakes_last_while_the_view_and_the_pose_last(hd_dome):
+    people = make_people("mafia", 12, seed=1)   # seated people: joints move a few px a tick
+
     def hidden(o):
         return o.in_view & ~o.seen
+
     def visible(o):
         return o.seen
-    fresh, held = (World(people, hd_dome, seed=0, detector=DetectorConfig(error_hold_ticks=h)) for h in (1, 10))
-    assert _kept(fresh, hidden).max() < 0.01
-    # A tenth of the joints draws new mistakes each tick (each at its own phase), never all at once;
-    # swapped people move their joints' offsets with the pose.
-    kept = _kept(held, hidden)
-    assert 0.75 < kept.min() and kept.max() < 0.97
-    # The few pixels of noise on visible joints stay fresh: only their confident mistakes stay put.
-    assert _kept(held, visible).max() < 0.15
-    with pytest.raises(InputError, match="error_hold_ticks=x"):
-        DetectorConfig.from_overrides("error_hold_ticks=x")
+
+    def world(**changes):
+        return World(people, hd_dome, seed=0, detector=DetectorConfig(**changes))
+
+    assert _kept(world(error_hold_px=0), hidden).max() < 0.01          # fresh each tick
+    # held in cells of the image: a joint that stays in its cell keeps its mistake, one that moves
+    # out of it draws a new one (each joint's grid at its own offset: never all at once)
+    kept = _kept(world(error_hold_px=40), hidden)
+    assert 0.6 < kept.min() and kept.max() < 0.99
+    # a pose that lasts keeps its mistakes (but for swapped people, whose offsets move with the pose)
+    assert _kept(world(error_hold_px=1e6), hidden).min() > 0.95
+    assert _kept(world(error_hold_px=1e6, swap_prob=0.0), hidden).min() > 0.999
+    # the small noise on visible joints stays fresh unless a share of it is held too
+    assert _kept(world(error_hold_px=1e6), visible).max() < 0.15
+    assert _kept(world(error_hold_px=1e6, noise_hold=1.0, noise_hold_px=1e6, swap_prob=0.0), visible).min() > 0.999
+    # another viewpoint of the same joint draws its own mistakes
+    o = world(error_hold_px=1e6).observe(0)
+    offsets = o.detections[..., :2] - o.uv_px
+    both = hidden(o)[3] & hidden(o)[4] & np.isfinite(offsets[3, ..., 0]) & np.isfinite(offsets[4, ..., 0])
+    assert not np.allclose(offsets[3][both], offsets[4][both])
+    with pytest.raises(InputError, match="error_hold_px=x"):
+        DetectorConfig.from_overrides("error_hold_px=x")
+
+
+def test_view_geometry_elevation_and_facing(hd_dome):
+    from maopose.world.detector import view_geometry
+    people = make_people("mafia", 1, people=1, seed=0)
+    joints, valid = people.joints_cm[0], people.valid[0]
+    centre = joints.mean(1)[0]
+    left = joints[0, INDEX["l_shoulder"]] - joints[0, INDEX["r_shoulder"]]
+    up = np.array([0.0, -1.0, 0.0])
+    forward = np.cross(left, up)
+    forward /= np.linalg.norm(forward)
+    cameras = np.stack([centre + 300 * forward, centre - 300 * forward, centre + 300 * up + 1e-3 * forward,
+                        centre + 300 * (forward + up) / np.sqrt(2)])
+    elevation, facing = view_geometry(joints, valid, cameras)
+    np.testing.assert_allclose(elevation[:, 0], [0, 0, 90, 45], atol=1.5)
+    np.testing.assert_allclose(facing[[0, 1, 3], 0], [1, -1, 1], atol=0.02)
+
+
+def test_view_effects_scale_the_errors_where_the_config_says(hd_dome):
+    """A detector twice as noisy from above: the visible joints' errors at high elevation are about
+    twice those at eye level; with flat tables they are alike."""
+    people = make_people("haggling", 10, seed=2)
+
+    def median_error(config, lo, hi):
+        world = World(people, hd_dome, seed=1, detector=config)
+        errors = []
+        for t in range(10):
+            o = world.observe(t)
+            elevation, _ = world.geometry(t, np.arange(hd_dome.size))
+            d = np.linalg.norm(o.detections[..., :2] - o.uv_px, axis=-1) / JOINT_NOISE_SCALE
+            band = ((elevation >= lo) & (elevation < hi))[..., None] & o.seen & np.isfinite(d)
+            errors.append(d[band])
+        return np.median(np.concatenate(errors))
+
+    flat = DetectorConfig(outlier_prob=0.0, swap_prob=0.0)
+    steep = DetectorConfig(outlier_prob=0.0, swap_prob=0.0, sigma_by_elevation=(1, 1, 1, 2, 2))
+    assert 0.8 < median_error(flat, 50, 90) / median_error(flat, -10, 20) < 1.25
+    assert 1.6 < median_error(steep, 50, 90) / median_error(steep, -10, 20) < 2.4
+
+
+def test_the_fitted_detector_is_the_default_and_a_bad_one_is_refused(tmp_path):
+    from maopose.world.detector import FITTED, default_detector
+    assert FITTED.exists() and default_detector() == DetectorConfig.fitted()
+    assert DetectorConfig.from_overrides("") == DetectorConfig.fitted()
+    assert DetectorConfig.from_overrides("error_hold_px=5").error_hold_px == 5
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"config": {"no_such_key": 1}}')
+    with pytest.raises(InputError, match="not a fitted detector config"):
+        DetectorConfig.fitted(bad)
+    with pytest.raises(InputError, match="expected 5 numbers"):
+        DetectorConfig.from_overrides("sigma_by_elevation=1:2")
+
+
+def test_fitting_recovers_a_known_detector(hd_dome):
+    """fit() on what a known detector model reports recovers its noise, mistake rate and the steep
+    elevation effect (the CNN's fit, `maopose fit-detector`, is the same code on the CNN's output)."""
+    from maopose.backbones import fit_detector as fd
+    # mistakes far enough off to tell from the noise (the fit counts those beyond four sigmas)
+    truth = DetectorConfig(visible_sigma_px=14.0, outlier_prob=0.06, outlier_px=(100.0, 200.0), swap_prob=0.05,
+                           sigma_by_elevation=(1.0, 1.0, 1.0, 1.5, 2.0))
+    observed = [fd.observe(c, fd.model_detections(truth, c))
+                for c, _ in fd.captures(hd_dome, ("mafia", "haggling"), (3000,), (0, 25, 50))]
+    fitted = fd.fit(fd.concat(observed))
+    eye_level = fitted.visible_sigma_px * fitted.sigma_by_elevation[1]
+    assert abs(eye_level - 14.0) < 1.5
+    assert abs(fitted.outlier_prob - 0.06) < 0.015
+    assert 90 < fitted.outlier_px[0] and fitted.outlier_px[1] < 210
+    assert abs(fitted.swap_prob - 0.05) < 0.02
+    # the effect from above is found (flattened a little by binning to the nearest knot)
+    assert fitted.sigma_by_elevation[4] / fitted.sigma_by_elevation[1] > 1.4
+    assert fitted.sigma_by_elevation[3] / fitted.sigma_by_elevation[1] > 1.2
+    assert max(fitted.sigma_by_facing) / min(fitted.sigma_by_facing) < 1.1   # and none where there is none
 
 
 def test_feature_maps_have_the_declared_shape_and_peaks(hd_dome):
@@ -145,7 +231,7 @@ def test_feature_maps_have_the_declared_shape_and_peaks(hd_dome):
     assert f[:, -2].max() > 0 and f[:, -1].max() > 0  # skeleton and occlusion cue drawn
 
 
-@pytest.mark.parametrize("detector", [DetectorConfig(), DetectorConfig(error_hold_ticks=4)])
+@pytest.mark.parametrize("detector", [DetectorConfig(), None])   # None: the fitted default
 def test_sim_backbone_sees_what_the_world_sees(hd_dome, detector):
     from maopose.backbones import make_backend
     people = make_people("mafia", 30, people=5, seed=3)
@@ -155,8 +241,10 @@ def test_sim_backbone_sees_what_the_world_sees(hd_dome, detector):
 
     def frames_of(tick):
         uv, depth, in_view, seen = world.capture(tick, viewpoints)
+        elevation, facing = world.geometry(tick, viewpoints)
         return [dict(tick=tick, camera=c, viewpoint=vp, seed=4, resolution_px=list(hd_dome.resolution[vp]),
-                     uv_px=uv[c], depth_cm=depth[c], in_view=in_view[c], seen=seen[c], valid=people.valid[tick])
+                     uv_px=uv[c], depth_cm=depth[c], in_view=in_view[c], seen=seen[c], valid=people.valid[tick],
+                     elevation_deg=elevation[c], facing_cos=facing[c])
                 for c, vp in enumerate(viewpoints)]
 
     frames = frames_of(5)

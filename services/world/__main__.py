@@ -6,6 +6,7 @@ import time
 import numpy as np
 
 from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
+from maopose.skeleton import J
 from maopose.errors import InputError
 from maopose.plumbing.node import CommitClock, parser, scene_frame, world_of
 from maopose.plumbing.settings import env
@@ -23,16 +24,16 @@ class Exposures:
 
     def __init__(self, world):
         self.world = world
-        bytes_per_view = world.people.joints_cm[0].size // 3 * (2 * 8 + 8 + 1 + 1)  # uv, depth, two masks
+        bytes_per_view = world.people.joints_cm[0].size // 3 * (2 * 8 + 8 + 1 + 1 + 16 / J)  # uv, depth, masks, geometry
         self.table = None
         if bytes_per_view * world.dome.size * world.frames <= PRECOMPUTE_MAX_BYTES:
             everyone = np.arange(world.dome.size)
-            per_frame = [world.capture(f, everyone) for f in range(world.frames)]
+            per_frame = [(*world.capture(f, everyone), *world.geometry(f, everyone)) for f in range(world.frames)]
             self.table = [np.stack(arrays) for arrays in zip(*per_frame)]
 
     def __call__(self, frame, viewpoints):
         if self.table is None:
-            return self.world.capture(frame, viewpoints)
+            return (*self.world.capture(frame, viewpoints), *self.world.geometry(frame, viewpoints))
         return tuple(a[frame, viewpoints] for a in self.table)
 
 
@@ -96,7 +97,7 @@ def capture(bus, world, exposures, tick, viewpoints, frames, images=None):
     included, is the `capture` stage)."""
     start = time.perf_counter()
     frame = scene_frame(tick, frames)
-    uv, depth, in_view, seen = exposures(frame, viewpoints)
+    uv, depth, in_view, seen, elevation, facing = exposures(frame, viewpoints)
     joints, valid = world.truth(frame)
     pictures = [{}] * len(viewpoints)
     if images is not None:
@@ -115,7 +116,8 @@ def capture(bus, world, exposures, tick, viewpoints, frames, images=None):
         bus.put(bus.keys.frame(camera), "frame", **header, camera=camera, viewpoint=int(vp), seed=world.seed,
                 resolution_px=[int(x) for x in world.dome.resolution[vp]],
                 uv_px=np.where(in_view[camera, ..., None], uv[camera], 0.0), depth_cm=depth[camera],
-                in_view=in_view[camera], seen=seen[camera], valid=valid, **pictures[camera])
+                in_view=in_view[camera], seen=seen[camera], valid=valid, elevation_deg=elevation[camera],
+                facing_cos=facing[camera], **pictures[camera])
     bus.put(bus.keys.truth, "truth", **header, joints_cm=np.where(valid[..., None], joints, 0.0), valid=valid)
 
 

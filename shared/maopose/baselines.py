@@ -150,6 +150,21 @@ class ExpectedGreedyPlanner(GreedyPlanner):
         return self.others
 
 
+def set_errors(cams, xy, w, normals, truth, valid, memory, sets, outlier_px):
+    """The mean true error (mm) of each set of views (S, n) of one frame, averaged over the D draws
+    of its detections: xy (D, V, P*J, 2), w (D, V, P*J) and their normal matrices; the pipeline's
+    memory (P, J, 3) fills what a set does not triangulate (500 mm where nothing does)."""
+    P, J = truth.shape[:2]
+    total = 0.0
+    for x, wd, normal in zip(xy, w, normals):  # a handful of draws, each vectorised over the sets
+        Xn, _ = solve_views(cams.P[sets], x[sets], wd[sets], cams.focal_px[sets], outlier_px=outlier_px,
+                            normal=normal[sets])
+        X = (Xn * cams.scale_cm + cams.center_cm).reshape(len(sets), P, J, 3)
+        X = np.where(np.isfinite(X), X, memory)
+        total = total + np.nanmean(joint_errors_mm(X, truth, valid).reshape(len(sets), -1), axis=1)
+    return total / len(xy)
+
+
 def greedy_views(cams, xy, w, truth, valid, memory, n, outlier_px, rng):
     """Greedy's choice of n views of one frame: cams for every viewpoint, xy (D, V, P*J, 2) undistorted
     and w (D, V, P*J) weights of what each sees in each of D draws of the detections (a set's error
@@ -161,14 +176,7 @@ def greedy_views(cams, xy, w, truth, valid, memory, n, outlier_px, rng):
     normals = [normal_matrices(cams.P, x, wd) for x, wd in zip(xy, w)]  # each view's share, summed per set
 
     def errors(sets):
-        total = 0.0
-        for x, wd, normal in zip(xy, w, normals):  # a handful of draws, each vectorised over the sets
-            Xn, _ = solve_views(cams.P[sets], x[sets], wd[sets], cams.focal_px[sets], outlier_px=outlier_px,
-                                normal=normal[sets])
-            X = (Xn * cams.scale_cm + cams.center_cm).reshape(len(sets), P, J, 3)
-            X = np.where(np.isfinite(X), X, memory)
-            total = total + np.nanmean(joint_errors_mm(X, truth, valid).reshape(len(sets), -1), axis=1)
-        return total / len(xy)
+        return set_errors(cams, xy, w, normals, truth, valid, memory, sets, outlier_px)
 
     i, j = np.triu_indices(V, 1)
     if len(i) > GREEDY_MAX_PAIRS:
@@ -183,8 +191,93 @@ def greedy_views(cams, xy, w, truth, valid, memory, n, outlier_px, rng):
     return np.array(chosen)
 
 
+class LaggedGreedyPlanner(ExpectedGreedyPlanner):
+    """The frame-late oracle: Greedy's search on the last frame's truth, each set scored on detector
+    draws of other seeds of the same world, never this frame's. What a planner could do that knew
+    where everyone was a frame ago and nothing of the detector's luck: Greedy's lead over it is
+    reading this frame's detections, which no camera can know before it moves."""
+    name = "greedy-lagged"
+
+    def __init__(self, draws=4):
+        super().__init__(draws)
+
+    def select(self, tick, previous, reconstructor):
+        return super().select(max(tick - 1, 0), previous, reconstructor)
+
+
+SEARCH_SEEDS = range(1000, 1004)   # the training seeds: a rig searched on them never sees the evaluated ones
+SEARCH_FRAMES = 120
+SEARCH_EVERY = 6                   # frames apart in the search (every 0.6 s at 10 fps)
+SEARCH_STARTS = 4
+_best_rigs = {}                    # (scene, people, cameras, dome, detector) -> rig: searched once a process
+
+
+class BestStaticPlanner(Planner):
+    """The best static rig a search finds for the scene: coordinate descent over the viewpoints (one
+    camera moved at a time to the viewpoint that lowers the mean true error most, until none does)
+    from the usual rig and random ones, on the scene's training seeds (never the evaluated seeds);
+    it then never moves. The bound of what placing cameras once, well, is worth."""
+    name = "best-static"
+
+    def reset(self, world, n_cameras, rng):
+        super().reset(world, n_cameras, rng)
+        if world.scene is None:
+            raise InputError("--policy best-static: the world has no scene name to search other seeds of")
+        key = (world.scene, world.people.count, n_cameras, world.dome.size, world.detector)
+        if key not in _best_rigs:
+            _best_rigs[key] = best_static_rig(world, n_cameras)
+        self.rig = _best_rigs[key]
+
+    def select(self, tick, previous, reconstructor):
+        return self.rig
+
+
+def best_static_rig(world, n_cameras, seeds=SEARCH_SEEDS, frames=SEARCH_FRAMES, every=SEARCH_EVERY):
+    """The rig (n_cameras viewpoints) of least mean true error over frames of the scene at `seeds`."""
+    from .fusion.reconstruct import FusionConfig
+    from .world.scenes import make_people
+
+    dome = world.dome
+    cams = Cameras.from_dome(dome, np.arange(dome.size))
+    outlier_px = FusionConfig().outlier_px
+    views = []   # per frame: (xy, w, normals, truth, valid) for every viewpoint
+    for seed in seeds:
+        other = World(make_people(world.scene, frames, world.people.fps, world.people.count, seed), dome, seed,
+                      world.detector, cache=False)
+        for t in range(0, frames, every):
+            points = other.observe(t).detections.reshape(dome.size, -1, 3)
+            w, _ = _weights(points, FusionConfig().min_confidence)
+            xy = undistort(points[..., :2], cams.K, cams.dist)
+            views.append((xy[None], w[None], [normal_matrices(cams.P, xy, w)], *other.truth(t)))
+
+    def errors(sets):
+        return sum(set_errors(cams, xy, w, normals, truth, valid, np.full(truth.shape, np.nan), sets, outlier_px)
+                   for xy, w, normals, truth, valid in views) / len(views)
+
+    rng = np.random.default_rng(0)
+    fixed = FixedPlanner()
+    fixed.reset(world, n_cameras, rng)
+    starts = [fixed.rig] + [rng.choice(dome.size, n_cameras, replace=False) for _ in range(SEARCH_STARTS - 1)]
+    best, best_error = None, np.inf
+    for rig in starts:
+        rig, error = np.array(rig), errors(np.array([rig]))[0]
+        improved = True
+        while improved:
+            improved = False
+            for i in range(n_cameras):
+                rest = np.setdiff1d(np.arange(dome.size), rig)
+                sets = np.tile(rig, (len(rest), 1))
+                sets[:, i] = rest
+                e = errors(sets)
+                if e.min() < error - 1e-6:
+                    rig, error, improved = sets[np.argmin(e)], float(e.min()), True
+        if error < best_error:
+            best, best_error = rig, error
+    return np.sort(best)
+
+
 BASELINES = {p.name: p for p in (RandomPlanner, AngleSpreadPlanner, GreedyPlanner, ExpectedGreedyPlanner,
-                                   FixedPlanner)}
+                                   LaggedGreedyPlanner, FixedPlanner, BestStaticPlanner)}
 
 
 def make_baseline(name):

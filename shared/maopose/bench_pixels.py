@@ -68,8 +68,9 @@ def _frames_of(views, dome, world=None):
                  "resolution_px": [int(x) for x in dome.resolution[vp]], "tick": tick}
         if world is not None:
             uv, depth, inside, seen = world.capture(tick, np.array([vp]))
+            elevation, facing = world.geometry(tick, np.array([vp]))
             frame.update(seed=world.seed, uv_px=uv[0], depth_cm=depth[0], in_view=inside[0], seen=seen[0],
-                         valid=world.truth(tick)[1])
+                         valid=world.truth(tick)[1], elevation_deg=elevation[0], facing_cos=facing[0])
         frames.append(frame)
     return frames
 

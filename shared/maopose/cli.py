@@ -114,6 +114,36 @@ def _cmd_export_backbone(args):
     return 0
 
 
+def _cmd_fit_detector(args):
+    from tqdm import tqdm
+
+    from .backbones import fit_detector, make_backend
+    from .dome import from_spec
+    from .train.args import command_line
+    from .world.detector import DetectorConfig
+
+    check_writable("--out", args.out)
+    if args.backend.partition("=")[0] == "sim":
+        raise InputError("fit-detector --backend sim: the detector model is what is fitted; expected a backbone "
+                         "that reads pixels, cnn[=PATH] or onnx=FILE")
+    backend = make_backend(args.backend)
+    dome = from_spec("hd", None)
+    with tqdm(total=len(fit_detector.FIT_SCENES) * args.seeds * args.ticks * 2 * dome.size, desc="views",
+              file=sys.stderr, disable=args.quiet or None) as bar:
+        config, report = fit_detector.run(backend, dome, seeds=args.seeds, ticks=args.ticks,
+                                          progress=lambda done, total: bar.update(done - bar.n))
+    fit_detector.write(args.out, config, report, {"backend": args.backend, "command": command_line()})
+    DetectorConfig.fitted(args.out)  # what was written loads
+    if args.json:
+        print(json.dumps({"config": config.as_dict(), **{k: report[k] for k in ("views", "people", "seconds",
+                                                                                "persistence")}}))
+    else:
+        print(f"fitted to {report['views']} views ({report['people']} people) in {report['seconds']:.0f} s: visible "
+              f"joints {config.visible_sigma_px} px sigma, {config.outlier_prob:.1%} confident mistakes, mistakes held "
+              f"{config.error_hold_px:g} px; wrote {args.out} and its .csv and .png")
+    return 0
+
+
 def _cmd_render_panoptic(args):
     from tqdm import tqdm
 
@@ -382,8 +412,8 @@ def build_parser():
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--seed-base", type=int, default=0, help="seeds used are N, N+1, ...")
     p.add_argument("--policy", action="append",
-                   help="random | anglespread | greedy | greedy-expected | fixed | fixed=V,V,... (a given rig's "
-                        "viewpoints) | maopose=PATH | actor=PATH (repeatable)")
+                   help="random | anglespread | greedy | greedy-expected | greedy-lagged | fixed | best-static | "
+                        "fixed=V,V,... (a given rig's viewpoints) | maopose=PATH | actor=PATH (repeatable)")
     p.add_argument("--triangulation", choices=TRIANGULATION_METHODS, default="dlt")
     p.add_argument("--backend", default="sim", help="the 2D backbone: sim (the detector model) | cnn[=PATH] | "
                    "onnx=FILE (on rendered images, or a panoptic-video scene's recorded ones)")
@@ -408,6 +438,16 @@ def build_parser():
     p.add_argument("--checkpoint", default=None, help="a maopose train-backbone checkpoint or the published "
                    "checkpoint_iter_370000.pth (default: the shipped models/backbone-small.pt)")
     p.set_defaults(func=_cmd_export_backbone)
+
+    p = sub.add_parser("fit-detector", help="fit the sim detector to a 2D backbone's errors on rendered views -> "
+                       "models/detector-fitted.json (the default detector) and its table and plot")
+    p.add_argument("--backend", default="cnn", help="the backbone fitted to: cnn[=PATH] | onnx=FILE")
+    p.add_argument("--seeds", type=int, default=2, help="scene seeds per scene (the backbone's training seeds)")
+    p.add_argument("--ticks", type=int, default=4, help="pairs of consecutive ticks per scene and seed")
+    p.add_argument("--out", default="models/detector-fitted.json")
+    p.add_argument("--json", action="store_true", help="print the fitted config and figures as JSON")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_fit_detector)
 
     p = sub.add_parser("render-panoptic", help="a Panoptic sequence folder of rendered HD video and its 3D poses "
                        "(for --scene panoptic-video:DIR)")

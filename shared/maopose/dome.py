@@ -119,6 +119,13 @@ class Dome:
         """Great-circle distance (cm) between viewpoints a and b on the dome's fitted sphere."""
         return self._arc_cm(np.linalg.norm(self.unit[a] - self.unit[b], axis=-1))
 
+    @property
+    def spacing_cm(self):
+        """The median distance from a viewpoint to its nearest neighbour (125 cm on the HD dome)."""
+        d = self.pairwise_geodesic_cm()
+        np.fill_diagonal(d, np.inf)
+        return float(np.median(d.min(1)))
+
     def pairwise_geodesic_cm(self):
         return self._arc_cm(np.linalg.norm(self.unit[:, None] - self.unit[None], axis=-1))
 

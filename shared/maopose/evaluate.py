@@ -11,7 +11,7 @@ from .fusion.reconstruct import FusionConfig, Reconstructor
 from .fusion.triangulation import Cameras
 from .metrics import camdist_cm, collisions, mpjpe_mm, visibility_reward
 from .policy.planner import make_planner
-from .world.detector import DetectorConfig
+from .world.detector import DetectorConfig, default_detector
 from .world.scenes import make_people, shift_floor
 from .world.simulation import World
 
@@ -65,7 +65,7 @@ class EvalSettings:
     dome: str = "hd"
     calibration: str = None
     policies: tuple = ("random", "anglespread", "greedy", "fixed")
-    detector: DetectorConfig = DetectorConfig()
+    detector: DetectorConfig = field(default_factory=default_detector)
     fusion: FusionConfig = FusionConfig()
     backend: str = "sim"    # the 2D backbone: sim (the detector model) or a pixel one (cnn[=PATH], onnx=FILE)
 
@@ -91,7 +91,8 @@ def make_world(settings, seed, dome=None, cache=True, shift_cm=0.0):
     people = make_people(settings.scene, settings.frames, settings.fps, settings.people, seed)
     if shift_cm:
         people = shift_floor(people, shift_cm, seed)
-    return World(people, dome, seed, settings.detector, cache, pixels=pixels_of(settings, dome, seed))
+    return World(people, dome, seed, settings.detector, cache, pixels=pixels_of(settings, dome, seed),
+                 scene=None if shift_cm else settings.scene)
 
 
 def pixels_of(settings, dome, seed):

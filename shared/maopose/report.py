@@ -183,8 +183,12 @@ def _runs_line(training):
 def _detector_line(detector):
     if detector is None:
         return "not recorded in the checkpoint"
-    hold = detector.get("error_hold_ticks", 1)
-    held = f"; mistakes held {hold} ticks on a viewpoint" if hold > 1 else ""
+    if detector.get("error_hold_ticks", 1) > 1:   # checkpoints trained before the fitted detector
+        held = f"; mistakes held {detector['error_hold_ticks']} ticks on a viewpoint"
+    elif detector.get("error_hold_px"):
+        held = f"; mistakes held until a joint moves {detector['error_hold_px']:g} px"
+    else:
+        held = ""
     return (f"simulated; hidden joints {detector['hidden_miss_prob']:.0%} missed, the rest {detector['hidden_sigma_px']:g} "
             f"px σ off; visible joints {detector['visible_sigma_px']:g} px σ{held} (all figures in the checkpoint)")
 

@@ -4,15 +4,15 @@ and occlusion), seeded by (world seed, tick, viewpoint) exactly as the in-proces
 import numpy as np
 
 from ..world import features
-from ..world.detector import DetectorConfig, detect
+from ..world.detector import detect
 from . import Backend, Inference
 
 
 class SimBackend(Backend):
     name = "sim"
 
-    def __init__(self, detector=DetectorConfig()):
-        self.detector = detector
+    def __init__(self, detector=None):
+        self.detector = detector  # None: the default (fitted) detector
 
     def feature_shape(self, resolution_px):
         return features.feature_shape(tuple(resolution_px)).as_tuple()
@@ -32,10 +32,21 @@ class SimBackend(Backend):
         resolution = np.array([f["resolution_px"] for f in frames], dtype=float)
         detections = detect(np.stack([f["uv_px"] for f in frames]), np.stack([f["seen"] for f in frames]),
                             np.stack([f["in_view"] for f in frames]), first["valid"], resolution, first["seed"],
-                            first["tick"], [f["viewpoint"] for f in frames], self.detector)
+                            first["tick"], [f["viewpoint"] for f in frames], self.detector, geometry_of(frames))
         feature = features.render(detections, np.stack([f["depth_cm"] for f in frames]),
                                   tuple(first["resolution_px"])).astype(features.WIRE_DTYPE)
         detected = np.isfinite(detections[..., 0]).any(-1)                            # (V, P)
         n_people = features.people_detected(detections)
         return [Inference(d[seen], np.flatnonzero(seen).astype(np.int32), len(seen), f, int(n))
                 for d, seen, f, n in zip(detections, detected, feature, n_people)]
+
+
+def geometry_of(frames):
+    """The frames' (elevation_deg, facing_cos), each (V, P), as the world publishes them: the
+    detector's errors depend on them, so a frame with people and without them cannot be detected."""
+    if any(f.get("elevation_deg") is None or f.get("facing_cos") is None for f in frames):
+        if len(frames[0]["valid"]) == 0:
+            return None
+        raise ValueError("a frame with people but no elevation_deg/facing_cos: the sim backbone needs the "
+                         "world's view geometry")
+    return np.stack([f["elevation_deg"] for f in frames]), np.stack([f["facing_cos"] for f in frames])

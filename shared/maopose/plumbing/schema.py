@@ -43,6 +43,9 @@ SPECS = {
               "uv_px": _array(F64, ("P", J, 2)), "depth_cm": _array(F64, ("P", J)),
               "in_view": _array(("bool",), ("P", J)), "seen": _array(("bool",), ("P", J)),
               "valid": _array(("bool",), ("P", J)),
+              # how the camera sees each person (detector.view_geometry): the sim backbone's errors
+              # depend on it; a real camera's frame carries none
+              "elevation_deg": optional(_array(F64, ("P",))), "facing_cos": optional(_array(F64, ("P",))),
               # the rendered image (world/render.py) or a camera's: encoded as image_encoding says
               # ("jpeg"), image_size_px (w, h); a frame of the sim backbone alone carries none
               "image": optional(BYTES), "image_encoding": optional(STR), "image_size_px": optional(INTS)},

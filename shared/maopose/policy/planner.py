@@ -92,7 +92,9 @@ class ActorPlanner(LearnedPlanner):
             obs = self.world.observe(tick, vps)
             return obs.detections, features.render(obs.detections, obs.depth_cm, self.resolution)
 
-        start = self.initial[:1] if previous is None else previous[:1]
+        # from a random first view each frame, as it was trained: starting from the previous frame's
+        # first view with the mode actions is a fixed point, and the rig would never move
+        start = self.rng.integers(0, self.dome.size, 1)
         with torch.no_grad():
             views, _, _, _ = choose_views(self.agents, self.dome, look, start, self.n, self.kappa, sample=False)
         return match_identities(self.dome, previous, views[0])

@@ -26,7 +26,7 @@ class Args:
     far (cm), so that no one rig fits every scene (0: scenes as generated)"""
     detector: str = ""
     """change the simulated detector of the training and validation scenes, KEY=VALUE,... as `maopose eval
-    --detector` (e.g. error_hold_ticks=10); the checkpoint records the detector it was trained on"""
+    --detector` (e.g. error_hold_px=80; default: the fitted one); the checkpoint records the detector it was trained on"""
     train_scenes: int = 12
     """training scenes (seeds 1000, 1001, ...)"""
     credit: str = "team"
@@ -56,8 +56,9 @@ class Args:
     """linear increase of the azimuth concentration per update"""
     kappa_el_rate: float = 5e-2
     """linear increase of the elevation concentration per update"""
-    kappa_max: float = 40.0
-    """concentrations stop increasing here"""
+    kappa_max: float = 15.0
+    """concentrations stop increasing here (at 40, actions that snap to the viewpoint a camera is at,
+    a fixed point, are nearly all late training tries)"""
     shared: bool = False
     """one network for all agents instead of one each"""
     prophet: bool = False

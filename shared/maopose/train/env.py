@@ -98,7 +98,7 @@ class BatchedEnv:
             reward = own if self.credit == "difference" else reward + own
         reward = reward + COLLISION_PENALTY * shared
         if self.movement:
-            reward = reward + movement_penalty(distance)
+            reward = reward + movement_penalty(distance, self.dome.spacing_cm)
         done = self.t >= self.frames - 1 or (
             self.episode_steps is not None and self.t - self.start >= self.episode_steps)
         info = {"mpjpe_mm": mpjpe, "q": q, "collisions": shared, "distance_cm": distance}

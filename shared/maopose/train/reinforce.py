@@ -66,7 +66,7 @@ def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=Fal
     worlds = [make_world(EvalSettings(scene=scenes[k % len(scenes)], frames=args.frames, fps=args.fps,
                                       people=people, detector=detector), seed=s, dome=dome, shift_cm=args.shift_cm)
               for k, s in enumerate(seeds)]
-    return BatchedEnv(worlds, args.cameras, seed=seeds[0], reward=reward, movement=movement,
+    return BatchedEnv(worlds, args.cameras, seed=[args.seed, seeds[0]], reward=reward, movement=movement,
                       episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene, credit=credit)
 
 

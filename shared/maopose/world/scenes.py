@@ -1,8 +1,11 @@
-"""Seeded procedural crowds on real body sizes: `mafia`, `ultimatum`, `haggling`, `walk`, `groups`.
+"""Seeded procedural crowds on real body sizes: `mafia`, `ultimatum`, `haggling`, `walk`, `groups`,
+`mingle`.
 
 Motion is written as smooth functions of continuous time (sums of a few sinusoids, walking phase from
 the distance travelled), so one scene sampled at 10, 2 or 1 fps shows the same people doing the same
-things. Everything is vectorised over (time, person).
+things. Everything is vectorised over (time, person). No one walks through another: at every instant
+people closer than PERSONAL_SPACE_CM are pushed apart (a function of that instant's positions alone,
+so the sampling rate still changes nothing).
 """
 
 import zlib
@@ -14,8 +17,11 @@ from ..errors import InputError
 from ..skeleton import INDEX, J
 from .people import People, body_sizes_cm, load_panoptic_poses
 
-SCENES = ("mafia", "ultimatum", "haggling", "walk", "groups")
-DEFAULT_PEOPLE = {"mafia": 7, "ultimatum": 7, "haggling": 3, "walk": 5, "groups": 7}
+SCENES = ("mafia", "ultimatum", "haggling", "walk", "groups", "mingle")
+# None: drawn per seed from CROWD_SIZES
+DEFAULT_PEOPLE = {"mafia": 7, "ultimatum": 7, "haggling": 3, "walk": 5, "groups": 7, "mingle": None}
+CROWD_SIZES = (4, 9)                 # a drawn crowd: this many people or more, fewer than the second
+PERSONAL_SPACE_CM = 55.0             # floor distance between two people's centres, at least
 SCENE_HELP = " | ".join(SCENES) + " | panoptic:DIR | panoptic-video:DIR"  # what --scene takes, for every command's help
 UP = np.array([0.0, -1.0, 0.0])  # Panoptic: y points down, the floor is y = 0
 
@@ -31,12 +37,25 @@ def make_people(scene, frames, fps=10.0, people=None, seed=0):
         return real
     if scene not in SCENES:
         raise InputError(f"--scene {scene!r}: expected one of {', '.join(SCENES)} or panoptic:DIR")
-    n = DEFAULT_PEOPLE[scene] if people is None else people
+    rng = np.random.default_rng([seed, zlib.crc32(scene.encode())])
+    n = people if people is not None else DEFAULT_PEOPLE[scene]
+    if n is None:   # a crowd of its own size each seed
+        n = int(np.random.default_rng([seed, zlib.crc32(b"crowd")]).integers(*CROWD_SIZES))
     if n < 1:
         raise InputError(f"--people {n}: expected at least 1")
-    rng = np.random.default_rng([seed, zlib.crc32(scene.encode())])
+    if frames < 1:
+        raise InputError(f"--frames {frames}: expected at least 1")
     t = np.arange(frames) / fps
+    state = rng.bit_generator.state   # the avoidance replays the paths on its own grid, from the same draws
     root, heading, activity = _ROOTS[scene](rng, t, n)
+    after = rng.bit_generator.state
+    rng.bit_generator.state = state
+
+    def roots_at(times):
+        return _ROOTS[scene](rng, times, n)[0]
+
+    root = root + keep_apart(roots_at, t)
+    rng.bit_generator.state = after
     return People(_bodies(rng, t, root, heading, activity), np.ones((frames, n, J), bool), np.arange(n), fps)
 
 
@@ -134,7 +153,84 @@ def _groups(rng, t, n):
     return root, heading, np.full(n, 1.0)
 
 
-_ROOTS = {"mafia": _mafia, "ultimatum": _ultimatum, "haggling": _haggling, "walk": _walk, "groups": _groups}
+def _mingle(rng, t, n):
+    # Groups that form and part: three spots on the floor that drift; each person stays with one a
+    # while, then walks over to another. The schedule is drawn up front (a fixed number of moves), so
+    # it is the same whatever the frames and the rate.
+    k, moves = 3, 48
+    spots = rng.uniform(-110, 110, (k, 2)) + _smooth(rng, t, (k, 2), 40.0, (0.01, 0.05))     # (T, k, 2)
+    dwell = rng.uniform(4.0, 12.0, (n, moves))
+    start = np.cumsum(dwell, 1) - rng.uniform(0, 12.0, (n, 1))                             # (n, moves)
+    group = (rng.integers(0, k, n)[:, None] + np.cumsum(rng.integers(1, k, (n, moves)), 1)) % k
+    group = np.concatenate([group[:, :1], group], 1)                                       # before the first move
+    angle = rng.uniform(0, 2 * np.pi, n)
+    seat = 45.0 * np.stack([np.cos(angle), np.sin(angle)], -1)                              # (n, 2) where in a group
+    walk_s = 3.0
+    index = (t[:, None, None] >= start[None]).sum(-1)                                      # (T, n) moves made
+    since = t[:, None] - np.where(index > 0, start[np.arange(n), np.maximum(index - 1, 0)], -np.inf)
+    blend = np.clip(since / walk_s, 0, 1)
+    blend = blend * blend * (3 - 2 * blend)
+    now = group[np.arange(n), index]
+    before = group[np.arange(n), np.maximum(index - 1, 0)]
+    T = len(t)
+    at_now = spots[np.arange(T)[:, None], now] + seat
+    at_before = spots[np.arange(T)[:, None], before] + seat
+    root = at_before + blend[..., None] * (at_now - at_before) + _smooth(rng, t, (n, 2), 4.0)
+    velocity = np.gradient(root, t, axis=0) if T > 1 else np.zeros_like(root)
+    moving = np.linalg.norm(velocity, axis=-1) > 20
+    centre = spots[np.arange(T)[:, None], now]
+    heading = np.where(moving, np.arctan2(velocity[..., 1], velocity[..., 0]), _facing(root, centre))
+    return root, heading + _smooth(rng, t, (n,), 0.3), np.full(n, 0.9)
+
+
+def avoidance_offsets(root, dt_s, space_cm=PERSONAL_SPACE_CM, return_per_s=0.5, rounds=4):
+    """Offsets (G, P, 2) that keep people at least space_cm apart along floor paths `root` (G, P, 2)
+    sampled every dt_s: a step at a time, a pair too close is pushed apart along the line between
+    them (half the overlap each, a few relaxation rounds), and each offset eases back to zero at
+    return_per_s. Stepped in time, so two people who meet step around each other instead of jumping
+    through; a loop over time steps because each depends on the last."""
+    G, P = root.shape[:2]
+    offsets = np.zeros_like(root)
+    if P < 2:
+        return offsets
+    i, j = np.triu_indices(P, 1)
+    fallback = np.stack([np.cos(np.arange(len(i))), np.sin(np.arange(len(i)))], -1)   # pairs that coincide
+    offset = np.zeros((P, 2))
+    for g in range(G):
+        pos = root[g] + offset
+        for _ in range(rounds):
+            d = pos[j] - pos[i]
+            dist = np.linalg.norm(d, axis=-1)
+            overlap = np.clip(space_cm - dist, 0, None)
+            if not overlap.any():
+                break
+            away = np.where(dist[:, None] > 1e-6, d / np.maximum(dist, 1e-6)[:, None], fallback)
+            push = 0.5 * overlap[:, None] * away
+            np.add.at(pos, j, push)
+            np.add.at(pos, i, -push)
+        offset = (pos - root[g]) * (1 - return_per_s * dt_s)
+        offsets[g] = pos - root[g]
+    return offsets
+
+
+AVOID_DT_S = 0.05
+
+
+def keep_apart(roots_at, t):
+    """Floor paths (T, P, 2) at times t from roots_at(times), with no one walking through another:
+    the avoidance is stepped on a fixed grid of AVOID_DT_S from time 0 and sampled at t, so the same
+    scene at any rate moves the same."""
+    grid = np.arange(0.0, t[-1] + 2 * AVOID_DT_S, AVOID_DT_S)
+    offsets = avoidance_offsets(roots_at(grid), AVOID_DT_S)
+    at = np.clip(t / AVOID_DT_S, 0, len(grid) - 1)
+    lo = np.floor(at).astype(int)
+    hi = np.minimum(lo + 1, len(grid) - 1)
+    w = (at - lo)[:, None, None]
+    return (1 - w) * offsets[lo] + w * offsets[hi]
+
+
+_ROOTS = {"mafia": _mafia, "ultimatum": _ultimatum, "haggling": _haggling, "walk": _walk, "groups": _groups,
+          "mingle": _mingle}
 
 
 def _rot2(a):

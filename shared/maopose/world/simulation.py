@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .detector import DetectorConfig, detect, in_image, project
+from .detector import default_detector, detect, in_image, project, view_geometry
 from .sight import occluded
 
 
@@ -22,10 +22,12 @@ class Observation:
 
 
 class World:
-    def __init__(self, people, dome, seed=0, detector=DetectorConfig(), cache=True, pixels=None):
-        """`pixels(world, tick, viewpoints, uv_px)`: detections from images (backbones/in_process.py)
-        in place of the detector model."""
-        self.people, self.dome, self.seed, self.detector, self.pixels = people, dome, seed, detector, pixels
+    def __init__(self, people, dome, seed=0, detector=None, cache=True, pixels=None, scene=None):
+        """`detector` a DetectorConfig (None: the default, fitted one); `pixels(world, tick, viewpoints,
+        uv_px)`: detections from images (backbones/in_process.py) in place of the detector model;
+        `scene` the name the people were made from (planners that study other seeds of it read it)."""
+        self.people, self.dome, self.seed, self.pixels, self.scene = people, dome, seed, pixels, scene
+        self.detector = detector or default_detector()
         self._cache = {} if cache else None
 
     @property
@@ -64,11 +66,17 @@ class World:
         seen = inside & ~occluded(joints, valid, d.positions[vps])
         return uv, z, inside, seen
 
+    def geometry(self, tick, vps):
+        """(elevation_deg, facing_cos), each (V, P): how each camera at `vps` sees each person at
+        `tick` (detector.view_geometry); the world service publishes it with each frame."""
+        joints, valid = self.truth(tick)
+        return view_geometry(joints, valid, self.dome.positions[vps])
+
     def _observe(self, tick, vps):
         uv, z, inside, seen = self.capture(tick, vps)
         if self.pixels is not None:
             dets = self.pixels(self, tick, vps, uv)
         else:
             dets = detect(uv, seen, inside, self.truth(tick)[1], self.dome.resolution[vps], self.seed, tick, vps,
-                          self.detector)
+                          self.detector, self.geometry(tick, vps))
         return Observation(uv, z, inside, seen, dets)
