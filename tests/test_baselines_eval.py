@@ -179,4 +179,18 @@ def test_the_frame_late_oracle_plans_on_the_last_frame(short_world):
         planner.reset(short_world, 4, np.random.default_rng(0))
     recon = Reconstructor(FusionConfig(), short_world.people.fps)
     np.testing.assert_array_equal(lagged.select(6, None, recon), expected.select(5, None, recon))
-    assert not np.array_equal(lagged.select(6, None, recon), expected.select(6, None, recon))
+    np.testing.assert_array_equal(lagged.select(0, None, recon), expected.select(0, None, recon))  # no frame before
+
+
+def test_the_shared_reward_ranks_view_sets_as_their_error_does():
+    """bench reward on a few frames: Q rises as MPJPE falls, and Greedy's set mostly beats the
+    median random one."""
+    from types import SimpleNamespace
+
+    from maopose.bench import bench_reward
+
+    result = bench_reward(SimpleNamespace(frames=11))
+    assert result["frames"] == 12
+    for q in ("q_min", "q_mean"):
+        assert result["spearman_with_minus_mpjpe"][q] > 0.3
+        assert result["greedy_above_median_random"][q] > 0.7

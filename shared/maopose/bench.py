@@ -97,6 +97,52 @@ def bench_env(args):
                     "computing what every viewpoint sees in every frame of the 32 scenes"}
 
 
+def bench_reward(args):
+    """How well each self-supervised Q ranks view sets as their MPJPE does: on frames of the training
+    seeds of three scenes, 64 random 5-view sets and Greedy's, each set's single-frame MPJPE (no
+    memory; 500 mm where nothing is triangulated) against its Q, as the Spearman correlation within
+    a frame (a planner compares sets of one frame); and how often Q puts Greedy's set above the
+    median random one."""
+    from scipy.stats import spearmanr
+
+    from .baselines import greedy_views, set_errors
+    from .fusion.triangulation import _weights, normal_matrices, undistort
+    from .metrics import visibility_per_person, visibility_reward
+
+    dome = dome_mod.from_spec("hd")
+    cams = Cameras.from_dome(dome, np.arange(dome.size))
+    fusion = FusionConfig()
+    rng = np.random.default_rng(0)
+    rho = {"q_min": [], "q_mean": []}
+    greedy_above = {"q_min": [], "q_mean": []}
+    for scene in ("mafia", "ultimatum", "haggling"):
+        for seed in (1000, 1001):
+            world = make_world(EvalSettings(scene=scene, frames=args.frames or 60), seed, dome)
+            for t in range(0, world.frames, 10):
+                detections = world.observe(t).detections
+                truth, valid = world.truth(t)
+                points = detections.reshape(dome.size, -1, 3)
+                w, _ = _weights(points, fusion.min_confidence)
+                xy = undistort(points[..., :2], cams.K, cams.dist)
+                sets = np.argsort(rng.random((64, dome.size)), 1)[:, :5]
+                best = greedy_views(cams, xy[None], w[None], truth, valid, None, 5, fusion.outlier_px, rng)
+                sets = np.vstack([sets, best])
+                error = set_errors(cams, xy[None], w[None], [normal_matrices(cams.P, xy, w)], truth, valid,
+                                   np.full(truth.shape, np.nan), sets, fusion.outlier_px)
+                fraction, detected = visibility_per_person(detections[sets])
+                q = {"q_min": visibility_reward(detections[sets]),
+                     "q_mean": np.where(detected, fraction, 0).sum(-1) / np.maximum(detected.sum(-1), 1)}
+                for k, v in q.items():
+                    rho[k].append(spearmanr(v, -error).statistic)
+                    greedy_above[k].append(v[-1] > np.median(v[:-1]))
+    return {"spearman_with_minus_mpjpe": {k: float(np.nanmean(v)) for k, v in rho.items()},
+            "greedy_above_median_random": {k: float(np.mean(v)) for k, v in greedy_above.items()},
+            "frames": len(rho["q_min"]), "sets_per_frame": 65,
+            "note": "q_min: the shared reward Q (min over people of the share of joints seen in >= 2 views); "
+                    "q_mean: the same share, the mean over detected people; within-frame Spearman against "
+                    "-MPJPE, averaged over frames; the supervised reward is -MPJPE itself (1 by construction)"}
+
+
 def bench_consensus(args):
     """One agent's forward pass (encode + plan, one scene) and one whole in-process Consensus round."""
     import torch
@@ -298,7 +344,7 @@ def machine():
 
 
 def run(what, args):
-    result = {"fusion": bench_fusion, "env": bench_env, "consensus": bench_consensus,
+    result = {"fusion": bench_fusion, "env": bench_env, "reward": bench_reward, "consensus": bench_consensus,
               "pipeline": bench_pipeline, "bus": bench_bus,
               "host": bench_host, "faults": bench_faults, "fuzz": bench_fuzz, "render": bench_render,
               "backbone": bench_backbone}[what](args)

@@ -114,6 +114,21 @@ def _cmd_export_backbone(args):
     return 0
 
 
+def _cmd_certs(args):
+    from .plumbing.security import write_certs
+
+    out = Path(args.dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(f"certs {out}: expected a new or empty folder (certificates are not overwritten)")
+    if args.cameras < 1:
+        raise InputError(f"--cameras {args.cameras}: expected at least 1")
+    check_writable("DIR", str(out / "ca.pem") if out.exists() else str(out))
+    names = write_certs(out, args.cameras, hosts=["localhost", "127.0.0.1", *args.host])
+    print(f"wrote a CA and {len(names)} certificates to {out} ({', '.join(names)}); keep ca.key off the rig's "
+          f"machines; run maopose up --secure {out}")
+    return 0
+
+
 def _cmd_fit_detector(args):
     from tqdm import tqdm
 
@@ -439,6 +454,15 @@ def build_parser():
                    "checkpoint_iter_370000.pth (default: the shipped models/backbone-small.pt)")
     p.set_defaults(func=_cmd_export_backbone)
 
+    p = sub.add_parser("certs", help="a CA and a TLS certificate for every service, the router and a read-only "
+                       "dashboard (for maopose up --secure DIR)")
+    p.add_argument("dir", metavar="DIR", help="the folder to write (new or empty)")
+    p.add_argument("--cameras", type=int, default=5, help="the rig's cameras: one backbone, agent and camera "
+                   "certificate each")
+    p.add_argument("--host", action="append", default=[], help="another name or address the router is reached "
+                   "at (repeatable; localhost and 127.0.0.1 always)")
+    p.set_defaults(func=_cmd_certs)
+
     p = sub.add_parser("fit-detector", help="fit the sim detector to a 2D backbone's errors on rendered views -> "
                        "models/detector-fitted.json (the default detector) and its table and plot")
     p.add_argument("--backend", default="cnn", help="the backbone fitted to: cnn[=PATH] | onnx=FILE")
@@ -516,10 +540,10 @@ def build_parser():
     add_bus_args(p)  # --prefix: the prefix published under (the recorded one is replaced)
     p.set_defaults(func=_cmd_replay)
 
-    p = sub.add_parser("bench", help="benchmarks: fusion | env | consensus | bus | pipeline | host | faults | "
-                       "fuzz | render | backbone")
-    p.add_argument("what", choices=("fusion", "env", "consensus", "bus", "pipeline", "host", "faults", "fuzz",
-                                    "render", "backbone"))
+    p = sub.add_parser("bench", help="benchmarks: fusion | env | reward | consensus | bus | pipeline | host | "
+                       "faults | fuzz | render | backbone")
+    p.add_argument("what", choices=("fusion", "env", "reward", "consensus", "bus", "pipeline", "host", "faults",
+                                    "fuzz", "render", "backbone"))
     p.add_argument("--n", type=int, default=10000, help="fuzz: bad messages per message kind")
     p.add_argument("--seed-base", type=int, default=0, help="backbone: the held-out scenes' seed")
     p.add_argument("--json", action="store_true", help="print the JSON result")

@@ -3,7 +3,11 @@
 import numpy as np
 
 MISSING_ERROR_MM = 500.0   # the paper's error for a joint with no estimate at all
-VISIBLE_CONFIDENCE = 0.5   # a detection at least this confident counts as seeing the joint
+# A detection at least this confident counts as seeing the joint (fusion leaves out the rest). The CNN
+# backbone's heat-map peaks, and the detector fitted to them, put visible joints at 0.22-0.87 and its
+# guesses at hidden ones at 0.15-0.81: at 0.5 fusion threw away half of what it sees (fixed rig on
+# mafia 116.7 mm against 92.2 at 0.2 and 91.4 at 0.1; docs/BENCHMARKS.md).
+VISIBLE_CONFIDENCE = 0.2
 
 
 def joint_errors_mm(estimate_cm, truth_cm, valid):

@@ -42,6 +42,11 @@ def add_bus_args(parser):
     g.add_argument("--metrics-host", default=env("METRICS_HOST", "127.0.0.1"),
                    help="the address the metrics are served on: 127.0.0.1 (this machine only, the default) or "
                         "0.0.0.0 (every interface, for a Prometheus elsewhere) (env MAOPOSE_METRICS_HOST)")
+    g.add_argument("--secure", default=env("SECURE"), metavar="DIR",
+                   help="join a secure bus: TLS with this identity's client certificate from DIR (maopose certs) "
+                        "(env MAOPOSE_SECURE)")
+    g.add_argument("--identity", default=env("IDENTITY"),
+                   help="the certificate's name in --secure DIR (default: the service's name; env MAOPOSE_IDENTITY)")
     g.add_argument("--log-level", default=env("LOG_LEVEL", "INFO"))
     g.add_argument("--rt-priority", type=int, default=env("RT_PRIORITY", 0, int),
                    help="run under SCHED_FIFO at this priority, 1-99 (needs CAP_SYS_NICE); 0: the normal "
@@ -49,12 +54,14 @@ def add_bus_args(parser):
     return parser
 
 
-def zenoh_config(mode="peer", connect="", listen="", path=None, tx_queue=None):
+def zenoh_config(mode="peer", connect="", listen="", path=None, tx_queue=None, secure=None, identity=None,
+                 access=None):
     """A session's config. `tx_queue`: batches a link may queue before it drops (zenoh's default, 2,
     unless given): every put is its own batch (express), so a service that puts a burst each tick
     needs room for it, or a subscriber of the whole burst (the recorder) loses its tail. Raising it
     for every service made the plan queries' tails worse (more fallbacks), so only those that burst
-    raise it."""
+    raise it. `secure`: the certificates' folder, `identity` this session's certificate, `access`
+    (a router's) the access control (plumbing/security.py)."""
     config = zenoh.Config.from_file(path) if path else zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     connect = [e for e in connect.split(",") if e]
@@ -69,6 +76,10 @@ def zenoh_config(mode="peer", connect="", listen="", path=None, tx_queue=None):
     config.insert_json5("transport/shared_memory/enabled", "false")
     if tx_queue:
         config.insert_json5("transport/link/tx/queue/size/data", str(int(tx_queue)))
+    if secure:
+        from .security import check_secure_dir, insert
+        check_secure_dir(secure, [identity])
+        insert(config, secure, identity, listening=mode == "router", access=access)
     return config
 
 
@@ -86,7 +97,16 @@ class Bus:
         self.keys = Keys(args.prefix)
         port = None if args.metrics_port < 0 else args.metrics_port
         self.telemetry = Telemetry(service, port, self.log, getattr(args, "metrics_host", "127.0.0.1"))
-        self.session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.zenoh_config, tx_queue))
+        secure = getattr(args, "secure", None)
+        identity = getattr(args, "identity", None) or service
+        config = zenoh_config(args.mode, args.connect, args.listen, args.zenoh_config, tx_queue, secure, identity,
+                              getattr(args, "access", None))
+        try:
+            self.session = zenoh.open(config)
+        except zenoh.ZError as exc:
+            where = f" with the certificate {identity} of {secure}" if secure else ""
+            raise InputError(f"{service}: cannot join the bus at {args.connect or args.listen}{where}: "
+                             f"{str(exc).splitlines()[0]}") from None
         self._keep = []     # subscribers, queryables and tokens live as long as the bus
         self._publishers = {}
         self._congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP

@@ -54,6 +54,12 @@ def validate(options, policy):
         raise InputError(f"--agents-per-process {options.agents_per_process}: expected at least 1")
     if options.zenoh_mode not in ("peer", "client"):
         raise InputError(f"--zenoh-mode {options.zenoh_mode!r}: expected peer or client")
+    if options.secure:
+        from ..plumbing.security import check_secure_dir, identities
+        check_secure_dir(options.secure, identities(options.cameras))
+        if options.link_delay_ms is not None:
+            raise InputError("--secure with --link-delay-ms: the delayed second host is not run secure; "
+                             "leave one of them out")
     if options.link_delay_ms is not None:
         if not 0 <= options.link_delay_ms <= 1000:
             raise InputError(f"--link-delay-ms {options.link_delay_ms}: expected 0 to 1000 ms")
@@ -103,8 +109,8 @@ def _run(options, policy, dome, learned, status, stop, on_start, notice):
     stack = Stack(options, policy)
     stack.metrics["up"] = free_port(taken={stack.router_port})  # its own: the restarts it made
     args = SimpleNamespace(log_level="WARNING", prefix=options.prefix, metrics_port=stack.metrics["up"],
-                           metrics_host=options.metrics_host, mode="router", connect="", listen=stack.endpoint,
-                           zenoh_config=None)
+                           metrics_host=options.metrics_host, mode="router", connect="", listen=stack.listen_endpoint,
+                           zenoh_config=None, secure=options.secure, identity="router", access=stack.access())
     bus = Bus("up", 0, args, tx_queue=16)  # the router forwards every burst of every service
     monitor = Monitor(bus, expected_tokens=2 + options.cameras * (2 if learned else 1), rate_hz=options.rate,
                       agents=learned)

@@ -95,6 +95,9 @@ class StackOptions:
     images: bool = False
     """render every camera's image into its frame (on by itself for a CNN backbone; a recording then
     shows what each camera saw)"""
+    secure: str = None
+    """run the rig on a bus only it can write to: TLS with client certificates from this folder
+    (`maopose certs DIR`) and the router's access control; services join as clients"""
 
 
 # the flags' choices, where a field takes only some values

@@ -59,6 +59,9 @@ class Stack:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.router_port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.router_port}"
+        if options.secure:  # TLS: the name a client checks the router's certificate against
+            self.endpoint = f"tls/localhost:{self.router_port}"
+        self.listen_endpoint = self.endpoint.replace("localhost", "127.0.0.1")
         self.remote_endpoint = self.endpoint  # the second host's router, with --link-delay-ms
         self.procs = {}      # name -> Popen
         self.killed = []     # services that did not end on SIGTERM when the stack stopped
@@ -84,10 +87,21 @@ class Stack:
         port = self.metrics[name] = free_port(taken={self.router_port, *self.metrics.values()})
         endpoint = self.remote_endpoint if module in REMOTE_SERVICES else self.endpoint
         # a peer listens for the other peers on loopback only (zenoh's default is every interface);
-        # a client listens on nothing
-        listen = ["--listen", "tcp/127.0.0.1:0"] if self.o.zenoh_mode == "peer" else []
-        return ["--mode", self.o.zenoh_mode, "--connect", endpoint, *listen, "--prefix", self.o.prefix,
-                "--metrics-port", str(port), "--metrics-host", self.o.metrics_host]
+        # a client listens on nothing; on a secure bus every service is a client with its certificate
+        mode = "client" if self.o.secure else self.o.zenoh_mode
+        listen = ["--listen", "tcp/127.0.0.1:0"] if mode == "peer" else []
+        secure = ["--secure", self.o.secure, "--identity", name] if self.o.secure else []
+        return ["--mode", mode, "--connect", endpoint, *listen, "--prefix", self.o.prefix,
+                "--metrics-port", str(port), "--metrics-host", self.o.metrics_host, *secure]
+
+    def access(self):
+        """The router's access control on a secure bus (None otherwise): every identity of the rig's
+        layouts may put on its own keys only."""
+        if not self.o.secure:
+            return None
+        from ..plumbing.keys import Keys
+        from ..plumbing.security import acl, identities
+        return acl(identities(self.o.cameras), Keys(self.o.prefix), onboard_backbones=self.o.onboard_backbone)
 
     def spawn(self, name, module, args):
         argv = [sys.executable, "-m", f"services.{module}"] + self.bus_args(name, module) + args

@@ -271,8 +271,10 @@ def detect(uv, seen, in_view, valid, resolution, seed, tick, viewpoints, config=
     p_outlier = np.clip(config.outlier_prob * effect(config.outlier_by_elevation, config.outlier_by_height,
                                                      config.outlier_by_facing, config.outlier_by_hidden), 0, 1)
     fresh, fresh_gauss = _fresh_draws(seed, tick, viewpoints, (P, J))
-    held = _held_draws(seed, tick, viewpoints, uv_1080, config.error_hold_px, HELD_DRAWS)
-    held_noise = _held_draws(seed, tick, viewpoints, uv_1080, config.noise_hold_px, 2, stream=1)
+    # a joint outside the image has no place in it (the world's frames carry 0 there): one cell for all
+    shown_at = np.where(in_view[..., None], uv_1080, -1e9)
+    held = _held_draws(seed, tick, viewpoints, shown_at, config.error_hold_px, HELD_DRAWS)
+    held_noise = _held_draws(seed, tick, viewpoints, shown_at, config.noise_hold_px, 2, stream=1)
 
     c_lo, c_hi = config.visible_confidence
     conf = np.where(visible, c_lo + (c_hi - c_lo) * fresh, 0.0)
