@@ -94,6 +94,11 @@ def test_mingling_groups_form_and_part_and_the_crowd_size_is_drawn_per_seed():
 
 def test_people_override_and_bad_scene():
     assert make_people("mafia", 5, people=11).count == 11
+    for impossible in (0, 500):
+        with pytest.raises(InputError, match=f"--people {impossible}: expected 1 to 40"):
+            make_people("walk", 5, people=impossible)
+    with pytest.raises(InputError, match="--frames 0"):
+        make_people("mafia", 0)
     with pytest.raises(InputError, match="mafia, ultimatum"):
         make_people("disco", 5)
 

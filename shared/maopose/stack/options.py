@@ -36,8 +36,8 @@ class StackOptions:
     """the scene `maopose eval --seeds 1 --seed-base N` runs"""
     fps: float = 10.0
     policy: str = None
-    """maopose=PATH (agents) | random | anglespread | greedy | greedy-expected | fixed | fixed=V,V,... |
-    actor=PATH; default: the shipped models/maopose-<N>cam.pt"""
+    """maopose=PATH (agents) | random | anglespread | greedy | greedy-expected | greedy-lagged | fixed |
+    best-static | fixed=V,V,... | actor=PATH; default: the shipped models/maopose-<N>cam.pt"""
     rate: float = DEFAULT_RATE_HZ
     """ticks per second; 0 free-running"""
     frames: int = None

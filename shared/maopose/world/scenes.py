@@ -22,6 +22,7 @@ SCENES = ("mafia", "ultimatum", "haggling", "walk", "groups", "mingle")
 DEFAULT_PEOPLE = {"mafia": 7, "ultimatum": 7, "haggling": 3, "walk": 5, "groups": 7, "mingle": None}
 CROWD_SIZES = (4, 9)                 # a drawn crowd: this many people or more, fewer than the second
 PERSONAL_SPACE_CM = 55.0             # floor distance between two people's centres, at least
+MAX_PEOPLE = 40
 SCENE_HELP = " | ".join(SCENES) + " | panoptic:DIR | panoptic-video:DIR"  # what --scene takes, for every command's help
 UP = np.array([0.0, -1.0, 0.0])  # Panoptic: y points down, the floor is y = 0
 
@@ -41,8 +42,9 @@ def make_people(scene, frames, fps=10.0, people=None, seed=0):
     n = people if people is not None else DEFAULT_PEOPLE[scene]
     if n is None:   # a crowd of its own size each seed
         n = int(np.random.default_rng([seed, zlib.crc32(b"crowd")]).integers(*CROWD_SIZES))
-    if n < 1:
-        raise InputError(f"--people {n}: expected at least 1")
+    if not 1 <= n <= MAX_PEOPLE:
+        raise InputError(f"--people {n}: expected 1 to {MAX_PEOPLE} people (a dome's floor holds no more "
+                         f"{PERSONAL_SPACE_CM:g} cm apart)")
     if frames < 1:
         raise InputError(f"--frames {frames}: expected at least 1")
     t = np.arange(frames) / fps
