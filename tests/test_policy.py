@@ -447,7 +447,10 @@ def test_trained_agents_and_actor_evaluate_from_the_command_line(tmp_path):
 
 
 @pytest.mark.slow
-def test_report_writes_results_and_model_cards(tmp_path):
+def test_report_writes_results_and_model_cards(tmp_path, monkeypatch):
+    import maopose.baselines
+    monkeypatch.setattr(maopose.baselines, "SEARCH_SEEDS", (1000,))   # a short search for the best static rig
+    monkeypatch.setattr(maopose.baselines, "SEARCH_FRAMES", 12)
     models = tmp_path / "models"
     train(_tiny(tmp_path, out=str(models / "maopose-5cam.pt"), cameras=5))
     train(_tiny(tmp_path, out=str(models / "maopose-3cam.pt"), cameras=3))

@@ -3,6 +3,7 @@ while it lasts and counted after; a service that dies at every start stops the r
 and nothing of the stack listens outside loopback."""
 
 import ipaddress
+import json
 import os
 import subprocess
 import sys
@@ -149,3 +150,16 @@ def test_a_service_killed_behind_a_delayed_link_is_restarted_and_the_run_reports
                      on_start=on_start)
     assert killed["back"] and summary["restarts"] == {"backbone-1": 1}
     assert summary["link"]["delay_ms"] == 2.0 and summary["link"]["chunks"] > 0
+
+
+@pytest.mark.slow
+def test_a_short_soak_samples_every_service_and_reports_growth(tmp_path):
+    out = tmp_path / "soak.json"
+    r = subprocess.run([sys.executable, "-m", "maopose.cli", "bench", "soak", "--minutes", "0.3", "--policy", "fixed",
+                        "--out", str(out)], capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert {"rss_growth", "fd_growth", "misses", "fallbacks"} <= set(result)
+    assert {"world", "fusion", "recorder", "coordinator", "up"} <= set(result["by_service"])
+    assert len(result["by_service"]["world"]["rss_mb"]) >= 2 and result["ticks"] > 100
+    assert abs(result["rss_growth"]) < 0.5

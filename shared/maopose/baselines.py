@@ -232,8 +232,10 @@ class BestStaticPlanner(Planner):
         return self.rig
 
 
-def best_static_rig(world, n_cameras, seeds=SEARCH_SEEDS, frames=SEARCH_FRAMES, every=SEARCH_EVERY):
-    """The rig (n_cameras viewpoints) of least mean true error over frames of the scene at `seeds`."""
+def best_static_rig(world, n_cameras, seeds=None, frames=None, every=None):
+    """The rig (n_cameras viewpoints) of least mean true error over frames of the scene at `seeds`
+    (default SEARCH_SEEDS, SEARCH_FRAMES, SEARCH_EVERY)."""
+    seeds, frames, every = seeds or SEARCH_SEEDS, frames or SEARCH_FRAMES, every or SEARCH_EVERY
     from .fusion.reconstruct import FusionConfig
     from .world.scenes import make_people
 

@@ -15,6 +15,7 @@ from .errors import InputError
 from .evaluate import EvalSettings, make_world
 from .bench_pixels import bench_backbone, bench_render
 from .faults import bench_faults
+from .soak import bench_soak
 from .fusion.reconstruct import FusionConfig, Reconstructor
 from .fusion.triangulation import Cameras
 from .timing import percentiles_ms
@@ -347,7 +348,7 @@ def run(what, args):
     result = {"fusion": bench_fusion, "env": bench_env, "reward": bench_reward, "consensus": bench_consensus,
               "pipeline": bench_pipeline, "bus": bench_bus,
               "host": bench_host, "faults": bench_faults, "fuzz": bench_fuzz, "render": bench_render,
-              "backbone": bench_backbone}[what](args)
+              "backbone": bench_backbone, "soak": bench_soak}[what](args)
     return dict(result, machine=machine())
 
 
@@ -386,6 +387,13 @@ def describe(what, result):
                          f"{r['restart_s']} s); ticks lost by the rest {r['ticks_lost']}, by itself "
                          f"{r['own_ticks_lost']}; deadline misses {r['misses']}"
                          for name, r in result.items() if isinstance(r, dict) and "recovery_s" in r)
+    if what == "soak":
+        return (f"{result['minutes']:g} minutes, {result['ticks']} ticks: RSS {100 * result['rss_growth']:+.1f} % and "
+                f"{result['fd_growth']:+d} open files from minute {result['since_minute']} to the end; deadline misses "
+                f"{result['misses']}; fallbacks {result['fallbacks']}")
+    if what == "reward":
+        rho = result["spearman_with_minus_mpjpe"]
+        return f"Spearman with -MPJPE within a frame: Q {rho['q_min']:.2f}, Q as the mean over people {rho['q_mean']:.2f}"
     if what == "pipeline":
         lat = result["latency_ms"]["capture_to_commit"]
         return (f"{result['ticks']} ticks at {result['rate_hz']:.2f} Hz; capture->commit p50 {lat['p50']:.2f} ms "

@@ -325,6 +325,8 @@ def _cmd_bench(args):
 
     if args.repeats < 1:
         raise InputError(f"--repeats {args.repeats}: expected at least 1")
+    if args.minutes is not None and not args.minutes > 0:
+        raise InputError(f"--minutes {args.minutes}: expected a duration above 0")
     check_writable("--out", args.out)
     args.stack_options = stack_options(args)  # the pipeline and faults benchmarks run `maopose up`'s stack
     result = bench.run(args.what, args)
@@ -541,9 +543,10 @@ def build_parser():
     p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser("bench", help="benchmarks: fusion | env | reward | consensus | bus | pipeline | host | "
-                       "faults | fuzz | render | backbone")
+                       "faults | fuzz | soak | render | backbone")
     p.add_argument("what", choices=("fusion", "env", "reward", "consensus", "bus", "pipeline", "host", "faults",
-                                    "fuzz", "render", "backbone"))
+                                    "fuzz", "soak", "render", "backbone"))
+    p.add_argument("--minutes", type=float, default=None, help="soak: how long the stack runs (30 by default)")
     p.add_argument("--n", type=int, default=10000, help="fuzz: bad messages per message kind")
     p.add_argument("--seed-base", type=int, default=0, help="backbone: the held-out scenes' seed")
     p.add_argument("--json", action="store_true", help="print the JSON result")
