@@ -143,11 +143,11 @@ def build(models_dir="models", out="RESULTS.md", plots_dir="docs/results", camer
     Path(out).write_text("\n".join(lines))
     Path(out).with_suffix(".json").write_text(json.dumps(results, indent=2))
     for spec in list(learned.values()) + ([prophet] if prophet else []):
-        write_model_card(_path(spec), results, out)
+        write_model_card(_path(spec), results, out, seeds)
     for n in sweep:
         rows, learned_n = by_count[n]
         for spec in learned_n.values():
-            write_model_card(_path(spec), rows, out)
+            write_model_card(_path(spec), rows, out, seeds)
     return results
 
 
@@ -200,7 +200,7 @@ def _detector_line(detector):
             f"px σ off; visible joints {detector['visible_sigma_px']:g} px σ{held} (all figures in the checkpoint)")
 
 
-def write_model_card(path, results, results_file):
+def write_model_card(path, results, results_file, seeds=5):
     """models/<name>.md beside the checkpoint: how it was trained, on what, and how it does."""
     path = Path(path)
     meta = checkpoint.read(path)["meta"]
@@ -229,7 +229,7 @@ def write_model_card(path, results, results_file):
              f"- features: {tuple(meta['feature_shape'])} (sim backbone); grid {tuple(meta['grid_hw'])}"
              + (f"; encoder activation {meta['encoder_activation']}" if meta.get("encoder_activation", "relu") != "relu" else ""),
              f"- detector: {_detector_line(meta.get('detector'))}", "",
-             f"## Results on held-out seeds 0-4 ({results_file})", "", "| scene | MPJPE (mm) | CamDist (cm) |", "|---|---|---|"]
+             f"## Results on held-out seeds 0-{seeds - 1} ({results_file})", "", "| scene | MPJPE (mm) | CamDist (cm) |", "|---|---|---|"]
     for scene in SCENES:
         row = next((r for r in results.get(scene, []) if r["policy"] == stem), None)
         if row:
