@@ -389,7 +389,7 @@ def test_training_sees_and_records_the_detector_it_is_given(tmp_path):
     train(args)
     assert torch.load(tmp_path / "m.pt", weights_only=False)["meta"]["detector"]["error_hold_px"] == 40
     write_model_card(tmp_path / "m.pt", {}, "RESULTS.md")
-    assert "mistakes held 4 ticks on a viewpoint" in (tmp_path / "m.md").read_text()
+    assert "mistakes held until a joint moves 40 px" in (tmp_path / "m.md").read_text()
 
 
 @pytest.mark.slow

@@ -57,6 +57,9 @@ def test_every_service_killed_is_restarted_the_gap_is_shown_and_counted_and_all_
 
     def on_start(stack, monitor):
         seen["monitor"], seen["stack"] = monitor, stack
+        # a restarted service is often back within the second after which the status line calls it
+        # down: shown from 0.4 s here, so that every gap a restart leaves is seen
+        monitor.outages.stale_s = 0.4
         threading.Thread(target=kill_each, args=(stack, monitor, events, done), daemon=True).start()
 
         def watch():
