@@ -22,7 +22,7 @@ from ..errors import InputError
 from ..metrics import assign, mean_joint_distance
 from ..skeleton import FLIP, J
 from ..world.detector import (ELEVATION_KNOTS_DEG, FACING_KNOTS, HEIGHT_KNOTS_PX, HIDDEN_KNOTS, JOINT_NOISE_SCALE,
-                              DetectorConfig, detect)
+                              DetectorConfig, detect, what_a_view_shows)
 from ..world.render import Camera, Renderer, encode_jpeg
 from ..world.scenes import make_people
 from ..world.simulation import World
@@ -148,11 +148,10 @@ def observe(capture, detections):
     direct = _mean_where(np.linalg.norm(xy - uv, axis=-1), seen)
     flipped = _mean_where(np.linalg.norm(xy[:, FLIP] - uv, axis=-1), seen & seen[:, FLIP])
     swapped = found & (flipped < SWAP_RATIO * direct)
-    hidden_fraction = 1 - seen.sum(-1) / np.maximum(capture.valid[p].sum(-1), 1)
-    ys = np.where(inside[v, p], uv[..., 1], np.nan)
+    height, hidden_fraction = what_a_view_shows(uv, capture.seen[v, p], capture.in_view[v, p], capture.valid[p])
     key = np.stack([np.full(len(v), capture.scene), np.full(len(v), capture.seed), np.full(len(v), capture.tick),
                     v, p], -1)
-    return Observed(key, capture.elevation_deg[v, p], np.nanmax(ys, -1) - np.nanmin(ys, -1),
+    return Observed(key, capture.elevation_deg[v, p], height,
                     capture.facing_cos[v, p], hidden_fraction, found, swapped, state,
                     np.where(np.isfinite(xy), xy - uv, np.nan), conf, uv)
 

@@ -234,6 +234,15 @@ def in_image(uv, z, radius_norm, K, resolution):
             & (radius_norm < 1.15 * corner[:, None]))
 
 
+def what_a_view_shows(uv_1080, seen, in_view, valid):
+    """(height_px, hidden_fraction), each (..., P): each person's height in the image (its joints in
+    the image, px at 1080 lines; 0 with none) and the share of its joints hidden or outside."""
+    shown = in_view & valid
+    height = np.where(shown.any(-1), np.where(shown, uv_1080[..., 1], -np.inf).max(-1)
+                      - np.where(shown, uv_1080[..., 1], np.inf).min(-1), 0.0)
+    return height, 1 - (seen & valid).sum(-1) / np.maximum(valid.sum(-1), 1)
+
+
 def detect(uv, seen, in_view, valid, resolution, seed, tick, viewpoints, config=None, geometry=None):
     """Simulated 2D detections (V, P, J, 3) = (x_px, y_px, confidence); x, y NaN and confidence 0
     where nothing is reported.
@@ -254,11 +263,7 @@ def detect(uv, seen, in_view, valid, resolution, seed, tick, viewpoints, config=
     uv_1080 = uv / scale[..., None]
     visible = seen & valid
     hidden = in_view & ~seen & valid
-    shown = in_view & valid
-    height = np.where(shown.any(-1), np.where(shown, uv_1080[..., 1], -np.inf).max(-1)
-                      - np.where(shown, uv_1080[..., 1], np.inf).min(-1), 0.0)          # (V, P) px at 1080 lines
-    n_valid = np.maximum(valid.sum(-1), 1)
-    hidden_fraction = 1 - visible.sum(-1) / n_valid                                   # (V, P)
+    height, hidden_fraction = what_a_view_shows(uv_1080, seen, in_view, valid)
 
     def effect(by_elevation, by_height, by_facing, by_hidden=None):
         f = (_table(elevation, ELEVATION_KNOTS_DEG, by_elevation) * _table(height, HEIGHT_KNOTS_PX, by_height)
