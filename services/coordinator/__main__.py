@@ -17,7 +17,6 @@ import numpy as np
 from maopose.plumbing import schema
 from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
-from maopose.fusion.triangulation import Cameras
 from maopose.plumbing.node import parser, scene_frame, world_of
 from maopose.policy.consensus_bus import Readiness, ask_round, warn_at_most_every_10_s
 from maopose.policy.planner import ActorPlanner, make_planner
@@ -45,7 +44,7 @@ def main(argv=None):
                    help="how long to wait for every service before the first tick")
     args = p.parse_args(argv)
 
-    planner = make_planner(args.policy)
+    planner = make_planner(args.policy, args.world)
     learned = planner.plans_in_agents
     # planners that look through every viewpoint of a tick (Greedy, ACTOR) keep them for the tick
     world = world_of(args, cache=planner.uses_truth or isinstance(planner, ActorPlanner))
@@ -131,7 +130,7 @@ def main(argv=None):
             if capture_ns is not None:
                 if planner.uses_truth:  # the oracle's own reconstruction, as `maopose eval` keeps it
                     obs = world.observe(scene_frame(tick, world.frames), current)
-                    recon.update(Cameras.from_dome(world.dome, current), obs.detections)
+                    recon.update(world.cameras(scene_frame(tick, world.frames), current), obs.detections)
                 targets = np.asarray(planner.select(scene_frame(tick + 1, world.frames), current, recon))
                 world.forget()
         if stop.is_set():

@@ -14,6 +14,7 @@ from maopose.metrics import MISSING_ERROR_MM, match_people, mpjpe_mm, visibility
 from maopose.plumbing.node import add_fusion_args, dome_of, parser
 from maopose.plumbing.schema import joints_to_wire
 from maopose.plumbing.settings import DEFAULT_FUSION_DEADLINE_MS, env
+from maopose.world.drones import DroneConfig
 
 
 def main(argv=None):
@@ -22,6 +23,7 @@ def main(argv=None):
                    help="fuse a tick this long after its capture even if some views are missing")
     args = add_fusion_args(p).parse_args(argv)
     dome = dome_of(args)
+    target = DroneConfig.from_overrides(args.drones).target if args.world == "drones" else None
     recon = Reconstructor(FusionConfig(method=args.triangulation), args.fps)
     bus = Bus("fusion", 0, args, tx_queue=6)  # each tick: pose3d, quality, eval (and a late eval)
     stop = stop_event()
@@ -65,7 +67,8 @@ def main(argv=None):
                 estimate = match_people(estimate, *truth)
             error_mm = mpjpe_mm(estimate, *truth) if truth[0].shape == estimate.shape else MISSING_ERROR_MM
             bus.telemetry.mpjpe_mm.set(error_mm)
-            bus.put(bus.keys.eval, "eval", tick=t, mpjpe_mm=error_mm, viewpoints=[int(v) for v in viewpoints])
+            bus.put(bus.keys.eval, "eval", tick=t, mpjpe_mm=error_mm, viewpoints=[int(v) for v in viewpoints],
+                    target_mpjpe_mm=target_error_mm(target, estimate, truth))
         for t, views in due:
             last_fused = t
             try:
@@ -74,6 +77,15 @@ def main(argv=None):
                 bus.telemetry.bad_message(bus.keys.pose2d(), f"tick {t} could not be fused")
                 bus.log.exception("fusing tick %d failed", t)
     bus.close()
+
+
+def target_error_mm(target, estimate, truth):
+    """The followed person's MPJPE (the drones' world), or None."""
+    joints, valid = truth
+    if target is None or target >= len(joints) or joints.shape != estimate.shape:
+        return None
+    error = mpjpe_mm(estimate[target:target + 1], joints[target:target + 1], valid[target:target + 1])
+    return None if error != error else error   # NaN: the target had no valid joint
 
 
 def fuse(bus, recon, dome, tick, views):

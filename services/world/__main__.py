@@ -1,6 +1,9 @@
 """The world: captures each tick at the committed camera positions and publishes one frame per
-camera (and, in simulation, the truth), then waits for the next commit and the clock's slot."""
+camera (and, in simulation, the truth), then waits for the next commit and the clock's slot. In the
+drones' world the drones fly towards the committed viewpoints, each frame says where its drone was,
+and the virtual dome follows fusion's estimate of the target."""
 
+import threading
 import time
 
 import numpy as np
@@ -9,7 +12,9 @@ from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.skeleton import J
 from maopose.errors import InputError
 from maopose.plumbing.node import CommitClock, parser, scene_frame, world_of
+from maopose.plumbing.schema import joints_from_wire
 from maopose.plumbing.settings import env
+from maopose.world.drones import DroneWorld
 from maopose.world.video import video_frames
 
 
@@ -43,9 +48,13 @@ def main(argv=None):
                    help="render each camera's image into its frame (jpeg), for backbones that read pixels "
                         "(env MAOPOSE_IMAGES)")
     p.add_argument("--image-size", default=env("IMAGE_SIZE", "456x256"), help="rendered images' WxH in px")
+    p.add_argument("--follow-wait-ms", type=float, default=env("FOLLOW_WAIT_MS", 50.0, float),
+                   help="the drones' world: how long a capture may wait for the last tick's estimate of the target "
+                        "(env MAOPOSE_FOLLOW_WAIT_MS)")
     args = p.parse_args(argv)
     world = world_of(args)
-    exposures = Exposures(world)
+    drones = isinstance(world, DroneWorld)
+    exposures = None if drones else Exposures(world)   # the drones' cameras are wherever they flew
     # recorded cameras: each frame's image is its camera's video frame; else rendered, if asked for
     images = video_frames(args.scene, world.dome, args.fps)
     if images is None and args.images != "none":
@@ -60,10 +69,52 @@ def main(argv=None):
     state = {"tick": -1, "targets": []}
     bus.queryable(bus.keys.world_state, lambda request, respond: respond(dict(state)),
                   request_kind="state_request", reply_kind="world_state")
+    follower = Follower(bus, world, args.follow_wait_ms / 1e3) if drones else None
     for tick, commit in clock.ticks(stop):
-        capture(bus, world, exposures, tick, np.asarray(commit["targets"]), world.frames, images)
+        previous = state["targets"] or None   # where the cameras were (None: the run's first capture)
+        if follower and previous:
+            follower.wait_for(tick - 1, stop)
+        capture(bus, world, exposures, tick, np.asarray(commit["targets"]), world.frames, images, previous)
         state.update(tick=tick, targets=[int(v) for v in commit["targets"]])
     bus.close()
+
+
+class Follower:
+    """The drones' virtual dome follows fusion's estimate of the target (its `pose3d`, people by
+    identity). Before a capture the world waits, up to `wait_s` and only while a fusion service lives,
+    for the last tick's estimate, as `maopose eval` centres each tick on the tick before; without
+    it the dome stays where the last estimate put it."""
+
+    def __init__(self, bus, world, wait_s):
+        self.world, self.wait_s = world, wait_s
+        self.cond, self.followed, self.fusions = threading.Condition(), -1, set()
+        bus.watch_alive("fusion", self._presence)
+        bus.subscribe(bus.keys.pose3d, "pose3d", lambda key, message: self.follow(message))
+
+    def _presence(self, ident, present):
+        with self.cond:
+            (self.fusions.add if present else self.fusions.discard)(ident)
+            self.cond.notify_all()
+
+    def follow(self, pose3d):
+        P = self.world.people.count
+        estimate = np.full((P, J, 3), np.nan)
+        ids = pose3d["ids"]
+        keep = (ids >= 0) & (ids < P)
+        estimate[ids[keep]] = joints_from_wire(pose3d["people"][keep])[..., :3]
+        self.world.follow(scene_frame(pose3d["tick"], self.world.frames), estimate)
+        with self.cond:
+            self.followed = max(self.followed, pose3d["tick"])
+            self.cond.notify_all()
+
+    def wait_for(self, tick, stop):
+        deadline = time.monotonic() + self.wait_s
+        with self.cond:
+            while self.followed < tick and self.fusions and not stop.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return
+                self.cond.wait(left)
 
 
 def image_size(text):
@@ -91,13 +142,23 @@ class RenderedImages:
         return self.renderer.render(joints, valid, Camera.of(self.world.dome, vp, self.renderer.size_px), vp)
 
 
-def capture(bus, world, exposures, tick, viewpoints, frames, images=None):
+def capture(bus, world, exposures, tick, viewpoints, frames, images=None, previous=None):
     """Simulate the exposure (or read the recorded one), then stamp it: capture_ns is when the
     frames exist, as a camera stamps an image (the capture's own cost, rendering or decoding
-    included, is the `capture` stage)."""
+    included, is the `capture` stage). `exposures` None: the drones' world, whose cameras fly
+    from `previous` (the last tick's viewpoints) towards `viewpoints` first."""
     start = time.perf_counter()
     frame = scene_frame(tick, frames)
-    uv, depth, in_view, seen, elevation, facing = exposures(frame, viewpoints)
+    poses, flown = [None] * len(viewpoints), None
+    if exposures is None:
+        rig, travel = world.place(frame, viewpoints, previous)
+        flown = dict(positions_cm=rig.positions, travel_cm=travel, collided=world.collided(frame, rig.positions),
+                     target=world.target, centre_cm=world.look_point(frame))
+        uv, depth, in_view, seen = world.capture(frame, viewpoints, rig)
+        elevation, facing = world.geometry(frame, viewpoints, rig)
+        poses = np.concatenate([rig.R, rig.t[..., None]], -1)
+    else:
+        uv, depth, in_view, seen, elevation, facing = exposures(frame, viewpoints)
     joints, valid = world.truth(frame)
     pictures = [{}] * len(viewpoints)
     if images is not None:
@@ -117,8 +178,10 @@ def capture(bus, world, exposures, tick, viewpoints, frames, images=None):
                 resolution_px=[int(x) for x in world.dome.resolution[vp]],
                 uv_px=np.where(in_view[camera, ..., None], uv[camera], 0.0), depth_cm=depth[camera],
                 in_view=in_view[camera], seen=seen[camera], valid=valid, elevation_deg=elevation[camera],
-                facing_cos=facing[camera], **pictures[camera])
+                facing_cos=facing[camera], camera_pose=poses[camera], **pictures[camera])
     bus.put(bus.keys.truth, "truth", **header, joints_cm=np.where(valid[..., None], joints, 0.0), valid=valid)
+    if flown is not None:
+        bus.put(bus.keys.drones, "drones", tick=tick, capture_ns=capture_ns, **flown)
 
 
 if __name__ == "__main__":

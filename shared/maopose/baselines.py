@@ -40,6 +40,7 @@ def snap_distinct(dome, azimuth, elevation):
 
 class Planner:
     name = "planner"
+    anchor = "target"  # the drones' world: which viewpoints it plans on (world/drones.py ANCHORS)
     uses_truth = False
     plans_in_agents = False  # True: the stack runs it as one agent service per camera, else in the coordinator
 
@@ -106,11 +107,8 @@ class GreedyPlanner(Planner):
     name = "greedy"
     uses_truth = True
 
-    def reset(self, world, n_cameras, rng):
-        super().reset(world, n_cameras, rng)
-        self.cams = Cameras.from_dome(self.dome, np.arange(self.dome.size))
-
     def select(self, tick, previous, reconstructor):
+        self.cams = self.world.cameras(tick)  # where every viewpoint is this tick (the drones' dome moves)
         truth, valid = self.world.truth(tick)
         xy, w = zip(*(self._views(world, tick, reconstructor) for world in self._draws()))
         chosen = greedy_views(self.cams, np.stack(xy), np.stack(w), truth, valid, reconstructor.memory, self.n,
@@ -143,7 +141,7 @@ class ExpectedGreedyPlanner(GreedyPlanner):
 
     def reset(self, world, n_cameras, rng):
         super().reset(world, n_cameras, rng)
-        self.others = [World(world.people, world.dome, seed, world.detector, cache=False)
+        self.others = [world.with_seed(int(seed))
                        for seed in np.random.SeedSequence([world.seed, 7]).generate_state(self.draws)]
 
     def _draws(self):
@@ -278,15 +276,36 @@ def best_static_rig(world, n_cameras, seeds=None, frames=None, every=None):
     return np.sort(best)
 
 
+class FollowPlanner(FixedPlanner):
+    """The drones' follow controller: the cameras keep one formation round the target's estimate
+    (the fixed rig's viewpoints on the virtual dome that moves with it)."""
+    name = "follow"
+
+
+class EdgeRigPlanner(FixedPlanner):
+    """The drones' fixed rig: cameras on stations round the area's edge, evenly spread, never moving."""
+    name = "fixed"
+    anchor = "edges"
+
+
+class AreaDomePlanner(FixedPlanner):
+    """A fixed dome over the area's centre: the studio's fixed rig, as large as the area."""
+    name = "fixed-dome"
+    anchor = "area"
+
+
 BASELINES = {p.name: p for p in (RandomPlanner, AngleSpreadPlanner, GreedyPlanner, ExpectedGreedyPlanner,
                                    LaggedGreedyPlanner, FixedPlanner, BestStaticPlanner)}
+DRONE_BASELINES = {p.name: p for p in (RandomPlanner, AngleSpreadPlanner, GreedyPlanner, ExpectedGreedyPlanner,
+                                         LaggedGreedyPlanner, EdgeRigPlanner, AreaDomePlanner, FollowPlanner)}
 
 
-def make_baseline(name):
-    if name not in BASELINES:
-        raise InputError(f"--policy {name!r}: expected one of {', '.join(BASELINES)}, fixed=V,V,..., "
-                         "maopose=PATH or actor=PATH")
-    return BASELINES[name]()
+def make_baseline(name, world="dome"):
+    known = DRONE_BASELINES if world == "drones" else BASELINES
+    if name not in known:
+        raise InputError(f"--policy {name!r}: expected one of {', '.join(known)}, fixed=V,V,..., "
+                         "maopose=PATH or actor=PATH" + (" (in the drones' world)" if world == "drones" else ""))
+    return known[name]()
 
 
 def fixed_rig(spec):

@@ -26,14 +26,20 @@ def _cmd_eval(args):
     from .fusion.reconstruct import FusionConfig
     from .world.detector import DetectorConfig
 
+    from .world.drones import DroneConfig
     from .world.video import calibration_for
 
+    drones = args.world == "drones"
+    args.scene = args.scene or ("street" if drones else "mafia")   # the drones' own crowd, unless asked
+    default_policies = ("fixed", "fixed-dome", "follow", "anglespread", "random") if drones else (
+        "random", "anglespread", "greedy", "fixed")
     settings = EvalSettings(scene=args.scene, cameras=tuple(args.cameras), frames=args.frames, seeds=args.seeds,
                             seed_base=args.seed_base, fps=args.fps, people=args.people, dome=args.dome,
                             calibration=calibration_for(args.scene, args.calibration),
-                            policies=tuple(args.policy or ("random", "anglespread", "greedy", "fixed")),
+                            policies=tuple(args.policy or default_policies),
                             detector=DetectorConfig.from_overrides(args.detector),
-                            fusion=FusionConfig(method=args.triangulation), backend=args.backend)
+                            fusion=FusionConfig(method=args.triangulation), backend=args.backend,
+                            world=args.world, drones=DroneConfig.from_overrides(args.drones))
     from .backbones import check_backend
     check_backend(args.backend)
     if args.frames < 1 or args.seeds < 1:
@@ -43,9 +49,14 @@ def _cmd_eval(args):
     total = len(settings.policies) * len(settings.cameras) * settings.seeds
     with tqdm(total=total, desc="episodes", disable=args.quiet or None, file=sys.stderr) as bar:
         episodes, rows = evaluate(settings, jobs=args.jobs, progress=bar)
-    print(table(rows, "mpjpe_mm", settings.cameras))
-    print()
-    print(table(rows, "camdist_cm", settings.cameras))
+    for metric in (("target_mpjpe_mm", "success_rate") if drones else ()) + ("mpjpe_mm", "camdist_cm"):
+        print(table(rows, metric, settings.cameras))
+        print()
+    if drones:
+        print("collisions per 1,000 drone-ticks: " + ", ".join(
+            f"{r['policy']} {r['collisions_per_1000_drone_ticks']:.2f}" for r in rows))
+        print(f"fastest drone (cm/s; limit {settings.drones.max_speed_cm_s:g}): " + ", ".join(
+            f"{r['policy']} {r['max_speed_cm_s']:.0f}" for r in rows))
     if args.json:
         write_json(args.json, settings, rows)
     if args.markdown:
@@ -192,8 +203,11 @@ def _cmd_report(args):
 
     check_writable("--out", args.out)  # after half an hour of evaluation, not to be lost
     with tqdm(desc="episodes", file=sys.stderr, disable=args.quiet or None) as bar:
-        report.build(args.models, args.out, args.plots, args.cameras, args.frames, args.seeds,
-                     args.jobs, bar, command_line(), args.sweep)
+        if args.drones:
+            report.update_drones(args.out, args.models, args.frames, args.seeds, args.jobs, bar)
+        else:
+            report.build(args.models, args.out, args.plots, args.cameras, args.frames, args.seeds,
+                         args.jobs, bar, command_line(), args.sweep)
     print(open(args.out).read())
     return 0
 
@@ -211,6 +225,7 @@ def stack_options(args):
         raise InputError(f"--layout {args.layout}: leave out --cameras-per-backbone, --agents-per-process and "
                          "--onboard-backbone, which lay the processes out by hand")
     values = {f.name: getattr(args, f.name) for f in fields(StackOptions) if hasattr(args, f.name)}
+    values["scene"] = args.scene or ("street" if args.world == "drones" else "mafia")
     values["layout"] = args.layout or ("custom" if hand_laid else "auto")
     return StackOptions(**values)
 
@@ -227,9 +242,14 @@ def summary_line(summary):
     down = "".join(f"; {name} down {o['count']}x, {o['total_s']:.1f} s" + (" (still)" if o["open"] else "")
                    for name, o in summary.get("outages", {}).items())
     restarts = "".join(f"; {name} restarted {n}x" for name, n in summary.get("restarts", {}).items())
+    drones = ""
+    if summary.get("target_mpjpe_mm") is not None:
+        drones = (f"; target MPJPE {summary['target_mpjpe_mm']:.2f} mm over {summary['target_mpjpe_ticks']} ticks, "
+                  f"success {summary['success_rate']:.2f}; collisions {summary['collisions_per_1000_drone_ticks']:.2f} "
+                  "per 1,000 drone-ticks")
     return (f"{summary['ticks']} ticks at {summary['rate_hz']:.2f} Hz; capture->commit p50 {lat['p50']:.2f} ms "
             f"p99 {lat['p99']:.2f} ms; deadline misses {summary['deadline_misses']}; fallbacks {summary['fallbacks']}; "
-            f"MPJPE {mpjpe} mm{scored}; CamDist {summary['camdist_cm']:.1f} cm; "
+            f"MPJPE {mpjpe} mm{scored}{drones}; CamDist {summary['camdist_cm']:.1f} cm; "
             f"bad messages {summary['bad_messages']:.0f}{late}{down}{restarts}")
 
 
@@ -304,6 +324,7 @@ def _add_stack_args(p):
     from .train.args import field_help
 
     add_scene_flags(p)
+    p.set_defaults(scene=env("SCENE"))   # mafia, or street for --world drones (stack_options)
     helps = field_help(StackOptions)
     for f in fields(StackOptions):
         if f.name not in helps:  # the scene's flags, and the prefix (no flag)
@@ -434,6 +455,7 @@ def build_parser():
     p.add_argument("--triangulation", choices=TRIANGULATION_METHODS, default="dlt")
     p.add_argument("--backend", default="sim", help="the 2D backbone: sim (the detector model) | cnn[=PATH] | "
                    "onnx=FILE (on rendered images, or a panoptic-video scene's recorded ones)")
+    p.set_defaults(scene=env("SCENE"))   # mafia, or street for --world drones
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
     p.add_argument("--json"), p.add_argument("--markdown"), p.add_argument("--plot")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -497,6 +519,9 @@ def build_parser():
     p.add_argument("--frames", type=int, default=200)
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--drones", action="store_true",
+                   help="only the drones' table (every maopose-drones-<N>cam.pt and the drone baselines), rewritten in "
+                        "place in --out, the rest of it kept")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_report)
 

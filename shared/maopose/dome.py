@@ -29,10 +29,15 @@ class Dome:
     grid_w: int = 9
     grid_h: int = 5
     up: np.ndarray = field(default_factory=PANOPTIC_UP.copy)
+    known_center: np.ndarray = None   # the centre the viewpoints are placed round, where it is not a sphere's
 
     def __post_init__(self):
         self.positions = -np.einsum("vji,vj->vi", self.R, self.t)  # camera centres C = -R^T t
-        self.center, self.radius_cm = _fit_sphere(self.positions)
+        if self.known_center is None:
+            self.center, self.radius_cm = _fit_sphere(self.positions)
+        else:
+            self.center = np.asarray(self.known_center, float)
+            self.radius_cm = float(np.linalg.norm(self.positions - self.center, axis=1).mean())
         d = self.positions - self.center
         self.unit = d / np.linalg.norm(d, axis=1, keepdims=True)
         self._east = _horizontal_axis(self.up)
@@ -192,28 +197,47 @@ def load_panoptic(path=DEFAULT_CALIBRATION, kind="hd", grid=(9, 5)):
                 grid_w=grid[0], grid_h=grid[1])
 
 
-def synthetic(w, h, radius_cm=278.0, center=(2.1, -134.9, 0.4), elevation_deg=(-10.0, 50.0),
-              look_at=(0.0, -100.0, 0.0), grid=(9, 5)):
-    """A w x h sphere of HD cameras (Panoptic HD intrinsics, no distortion) looking at `look_at`."""
-    center, look_at = np.asarray(center, float), np.asarray(look_at, float)
+def look_at(positions, targets, up=PANOPTIC_UP):
+    """(V, 3, 3) world -> camera rotations of cameras at `positions` (V, 3) looking at `targets`
+    ((V, 3) or (3,)): image x to the right, y down (towards +y world, as up is -y), no roll."""
+    z = np.asarray(targets, float) - positions
+    z = z / np.linalg.norm(z, axis=-1, keepdims=True)
+    x = np.cross(z, up)
+    x = x / np.linalg.norm(x, axis=-1, keepdims=True)
+    return np.stack([x, np.cross(z, x), z], axis=-2)
+
+
+def from_positions(positions, look_at_cm, K, resolution, names=None, grid=(9, 5), center_cm=None):
+    """A dome of undistorted cameras at `positions` (V, 3) cm, all looking at `look_at_cm`, with one
+    intrinsic matrix K (3, 3) and resolution (w, h); `center_cm` its centre, where the positions are
+    not on a sphere (else fitted)."""
+    positions = np.asarray(positions, float)
+    n = len(positions)
+    R = look_at(positions, look_at_cm)
+    t = -np.einsum("vij,vj->vi", R, positions)
+    return Dome(names=names or [f"s{i:03d}" for i in range(n)], K=np.tile(np.asarray(K, float), (n, 1, 1)),
+                dist=np.zeros((n, 5)), R=R, t=t, resolution=np.tile(resolution, (n, 1)), grid_w=grid[0],
+                grid_h=grid[1], known_center=center_cm)
+
+
+def sphere_positions(w, h, radius_cm, center, elevation_deg):
+    """(w * h, 3) points on a sphere: w azimuths, h elevations (degrees above the horizon), up as -y."""
     az = (np.arange(w) + 0.5) / w * 2 * np.pi
     el = np.radians(np.linspace(*elevation_deg, h))
     az, el = np.meshgrid(az, el)
     east, north, up = np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), PANOPTIC_UP
-    pos = center + radius_cm * (np.cos(el)[..., None] * (np.cos(az)[..., None] * east + np.sin(az)[..., None] * north)
-                                + np.sin(el)[..., None] * up)
-    pos = pos.reshape(-1, 3)
-    z = look_at - pos
-    z /= np.linalg.norm(z, axis=1, keepdims=True)
-    x = np.cross(z, up)  # image x to the right, y down (towards +y world as up is -y)
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z], axis=1)
-    t = -np.einsum("vij,vj->vi", R, pos)
-    n = len(pos)
-    K = np.tile(np.array([[1633.0, 0, 960.0], [0, 1630.0, 540.0], [0, 0, 1]]), (n, 1, 1))
-    return Dome(names=[f"s{i:03d}" for i in range(n)], K=K, dist=np.zeros((n, 5)), R=R, t=t,
-                resolution=np.tile([1920, 1080], (n, 1)), grid_w=grid[0], grid_h=grid[1])
+    pos = np.asarray(center, float) + radius_cm * (
+        np.cos(el)[..., None] * (np.cos(az)[..., None] * east + np.sin(az)[..., None] * north)
+        + np.sin(el)[..., None] * up)
+    return pos.reshape(-1, 3)
+
+
+def synthetic(w, h, radius_cm=278.0, center=(2.1, -134.9, 0.4), elevation_deg=(-10.0, 50.0),
+              look_at=(0.0, -100.0, 0.0), grid=(9, 5)):
+    """A w x h sphere of HD cameras (Panoptic HD intrinsics, no distortion) looking at `look_at`."""
+    K = np.array([[1633.0, 0, 960.0], [0, 1630.0, 540.0], [0, 0, 1]])
+    return from_positions(sphere_positions(w, h, radius_cm, center, elevation_deg), look_at, K, (1920, 1080),
+                          grid=grid)
 
 
 def from_spec(spec="hd", calibration=None, grid=(9, 5)):

@@ -1,19 +1,23 @@
 """Evaluation: policies x camera counts x seeds on a scene -> the paper's tables (mean (std) over seeds)."""
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from . import dome as dome_mod
 from .fusion.reconstruct import FusionConfig, Reconstructor
-from .fusion.triangulation import Cameras
-from .metrics import camdist_cm, collisions, mpjpe_mm, visibility_reward
+from .errors import InputError
+from .metrics import mpjpe_mm, visibility_reward
 from .policy.planner import make_planner
 from .world.detector import DetectorConfig, default_detector
+from .world.drones import DroneConfig, DroneWorld
 from .world.scenes import make_people, shift_floor
 from .world.simulation import World
+
+WORLDS = ("dome", "drones")
+SUCCESS_MM = 100.0   # a frame whose target is reconstructed better than this is a success
 
 
 @dataclass
@@ -22,7 +26,9 @@ class Episode:
     mpjpe_mm: np.ndarray            # (T,)
     camdist_cm: np.ndarray          # (T,) 0 at the first frame
     reward_q: np.ndarray            # (T,) visibility reward of the chosen views
-    collisions: np.ndarray          # (T,) cameras sharing a viewpoint
+    collisions: np.ndarray          # (T,) cameras sharing a viewpoint (drones: nearer than their clearance)
+    target_mpjpe_mm: np.ndarray = None   # (T,) the followed person's, in a world that follows one
+    speed_cm_s: np.ndarray = None        # (T,) the fastest camera's speed
     estimates_cm: list = field(default_factory=list)
 
 
@@ -33,22 +39,28 @@ def run_episode(world, planner, n_cameras, seed, fusion=FusionConfig(), keep_est
     recon = Reconstructor(fusion, world.people.fps)
     planner.reset(world, n_cameras, np.random.default_rng([seed, 1]))
     T = world.frames
-    out = Episode(np.zeros((T, n_cameras), int), np.zeros(T), np.zeros(T), np.zeros(T), np.zeros(T, int))
+    out = Episode(np.zeros((T, n_cameras), int), np.zeros(T), np.zeros(T), np.zeros(T), np.zeros(T, int),
+                  np.full(T, np.nan), np.zeros(T))
     previous = None
     for t in range(T):
         vps = np.asarray(planner.select(t, previous, recon))
-        obs = world.observe(t, vps)
-        estimate = recon.update(Cameras.from_dome(world.dome, vps), obs.detections)
+        shot = world.shoot(t, vps, previous)
+        estimate = recon.update(shot.cameras, shot.observation.detections)
+        world.follow(t, estimate)
         truth, valid = world.truth(t)
         out.viewpoints[t] = vps
         out.mpjpe_mm[t] = mpjpe_mm(estimate, truth, valid)
-        out.camdist_cm[t] = 0.0 if previous is None else camdist_cm(world.dome, previous, vps)
-        out.reward_q[t] = float(visibility_reward(obs.detections))
-        out.collisions[t] = collisions(vps).sum()
+        if world.target is not None:
+            k = world.target
+            out.target_mpjpe_mm[t] = mpjpe_mm(estimate[k:k + 1], truth[k:k + 1], valid[k:k + 1])
+        out.camdist_cm[t] = float(shot.travel_cm.mean())
+        out.speed_cm_s[t] = float(shot.travel_cm.max()) * world.people.fps
+        out.reward_q[t] = float(visibility_reward(shot.observation.detections))
+        out.collisions[t] = shot.collisions.sum()
         if keep_estimates:
             out.estimates_cm.append(estimate)
         if hasattr(planner, "observe"):
-            planner.observe(t, vps, obs)
+            planner.observe(t, vps, shot.observation)
         previous = vps
     return out
 
@@ -68,10 +80,14 @@ class EvalSettings:
     detector: DetectorConfig = field(default_factory=default_detector)
     fusion: FusionConfig = FusionConfig()
     backend: str = "sim"    # the 2D backbone: sim (the detector model) or a pixel one (cnn[=PATH], onnx=FILE)
+    world: str = "dome"     # dome (the studio) or drones (open space, world/drones.py)
+    drones: DroneConfig = DroneConfig()
 
     def as_dict(self):
         d = {k: getattr(self, k) for k in ("scene", "frames", "seeds", "seed_base", "fps", "people", "dome",
-                                             "calibration", "backend")}
+                                             "calibration", "backend", "world")}
+        if self.world == "drones":
+            d["drones"] = self.drones.as_dict()
         d["cameras"] = list(self.cameras)
         d["policies"] = [policy_name(p) for p in self.policies]
         d["detector"] = self.detector.as_dict()
@@ -86,7 +102,18 @@ def policy_name(spec):
     return Path(spec.split("=", 1)[1]).stem if "=" in spec else spec
 
 
-def make_world(settings, seed, dome=None, cache=True, shift_cm=0.0):
+def make_world(settings, seed, dome=None, cache=True, shift_cm=0.0, anchor="target", centre_from="estimate"):
+    """The settings' world at `seed`; for drones, on `anchor`'s viewpoints (world/drones.py)."""
+    if settings.world == "drones":
+        if settings.backend != "sim":
+            raise InputError(f"--world drones --backend {settings.backend}: the drones' world has the sim "
+                             "backbone only (no renderer for open space yet)")
+        people = make_people(settings.scene, settings.frames, settings.fps, settings.people, seed,
+                             area_m=settings.drones.area_m)
+        return DroneWorld(people, settings.drones, seed, settings.detector, cache, anchor, centre_from,
+                          settings.scene, max(settings.cameras))
+    if settings.world != "dome":
+        raise InputError(f"--world {settings.world!r}: expected one of {', '.join(WORLDS)}")
     dome = dome or dome_mod.from_spec(settings.dome, settings.calibration)
     people = make_people(settings.scene, settings.frames, settings.fps, settings.people, seed)
     if shift_cm:
@@ -110,18 +137,27 @@ def pixels_of(settings, dome, seed):
 def _run_task(args):
     settings, seed, n = args
     world = make_world(settings, seed)  # one world per task, shared by every policy
-    return {(spec, n, seed): run_episode(world, make_planner(spec), n, seed, settings.fusion)
-            for spec in settings.policies}
+    out = {}
+    for spec in settings.policies:
+        planner = make_planner(spec, settings.world)
+        anchor = getattr(planner, "anchor", "target")
+        out[(spec, n, seed)] = run_episode(world if anchor == "target" else world.anchored(anchor), planner, n,
+                                           seed, settings.fusion)
+    return out
 
 
 def evaluate(settings, jobs=1, progress=None):
     """Every policy x camera count x seed, `jobs` processes in parallel. Returns the episodes by
     (policy, cameras, seed) and the summary rows."""
-    dome = dome_mod.from_spec(settings.dome, settings.calibration)
+    if settings.world == "drones":
+        world = make_world(replace(settings, frames=1), settings.seed_base)  # refuses bad limits at once
+        dome = world.dome
+    else:
+        dome = dome_mod.from_spec(settings.dome, settings.calibration)
     for n in settings.cameras:
         dome.check_cameras(n)
     for spec in settings.policies:  # fail on a bad name or checkpoint before any work
-        planner = make_planner(spec)
+        planner = make_planner(spec, settings.world)
         for n in settings.cameras:
             if hasattr(planner, "check"):
                 planner.check(dome, n)
@@ -152,7 +188,21 @@ def evaluate(settings, jobs=1, progress=None):
                          "camdist_cm": {"mean": float(c.mean()), "std": float(c.std())},
                          "reward_q": float(np.mean([r.reward_q.mean() for r in runs])),
                          "collisions_per_frame": float(np.mean([r.collisions.mean() for r in runs]))})
+            if settings.world == "drones":
+                rows[-1].update(target_rows(runs))
     return episodes, rows
+
+
+def target_rows(runs):
+    """The drones' figures of one policy's runs: the target's MPJPE, success rate (frames under
+    SUCCESS_MM), collisions per 1,000 drone-ticks, the fastest any drone flew."""
+    m = np.array([np.nanmean(r.target_mpjpe_mm) for r in runs])
+    success = np.array([np.mean(r.target_mpjpe_mm < SUCCESS_MM) for r in runs])
+    per_1000 = 1000 * sum(r.collisions.sum() for r in runs) / sum(r.viewpoints.size for r in runs)
+    return {"target_mpjpe_mm": {"mean": float(m.mean()), "std": float(m.std())},
+            "success_rate": {"mean": float(success.mean()), "std": float(success.std())},
+            "collisions_per_1000_drone_ticks": float(per_1000),
+            "max_speed_cm_s": float(max(r.speed_cm_s.max() for r in runs))}
 
 
 def table(rows, metric, cameras):

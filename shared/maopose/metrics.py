@@ -54,11 +54,6 @@ def match_people(estimate_cm, truth_cm, valid):
     return out
 
 
-def camdist_cm(dome, previous, current):
-    """Mean geodesic distance (cm) the cameras travelled between two frames."""
-    return float(np.mean(dome.geodesic_cm(np.asarray(previous), np.asarray(current))))
-
-
 def visibility_per_person(detections, min_confidence=VISIBLE_CONFIDENCE):
     """(..., P) fraction of each person's joints detected confidently in >= 2 of the views
     (detections (..., V, P, J, 3)), and (..., P) whether any view detects the person."""

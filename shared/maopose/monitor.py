@@ -12,6 +12,9 @@ from .timing import commit_timing, percentiles_ms
 STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "fusion")
 
 
+SUCCESS_MM = 100.0   # the drones' world: a tick whose target is reconstructed better than this (evaluate's)
+
+
 def stale_after_s(rate_hz):
     """How long a stage may produce nothing before it counts as down: a second, or two ticks of a
     slower clock."""
@@ -83,6 +86,7 @@ class Monitor:
         self.expected_tokens, self.agents = expected_tokens, agents
         self.lock = threading.Lock()
         self.commits, self.evals, self.pose3d = {}, {}, {}
+        self.target_evals, self.flown = {}, {}   # the drones' world: the target's MPJPE, each tick's flight
         self.views = {}      # tick -> the cameras its 3D pose was fused from
         self.stage_s = {s: [] for s in STAGES}
         self.first_tick_at = None   # when the first frame's truth came
@@ -97,6 +101,11 @@ class Monitor:
         bus.subscribe(k.eval, "eval", self._on_eval)
         bus.subscribe(k.pose3d, "pose3d", self._on_pose3d)
         bus.subscribe(k.truth, "truth", self._on_truth)
+        bus.subscribe(k.drones, "drones", self._on_drones)
+
+    def _on_drones(self, key, m):
+        with self.lock:
+            self.flown[m["tick"]] = (m["travel_cm"], m["collided"])
 
     def _presence(self, service):
         def on_change(ident, present):
@@ -108,6 +117,8 @@ class Monitor:
     def _on_eval(self, key, m):
         with self.lock:
             self.evals[m["tick"]] = m["mpjpe_mm"]
+            if m["target_mpjpe_mm"] is not None:
+                self.target_evals[m["tick"]] = m["target_mpjpe_mm"]
             self.last_eval_at = time.monotonic()
 
     def _on_truth(self, key, m):
@@ -172,11 +183,19 @@ class Monitor:
             e2e_pose = list(self.pose3d.values())
             stages = {s: percentiles_ms(v) for s, v in self.stage_s.items() if v}
             outages = self.outages.summary(time.monotonic())
+            target = [self.target_evals[t] for t in sorted(self.target_evals)]
+            flown = [self.flown[t] for t in sorted(self.flown)]
         paths = self.paths()
         span_s = (commits[-1]["commit_ns"] - commits[0]["commit_ns"]) / 1e9 if len(commits) > 1 else 0.0
         moves = [float(np.mean(dome.geodesic_cm(a, b))) for a, b in zip(paths[:-1], paths[1:])]
+        if flown:  # drones: the paths they flew, not the viewpoints they were sent to
+            moves = [float(np.mean(travel)) for travel, _ in flown[1:]]
         timing = commit_timing(commits)
-        return {
+        drones = {} if not flown else {
+            "target_mpjpe_mm": float(np.mean(target)) if target else None, "target_mpjpe_ticks": len(target),
+            "success_rate": float(np.mean(np.array(target) < SUCCESS_MM)) if target else None,
+            "collisions_per_1000_drone_ticks": 1000.0 * sum(int(c.sum()) for _, c in flown) / sum(len(c) for _, c in flown)}
+        return {**drones,
             "ticks": len(commits),
             "rate_hz": (len(commits) - 1) / span_s if span_s > 0 else 0.0,
             "deadline_misses": timing["deadline_misses"],
@@ -196,6 +215,7 @@ class Monitor:
         with self.lock:
             commits = [self.commits[t] for t in sorted(self.commits)[-50:] if t >= 0]
             mpjpe = [self.evals[t] for t in sorted(self.evals)[-50:]]
+            target = [self.target_evals[t] for t in sorted(self.target_evals)[-50:]]
             fallbacks = sum(len(c["fallbacks"]) for c in self.commits.values())
             misses = sum(bool(c["deadline_missed"]) for c in self.commits.values())
             up = len(self.joined)
@@ -210,6 +230,8 @@ class Monitor:
         m = f"{np.mean(mpjpe):6.1f} mm" if mpjpe else "   -  mm"
         if mpjpe_age is not None:  # the last value is not the run's now: say so rather than repeat it
             m = f"stale (last {np.mean(mpjpe):.1f} mm, {mpjpe_age:.1f} s ago)"
+        if target:  # the drones' world: what counts is the target's
+            m = f"{m}  target {np.mean(target):6.1f} mm"
         line = (f"tick {commits[-1]['tick']:6d}  {rate:5.1f} Hz  capture->commit p50 {e2e['p50']:5.1f} "
                 f"p99 {e2e['p99']:5.1f} ms  MPJPE {m}  fallbacks {fallbacks}  misses {misses}")
         return line + (f"  {down_text(down)}" if down_text(down) else "")

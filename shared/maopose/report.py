@@ -18,6 +18,9 @@ BASELINES = ("random", "anglespread", "fixed", "best-static", "greedy-lagged", "
 SWEEP_BASELINES = ("random", "anglespread", "fixed", "best-static", "greedy")
 LEARNED = ("maopose", "cons", "nocomm", "supervised", "cons-supervised", "actor")
 SCENES = ("mafia", "ultimatum", "haggling")
+# the drones' world (world/drones.py): what a practitioner would fly, and Greedy for the bound
+DRONE_BASELINES = ("fixed", "fixed-dome", "follow", "anglespread", "random", "greedy")
+DRONES_HEADING = "## Drones: a target walking through a crowd in open space"
 PAPER_5CAM = {"maopose": (94.21, 55.92), "cons": (96.09, 38.36), "nocomm": (118.02, 84.73), "actor": (100.55, 134.96),
               "random": (138.05, 220.27), "anglespread": (112.45, 101.94), "greedy": (89.65, 175.83)}
 
@@ -140,6 +143,8 @@ def build(models_dir="models", out="RESULTS.md", plots_dir="docs/results", camer
 
     lines += ["## Per-frame MPJPE and CamDist (seed 0; the paper's Figure 6)", ""]
     lines += [f"![{s}]({plots_dir / f'{s}-{cameras}cam.png'})" for s in SCENES] + [""]
+    drones, results["drones"] = drones_table(models_dir, frames, seeds, jobs, progress)
+    lines += drones
     Path(out).write_text("\n".join(lines))
     Path(out).with_suffix(".json").write_text(json.dumps(results, indent=2))
     for spec in list(learned.values()) + ([prophet] if prophet else []):
@@ -149,6 +154,67 @@ def build(models_dir="models", out="RESULTS.md", plots_dir="docs/results", camer
         for spec in learned_n.values():
             write_model_card(_path(spec), rows, out, seeds)
     return results
+
+
+def drone_checkpoints(models_dir):
+    """Shipped maopose-drones-<N>cam.pt checkpoints, by drone count."""
+    found = (re.fullmatch(r"maopose-drones-(\d+)cam", p.stem) for p in Path(models_dir).glob("maopose-drones-*cam.pt"))
+    return {int(m[1]): Path(models_dir) / f"{m[0]}.pt" for m in found if m}
+
+
+def drones_table(models_dir, frames, seeds, jobs, progress, counts=None):
+    """The drones' table (lines, rows by count): every shipped maopose-drones-<N>cam.pt and the drone
+    baselines on held-out seeds of `street`, the target's MPJPE first."""
+    shipped = drone_checkpoints(models_dir)
+    counts = sorted(counts or shipped or [4])
+    rows = {}
+    for n in counts:
+        learned = (f"maopose={shipped[n]}",) if n in shipped else ()
+        settings = EvalSettings(scene="street", cameras=(n,), frames=frames, seeds=seeds, seed_base=0, world="drones",
+                                policies=learned + DRONE_BASELINES)
+        rows[n] = evaluate(settings, jobs=jobs, progress=progress)[1]
+    config = EvalSettings().drones
+    lines = [DRONES_HEADING, "",
+             f"`maopose eval --world drones`: scene `street` ({config.area_m:g} m x {config.area_m:g} m, 12 people "
+             f"walking, person {config.target} the target, crossing the whole floor), {frames} frames at 10 fps, "
+             f"seeds 0-{seeds - 1}; drones with a {config.fov_deg:g}-degree camera, at most "
+             f"{config.max_speed_cm_s / 100:g} m/s and {config.max_accel_cm_s2 / 100:g} m/s^2, on a virtual dome of "
+             f"{config.radius_cm / 100:g} m over the target's estimate. `fixed`: a rig round the floor's edge; "
+             "`fixed-dome`: a fixed dome over its centre; `follow`: a formation that keeps round the target's "
+             "estimate; Greedy reads the truth (an oracle), as on the dome. Success: frames with the target's MPJPE "
+             "under 100 mm. CamDist: the path flown a tick.", "",
+             "| drones | policy | target MPJPE (mm) | success | CamDist (cm) | collisions / 1,000 drone-ticks | "
+             "fastest (cm/s) |", "|---|---|---|---|---|---|---|"]
+    for n in counts:
+        for r in rows[n]:
+            lines.append(f"| {n} | {r['policy']} | {_fmt(r['target_mpjpe_mm'])} | {_fmt(r['success_rate'])} | "
+                         f"{_fmt(r['camdist_cm'])} | {r['collisions_per_1000_drone_ticks']:.2f} | "
+                         f"{r['max_speed_cm_s']:.0f} |")
+    lines.append("")
+    for n in counts:
+        by = {r["policy"]: r["target_mpjpe_mm"]["mean"] for r in rows[n]}
+        learned = shipped[n].stem if n in shipped else None
+        if learned:
+            lines.append(f"- {n} drones: MAO-Pose / fixed edge rig target MPJPE {by[learned] / by['fixed']:.3f}, "
+                         f"/ follow {by[learned] / by['follow']:.3f}, / Greedy {by[learned] / by['greedy']:.3f}")
+    for n in counts:
+        if n in shipped:
+            write_model_card(shipped[n], {"street": rows[n]}, "RESULTS.md", seeds, scenes=("street",))
+    return lines + [""], {str(n): r for n, r in rows.items()}
+
+
+def update_drones(out, models_dir, frames, seeds, jobs, progress):
+    """Rewrite only the drones' section of an existing RESULTS.md (and RESULTS.json's "drones")."""
+    path = Path(out)
+    text = path.read_text() if path.exists() else "# Results\n"
+    lines, rows = drones_table(models_dir, frames, seeds, jobs, progress)
+    head, _, rest = text.partition(DRONES_HEADING)
+    tail = rest[rest.find("\n## "):] if "\n## " in rest else ""
+    path.write_text(head.rstrip("\n") + "\n\n" + "\n".join(lines).rstrip("\n") + "\n" + tail)
+    results_json = path.with_suffix(".json")
+    results = json.loads(results_json.read_text()) if results_json.exists() else {}
+    results["drones"] = rows
+    results_json.write_text(json.dumps(results, indent=2))
 
 
 def sweep_table(by_count):
@@ -200,7 +266,7 @@ def _detector_line(detector):
             f"px σ off; visible joints {detector['visible_sigma_px']:g} px σ{held} (all figures in the checkpoint)")
 
 
-def write_model_card(path, results, results_file, seeds=5):
+def write_model_card(path, results, results_file, seeds=5, scenes=SCENES):
     """models/<name>.md beside the checkpoint: how it was trained, on what, and how it does."""
     path = Path(path)
     meta = checkpoint.read(path)["meta"]
@@ -224,14 +290,22 @@ def write_model_card(path, results, results_file, seeds=5):
                 f"before them)" if args.get("imitate_rounds") else "")
              + f"; concentrations κ = {[round(k, 2) for k in meta.get('kappa', [])]}",
              f"- data: simulated `{args.get('scene')}` scenes (seeds 1000-{999 + args.get('train_scenes', 0)}, "
-             f"{args.get('frames')} frames at {args.get('fps', 10)} fps) on the Panoptic 160906 HD dome; early "
-             f"stopping on seeds 2000-{1999 + args.get('val_scenes', 0)} ({best})",
+             f"{args.get('frames')} frames at {args.get('fps', 10)} fps) "
+             + ("on the drones' virtual dome over the target, the drones flying within their limits"
+                if args.get("world") == "drones" else "on the Panoptic 160906 HD dome")
+             + f"; early stopping on seeds 2000-{1999 + args.get('val_scenes', 0)} ({best})",
              f"- features: {tuple(meta['feature_shape'])} (sim backbone); grid {tuple(meta['grid_hw'])}"
              + (f"; encoder activation {meta['encoder_activation']}" if meta.get("encoder_activation", "relu") != "relu" else ""),
              f"- detector: {_detector_line(meta.get('detector'))}", "",
-             f"## Results on held-out seeds 0-{seeds - 1} ({results_file})", "", "| scene | MPJPE (mm) | CamDist (cm) |", "|---|---|---|"]
-    for scene in SCENES:
+             f"## Results on held-out seeds 0-{seeds - 1} ({results_file})", ""]
+    target = args.get("world") == "drones"
+    lines += (["| scene | target MPJPE (mm) | success | CamDist (cm) | collisions / 1,000 drone-ticks |", "|---|---|---|---|---|"]
+              if target else ["| scene | MPJPE (mm) | CamDist (cm) |", "|---|---|---|"])
+    for scene in scenes:
         row = next((r for r in results.get(scene, []) if r["policy"] == stem), None)
-        if row:
+        if row and target:
+            lines.append(f"| {scene} | {_fmt(row['target_mpjpe_mm'])} | {_fmt(row['success_rate'])} | "
+                         f"{_fmt(row['camdist_cm'])} | {row['collisions_per_1000_drone_ticks']:.2f} |")
+        elif row:
             lines.append(f"| {scene} | {_fmt(row['mpjpe_mm'])} | {_fmt(row['camdist_cm'])} |")
     path.with_suffix(".md").write_text("\n".join(lines) + "\n")

@@ -34,7 +34,7 @@ class BackboneWorker:
             header = dict(tick=frame["tick"], capture_ns=frame["capture_ns"], camera=frame["camera"],
                           viewpoint=frame["viewpoint"], stage_s=stage_s)
             self.bus.put(self.bus.keys.pose2d(frame["camera"]), "pose2d", **header, people=joints_to_wire(out.people),
-                         ids=out.ids, id_space=out.id_space)
+                         ids=out.ids, id_space=out.id_space, camera_pose=frame.get("camera_pose"))
             headers.append(header)
         features = [dict(header, feature=out.feature, n_people=out.n_people) for header, out in zip(headers, inferred)]
         if self.on_features:

@@ -25,13 +25,27 @@ def detections_of(views):
     return cams, detections, np.array([views[c]["viewpoint"] for c in cams])
 
 
+def cameras_of(dome, views, viewpoints):
+    """The Cameras of a tick's views: at their viewpoints' calibrations, or where each view's
+    `camera_pose` says a moving camera was (normalised round their centroid, as the drones' world
+    normalises them: world/drones.placed_cameras)."""
+    if all(v.get("camera_pose") is None for v in views):
+        return Cameras.from_dome(dome, viewpoints)
+    if any(v.get("camera_pose") is None for v in views):
+        raise ValueError("some views carry a camera pose and some do not")
+    pose = np.stack([v["camera_pose"] for v in views])
+    R, t = pose[:, :, :3], pose[:, :, 3]
+    centroid = -np.einsum("vji,vj->vi", R, t).mean(0)
+    return Cameras(dome.K[viewpoints], dome.dist[viewpoints], R, t, centroid, dome.radius_cm)
+
+
 def fuse_views(recon, dome, views):
     """Triangulate and filter one tick with `recon` (stateful: call it tick after tick); people
     without identities are associated across views first. Returns (cameras, detections (V, P, J, 3)
     as associated, viewpoints, estimate (P, J, 3) cm with NaN where unknown)."""
     cams = sorted(views)
     viewpoints = np.array([views[c]["viewpoint"] for c in cams])
-    cameras = Cameras.from_dome(dome, viewpoints)
+    cameras = cameras_of(dome, [views[c] for c in cams], viewpoints)
     if known_ids(views):
         _, detections, _ = detections_of(views)
         return cams, detections, viewpoints, recon.update(cameras, detections)

@@ -32,6 +32,11 @@ class Keys:
         return f"{self.prefix}/agent/{agent}/planned"
 
     @property
+    def drones(self):
+        """the drones' world: where each drone flew this tick"""
+        return f"{self.prefix}/drones"
+
+    @property
     def commit(self):
         return f"{self.prefix}/commit"
 
@@ -67,7 +72,7 @@ class Keys:
             return parts[0]
         if len(parts) == 3 and parts[0] == "agent":
             return {"ready": "ready", "plan": "plan_reply", "planned": "planned"}.get(parts[2])
-        if len(parts) == 1 and parts[0] in ("truth", "commit", "pose3d", "quality", "eval"):
+        if len(parts) == 1 and parts[0] in ("truth", "commit", "pose3d", "quality", "eval", "drones"):
             return parts[0]
         if parts == ["world", "state"]:
             return "world_state"

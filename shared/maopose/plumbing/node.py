@@ -41,10 +41,13 @@ def settings_of(args):
     # backbone process, that never builds a world, would import at every start
     from ..evaluate import EvalSettings
 
+    from ..world.drones import DroneConfig
+
     return EvalSettings(scene=args.scene, cameras=(args.cameras,), frames=args.frames, seeds=1, seed_base=args.seed,
                         fps=args.fps, people=args.people, dome=args.dome,
                         calibration=calibration_for(args.scene, args.calibration),
-                        detector=DetectorConfig.from_overrides(args.detector))
+                        detector=DetectorConfig.from_overrides(args.detector), world=args.world,
+                        drones=DroneConfig.from_overrides(args.drones))
 
 
 def world_of(args, cache=False):
@@ -56,6 +59,11 @@ def world_of(args, cache=False):
 
 
 def dome_of(args):
+    """The viewpoints the agents choose among: the dome's, or the drones' virtual dome."""
+    if getattr(args, "world", "dome") == "drones":
+        from ..world.drones import DroneConfig, virtual_dome
+
+        return virtual_dome(DroneConfig.from_overrides(args.drones))
     return dome_mod.from_spec(args.dome, calibration_for(args.scene, args.calibration))
 
 

@@ -48,12 +48,16 @@ SPECS = {
               "elevation_deg": optional(_array(F64, ("P",))), "facing_cos": optional(_array(F64, ("P",))),
               # the rendered image (world/render.py) or a camera's: encoded as image_encoding says
               # ("jpeg"), image_size_px (w, h); a frame of the sim backbone alone carries none
-              "image": optional(BYTES), "image_encoding": optional(STR), "image_size_px": optional(INTS)},
+              "image": optional(BYTES), "image_encoding": optional(STR), "image_size_px": optional(INTS),
+              # where a moving camera (a drone) was: world -> camera [R | t], t in cm; without it the
+              # camera stands at its viewpoint's calibration
+              "camera_pose": optional(_array(F64, (3, 4)))},
     "truth": {**HEADER, "joints_cm": _array(F64, ("P", J, 3)), "valid": _array(("bool",), ("P", J)),
               "stage_s": FLOAT},
     # missing joints travel as confidence 0 at (0, 0): every number on the bus is finite
     "pose2d": {**HEADER, "camera": INT, "viewpoint": INT, "people": _array(F64, ("n", J, 3)),
-               "ids": _array(("int32", "int64"), ("n",)), "id_space": INT, "stage_s": FLOAT},
+               "ids": _array(("int32", "int64"), ("n",)), "id_space": INT, "stage_s": FLOAT,
+               "camera_pose": optional(_array(F64, (3, 4)))},   # the frame's, passed on
     "feature": {**HEADER, "camera": INT, "viewpoint": INT, "feature": _array(("float16",), ("C", "H", "W")),
                 "n_people": INT, "stage_s": FLOAT},
     "ready": {**HEADER, "agent": INT, "viewpoint": INT, "stage_s": FLOAT},
@@ -74,7 +78,12 @@ SPECS = {
     # where the cameras were for it; the request is a bare "state_request"
     "state_request": {},
     "world_state": {"tick": INT, "targets": INTS},
-    "eval": {"tick": INT, "mpjpe_mm": FLOAT, "viewpoints": INTS},
+    # target_mpjpe_mm: the followed person's, in the drones' world
+    "eval": {"tick": INT, "mpjpe_mm": FLOAT, "viewpoints": INTS, "target_mpjpe_mm": optional(FLOAT)},
+    # the drones' world: where each drone was at a tick's capture, how far it flew to get there,
+    # and which came nearer to a person or another drone than their clearance
+    "drones": {**HEADER, "positions_cm": _array(F64, ("N", 3)), "travel_cm": _array(F64, ("N",)),
+               "collided": _array(("bool",), ("N",)), "target": INT, "centre_cm": _array(F64, (3,))},
 }
 
 

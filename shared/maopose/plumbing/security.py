@@ -131,7 +131,7 @@ def owned_keys(name, keys, onboard_backbones=False):
     role = name.split("-")[0]
     cams = _cameras_of(name)
     backbone = [k for c in cams for k in (keys.pose2d(c), keys.feature(c))]
-    puts = {"world": [keys.frame(), keys.truth], "coordinator": [keys.commit],
+    puts = {"world": [keys.frame(), keys.truth, keys.drones], "coordinator": [keys.commit],
             "fusion": [keys.pose3d, keys.quality, keys.eval], "backbone": backbone,
             "agent": [k for i in cams for k in (keys.ready(i), keys.planned(i))]
             + (backbone if onboard_backbones else []),

@@ -48,6 +48,14 @@ def add_scene_flags(parser):
                         help="hd | vga (from --calibration) | WxH synthetic sphere (env MAOPOSE_DOME)")
     parser.add_argument("--calibration", default=env("CALIBRATION"),
                         help="Panoptic calibration_<seq>.json (default: shipped 160906_band1; env MAOPOSE_CALIBRATION)")
+    parser.add_argument("--world", choices=("dome", "drones"), default=env("WORLD", "dome"),
+                        help="dome: the studio; drones: open space, drones on a virtual dome over a target (scene "
+                             "street; policies fixed = a rig round the area's edge, fixed-dome, follow, and the "
+                             "dome's) (env MAOPOSE_WORLD)")
+    parser.add_argument("--drones", default=env("DRONES", ""), metavar="KEY=VALUE,...",
+                        help="the drones' world: area_m, target, fov_deg, resolution_px=WxH, radius_cm, "
+                             "elevation_deg=A:B, height_cm=A:B, max_speed_cm_s, max_accel_cm_s2, clearance_people_cm, "
+                             "clearance_drones_cm, ... (env MAOPOSE_DRONES)")
     return add_detector_flag(parser)
 
 

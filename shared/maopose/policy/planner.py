@@ -107,9 +107,9 @@ def load_planner(path):
     return kind(path, doc)
 
 
-def make_planner(spec):
-    """A baseline's name, `fixed=V,V,...` for a given static rig, or `maopose=PATH` / `actor=PATH` for a
-    trained checkpoint (any variant)."""
+def make_planner(spec, world="dome"):
+    """A baseline's name (of `world`'s baselines), `fixed=V,V,...` for a given static rig, or
+    `maopose=PATH` / `actor=PATH` for a trained checkpoint (any variant)."""
     if spec.startswith("fixed="):
         return fixed_rig(spec)
     if "=" in spec:
@@ -118,4 +118,4 @@ def make_planner(spec):
             raise InputError(f"--policy {spec!r}: expected fixed=V,V,... (a rig), or maopose=PATH or "
                              "actor=PATH (a checkpoint)")
         return load_planner(path)
-    return make_baseline(spec)
+    return make_baseline(spec, world)

@@ -3,13 +3,12 @@ in 3D (what Foxglove's 3D panel shows), and MPJPE over the whole session."""
 
 import numpy as np
 
-from ..dome import from_spec
 from ..errors import InputError
 from ..plumbing.keys import Keys
 from ..plumbing.schema import BadMessage, decode, joints_from_wire
 from ..skeleton import BONES
 from .replay import read_whole
-from .session import SessionError
+from .session import SessionError, session_dome
 from .scene import person_color
 
 
@@ -20,7 +19,7 @@ def render_session(path, out_png, tick=None):
 
     messages, meta = read_whole(path, lambda m: m.encoding == "msgpack" and "/feature/" not in m.topic)
     keys = Keys(meta.get("prefix", "maopose"))
-    dome = from_spec(meta["dome"], meta.get("calibration") or None)
+    dome = session_dome(meta)
     wanted = {"pose3d": {}, "truth": {}, "frame": {}, "eval": {}}
     for m in messages:
         kind = keys.kind_of(m.topic)
@@ -29,8 +28,10 @@ def render_session(path, out_png, tick=None):
                 fields = decode(kind, m.data)
             except BadMessage:
                 continue
-            if kind == "frame":
-                wanted[kind].setdefault(fields["tick"], {})[fields["camera"]] = fields["viewpoint"]
+            if kind == "frame":  # where the camera was: its viewpoint's, or a moving camera's own pose
+                pose = fields["camera_pose"]
+                at = dome.positions[fields["viewpoint"]] if pose is None else -pose[:, :3].T @ pose[:, 3]
+                wanted[kind].setdefault(fields["tick"], {})[fields["camera"]] = at
             else:
                 wanted[kind][fields["tick"]] = fields
     ticks = sorted(set(wanted["pose3d"]) & set(wanted["frame"]))
@@ -41,20 +42,24 @@ def render_session(path, out_png, tick=None):
     # a tick the session lost (no frames or no 3D poses) is drawn as the nearest one it has
     tick = ticks[len(ticks) // 2] if tick is None else min(ticks, key=lambda t: abs(t - tick))
 
-    # the dome's own axes, up as z, metres
+    # the dome's own axes, up as z, metres; the drones' world is drawn round its cameras' centroid
     axes = dome.axes()
+    cams = np.array(list(wanted["frame"][tick].values()))
+    moving = meta.get("world", "dome") == "drones"
+    centre = cams.mean(0) * np.array([1.0, 0.0, 1.0]) + dome.center * np.array([0.0, 1.0, 0.0]) if moving \
+        else dome.center
 
     def to_m(p_cm):
-        return (np.asarray(p_cm) - dome.center) @ axes.T / 100.0
+        return (np.asarray(p_cm) - centre) @ axes.T / 100.0
 
     fig = plt.figure(figsize=(12, 6))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
-    vp = to_m(dome.positions)
-    ax.scatter(*vp.T, s=6, c="0.6", label=f"dome: {dome.size} viewpoints")
-    cams = wanted["frame"][tick]
-    c = to_m(dome.positions[list(cams.values())])
-    ax.scatter(*c.T, s=60, c="goldenrod", marker="s", label=f"{len(cams)} cameras at tick {tick}")
-    for xyz in c:  # each camera looks at the dome's centre
+    if not moving:
+        ax.scatter(*to_m(dome.positions).T, s=6, c="0.6", label=f"dome: {dome.size} viewpoints")
+    c = to_m(cams)
+    ax.scatter(*c.T, s=60, c="goldenrod", marker="s", label=f"{len(cams)} {'drones' if moving else 'cameras'} "
+                                                              f"at tick {tick}")
+    for xyz in c:  # each camera looks at the centre
         ax.plot(*np.stack([xyz, xyz * 0.8]).T, c="goldenrod", lw=2)
     truth = wanted["truth"].get(tick)
     if truth is not None:

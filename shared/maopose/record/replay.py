@@ -5,13 +5,12 @@ import time
 
 import numpy as np
 
-from ..dome import from_spec
 from ..errors import InputError
 from ..fusion.reconstruct import FusionConfig, Reconstructor
 from ..fusion.views import fuse_views, people_of
 from ..plumbing.keys import Keys
 from ..plumbing.schema import BadMessage, decode, joints_to_wire
-from .session import SESSION_METADATA, Session, SessionError
+from .session import SESSION_METADATA, Session, SessionError, session_dome
 
 MM_PER_CM = 10.0
 
@@ -56,7 +55,7 @@ def fusion_only(path):
     has memory), and compare with the recorded 3D poses: {"ticks", "max_abs_diff_mm"}."""
     messages, meta = read_whole(path, lambda m: "/pose2d/" in m.topic or m.topic.endswith("/pose3d"))
     keys = Keys(meta.get("prefix", "maopose"))
-    dome = from_spec(meta["dome"], meta.get("calibration") or None)
+    dome = session_dome(meta)
     # Sessions recorded before their fusion's confidence cut was written down were fused without one.
     config = FusionConfig(method=meta.get("triangulation", "dlt"),
                           min_confidence=float(meta.get("min_confidence", 0.0)))

@@ -81,6 +81,7 @@ IDENTITY = fg.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
 TRUTH_COLOR = (0.6, 0.6, 0.6, 0.5)
 DOME_COLOR = (0.55, 0.6, 0.7, 0.8)
 CAMERA_COLOR = (1.0, 0.85, 0.2, 1.0)
+TARGET_COLOR = (1.0, 0.3, 0.3, 1.0)
 
 
 class SceneDrawer:
@@ -96,27 +97,41 @@ class SceneDrawer:
         # topic's last message only, and one camera per message would leave the others undrawn.
         self.frusta = {}
         self.image_scale = {}  # camera -> (sx, sy) from its calibration's pixels to its image's
+        self.moving = False    # the drones' world: the viewpoints are drawn where each tick has them
 
     def dome_frame(self, ns):
         return fg.FrameTransform(timestamp=timestamp(ns), parent_frame_id=WORLD, child_frame_id=DOME,
                                  translation=fg.Vector3(x=0.0, y=0.0, z=0.0), rotation=_quat(self.dome_in_world))
 
-    def viewpoints(self, ns, active=()):
-        """Every candidate viewpoint as a small sphere; those in use are drawn larger."""
+    def viewpoints(self, ns, active=(), centre_cm=None):
+        """Every candidate viewpoint as a small sphere; those in use are drawn larger. `centre_cm`:
+        the drones' virtual dome, drawn round where it is this tick (its target marked)."""
         active = set(int(v) for v in active)
+        positions = self.dome.positions if centre_cm is None else self.dome.positions - self.dome.center + centre_cm
         spheres = [fg.SpherePrimitive(pose=fg.Pose(position=_vec(p * CM), orientation=IDENTITY),
                                       size=_vec([0.12 if v in active else 0.06] * 3), color=_color(DOME_COLOR))
-                   for v, p in enumerate(self.dome.positions)]
-        entity = fg.SceneEntity(timestamp=timestamp(ns), frame_id=DOME, id="viewpoints", spheres=spheres)
+                   for v, p in enumerate(positions)]
+        texts = [] if centre_cm is None else [fg.TextPrimitive(
+            pose=fg.Pose(position=_vec(centre_cm * CM), orientation=IDENTITY), billboard=True, font_size=14.0,
+            scale_invariant=True, color=_color(TARGET_COLOR), text="target")]
+        entity = fg.SceneEntity(timestamp=timestamp(ns), frame_id=DOME, id="viewpoints", spheres=spheres, texts=texts)
         return [(TOPIC_TF, self.dome_frame(ns)), (TOPIC_DOME, fg.SceneUpdate(entities=[entity]))]
+
+    def drones(self, m):
+        """A `drones` message: the virtual dome where it is this tick, round its target."""
+        self.moving = True
+        return self.viewpoints(m["capture_ns"], centre_cm=m["centre_cm"])
 
     def camera(self, frame):
         """A `frame` message -> the camera's pose, the frusta of every camera so far and its calibration."""
         cam, vp, ns = frame["camera"], frame["viewpoint"], frame["capture_ns"]
         child = camera_frame(cam)
+        at, looking = self.dome.positions[vp], self.camera_in_dome[vp]
+        if frame.get("camera_pose") is not None:  # a drone: where it flew, not its viewpoint
+            R, t = frame["camera_pose"][:, :3], frame["camera_pose"][:, 3]
+            at, looking = -R.T @ t, Rotation.from_matrix(R.T)
         pose = fg.FrameTransform(timestamp=timestamp(ns), parent_frame_id=DOME, child_frame_id=child,
-                                 translation=_vec(self.dome.positions[vp] * CM),
-                                 rotation=_quat(self.camera_in_dome[vp]))
+                                 translation=_vec(at * CM), rotation=_quat(looking))
         width, height = (int(x) for x in frame["resolution_px"])
         K = self.dome.K[vp]
         corners = np.array([[0, 0], [width, 0], [width, height], [0, height]], float)
@@ -130,7 +145,8 @@ class SceneDrawer:
                                     pose=fg.Pose(position=fg.Vector3(x=0.0, y=0.0, z=0.0), orientation=IDENTITY))],
             texts=[fg.TextPrimitive(pose=fg.Pose(position=fg.Vector3(x=0.0, y=0.0, z=-0.05), orientation=IDENTITY),
                                     billboard=True, font_size=14.0, scale_invariant=True, color=_color(CAMERA_COLOR),
-                                    text=f"cam {cam} @ {self.dome.names[vp]}")])
+                                    text=f"{'drone' if frame.get('camera_pose') is not None else 'cam'} {cam} "
+                                         f"@ {self.dome.names[vp]}")])
         calibration = fg.CameraCalibration(timestamp=timestamp(ns), frame_id=child, width=width, height=height,
                                            distortion_model="plumb_bob", D=[float(d) for d in self.dome.dist[vp]],
                                            K=[float(k) for k in K.ravel()],
@@ -199,7 +215,7 @@ VIEWPOINTS_EVERY_TICKS = 10  # the dome is redrawn once a second, for viewers th
 STATS_SCHEMA = {"title": "maopose.stats", "type": "object",
                 "properties": {"tick": {"type": "integer"}, "capture_to_commit_ms": {"type": "number"},
                                "consensus_ms": {"type": "number"}, "fallbacks": {"type": "integer"},
-                               "mpjpe_mm": {"type": "number"}}}
+                               "mpjpe_mm": {"type": "number"}, "target_mpjpe_mm": {"type": "number"}}}
 
 
 def drawings(drawer, kind, m):
@@ -216,9 +232,14 @@ def drawings(drawer, kind, m):
         stats = {"tick": m["tick"], "capture_to_commit_ms": (m["commit_ns"] - m["capture_ns"]) / 1e6,
                  "consensus_ms": m["consensus_s"] * 1e3, "fallbacks": len(m["fallbacks"])}
         out = [(TOPIC_STATS, stats)]
-        if m["tick"] % VIEWPOINTS_EVERY_TICKS == 0 or m["tick"] < 0:
+        if (m["tick"] % VIEWPOINTS_EVERY_TICKS == 0 or m["tick"] < 0) and not drawer.moving:
             out += drawer.viewpoints(m["capture_ns"], active=m["targets"])
         return out
     if kind == "eval":
-        return [(TOPIC_STATS, {"tick": m["tick"], "mpjpe_mm": m["mpjpe_mm"]})]
+        stats = {"tick": m["tick"], "mpjpe_mm": m["mpjpe_mm"]}
+        if m.get("target_mpjpe_mm") is not None:
+            stats["target_mpjpe_mm"] = m["target_mpjpe_mm"]
+        return [(TOPIC_STATS, stats)]
+    if kind == "drones":
+        return drawer.drones(m)
     return []

@@ -209,9 +209,20 @@ def session_metadata(args, min_confidence, triangulation):
     fuses the same way."""
     return {"scene": args.scene, "people": args.people or "", "frames": args.frames, "seed": args.seed,
             "fps": args.fps, "dome": args.dome, "calibration": args.calibration or "", "cameras": args.cameras,
+            "world": args.world, "drones": args.drones,
             "prefix": args.prefix, "triangulation": triangulation,
             "min_confidence": min_confidence, "schema_version": schema.SCHEMA_VERSION,
             "started_ns": time.time_ns(), "host": socket.gethostname()}
+
+
+def session_dome(meta):
+    """The viewpoints a recorded session's cameras chose among (the dome's, or the drones' virtual one)."""
+    from types import SimpleNamespace
+
+    from ..plumbing.node import dome_of
+
+    return dome_of(SimpleNamespace(world=meta.get("world", "dome"), drones=meta.get("drones", ""), dome=meta["dome"],
+                                   calibration=meta.get("calibration") or None, scene=meta.get("scene", "")))
 
 
 def session_path(out):

@@ -30,19 +30,35 @@ __all__ = ["CHOICES", "RT_PRIORITY", "StackOptions", "check_parity", "default_po
 STALL_S = 10.0  # no commit for this long: a run is stuck, not slow
 
 
+def rig_dome(options):
+    """The viewpoints the rig's planners choose among: the dome's, or the drones' virtual dome."""
+    if options.world == "drones":
+        from ..world.drones import DroneConfig, virtual_dome
+
+        return virtual_dome(DroneConfig.from_overrides(options.drones))
+    from ..dome import from_spec
+
+    return from_spec(options.dome, options.calibration)
+
+
 def validate(options, policy):
     """Fail before starting anything on a bad scene, dome, camera count or checkpoint."""
-    from ..dome import from_spec
     from ..policy.planner import make_planner
     from ..world.scenes import make_people
     from ..world.video import folder_of
 
-    dome = from_spec(options.dome, options.calibration)
+    dome = rig_dome(options)
     dome.check_cameras(options.cameras)
     folder = folder_of(options.scene)
     if folder:  # recorded cameras: every viewpoint must have its video
         folder.check_videos(dome.names)
-    make_people(options.scene, 2, options.fps, options.people, options.seed)
+    people = make_people(options.scene, 2, options.fps, options.people, options.seed)
+    if options.world == "drones":
+        from ..world.drones import DroneConfig
+        DroneConfig.from_overrides(options.drones).check(options.cameras, people.count)
+        if options.backend != "sim" or options.images:
+            raise InputError("--world drones: the drones' world has the sim backbone only (no renderer for open "
+                             "space yet); leave out --backend and --images")
     if options.rate < 0:
         raise InputError(f"--rate {options.rate}: expected ticks per second >= 0 (0: free-running)")
     if options.log_dir and Path(options.log_dir).exists() and not Path(options.log_dir).is_dir():
@@ -72,7 +88,10 @@ def validate(options, policy):
         raise InputError(f"--seconds {options.seconds}: expected a duration above 0")
     check_backend(options.backend)
     check_realtime(rt_priority(options))
-    planner = make_planner(policy)
+    planner = make_planner(policy, options.world)
+    if planner.anchor != "target":
+        raise InputError(f"--policy {policy} --world drones: the stack runs the drones on the virtual dome "
+                         "(follow, random, anglespread, greedy, maopose=PATH); the fixed rigs run in maopose eval")
     if hasattr(planner, "check"):
         planner.check(dome, options.cameras)
     learned = planner.plans_in_agents
@@ -86,11 +105,10 @@ def run(options, status=None, stop=None, on_start=None, notice=None):
     """Run the stack until --frames ticks, --seconds after the first tick, or `stop` is set.
     Returns (summary, stack); `on_start(stack, monitor)` is called once the processes are up,
     `status(line)` about once a second and `notice(line)` when a service is restarted."""
-    from ..dome import from_spec
     from ..world.video import calibration_for
 
     options.calibration = calibration_for(options.scene, options.calibration)
-    policy = options.policy or default_policy(options.cameras, from_spec(options.dome, options.calibration))
+    policy = options.policy or default_policy(options.cameras, rig_dome(options), options.world)
     if options.layout not in LAYOUTS:
         raise InputError(f"--layout {options.layout!r}: expected one of {', '.join(LAYOUTS)}")
     if options.layout != "custom" and policy.startswith("maopose="):
@@ -213,12 +231,14 @@ def check_parity(options, summary):
     from ..evaluate import EvalSettings, make_world, run_episode
     from ..policy.planner import make_planner
     from ..world.detector import DetectorConfig
+    from ..world.drones import DroneConfig
 
     settings = EvalSettings(scene=options.scene, cameras=(options.cameras,), frames=options.frames, seeds=1,
                             seed_base=options.seed, fps=options.fps, people=options.people, dome=options.dome,
-                            calibration=options.calibration, detector=DetectorConfig.from_overrides(options.detector))
+                            calibration=options.calibration, detector=DetectorConfig.from_overrides(options.detector),
+                            world=options.world, drones=DroneConfig.from_overrides(options.drones))
     world = make_world(settings, options.seed)
-    episode = run_episode(world, make_planner(summary["policy"]), options.cameras, options.seed)
+    episode = run_episode(world, make_planner(summary["policy"], options.world), options.cameras, options.seed)
     # a recorded scene may be shorter than --frames: the stack then plays it back and forth, the
     # in-process run once, and the ticks they share are its frames
     frames = len(episode.viewpoints)

@@ -26,6 +26,8 @@ class StackOptions:
     """A run of the stack; every field but the scene's (settings.add_scene_flags) and `prefix` is a
     flag of `maopose up` and `maopose bench`, its docstring the flag's help (cli.add_stack_flags)."""
     scene: str = "mafia"
+    world: str = "dome"
+    drones: str = ""
     people: int = None
     cameras: int = 5
     """number of moving cameras"""
@@ -127,13 +129,13 @@ def layout_line(options):
             f"agent(s) per process" + (", backbones on board" if options.onboard_backbone else ""))
 
 
-def default_policy(cameras, dome):
-    """The shipped checkpoint for this camera count, where the dome's images give the features it
-    was trained on (the HD dome's); otherwise random."""
+def default_policy(cameras, dome, world="dome"):
+    """The shipped checkpoint for this camera count (and world), where the dome's images give the
+    features it was trained on; otherwise random."""
     from ..policy import checkpoint
     from ..world import features
 
-    shipped = SHIPPED_MODELS / f"maopose-{cameras}cam.pt"
+    shipped = SHIPPED_MODELS / (f"maopose-{cameras}cam.pt" if world == "dome" else f"maopose-drones-{cameras}cam.pt")
     if not shipped.is_file():
         return "random"
     trained_on = tuple(checkpoint.read(shipped)["meta"]["feature_shape"])

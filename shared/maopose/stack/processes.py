@@ -81,6 +81,8 @@ class Stack:
             a += ["--calibration", o.calibration]
         if o.detector:
             a += ["--detector", o.detector]
+        if o.world != "dome":
+            a += ["--world", o.world] + (["--drones", o.drones] if o.drones else [])
         return a
 
     def bus_args(self, name, module):
@@ -151,7 +153,10 @@ class Stack:
             for name, ids in groups("agent", o.cameras, o.agents_per_process):
                 self.spawn(name, "agent", scene + [a for i in ids for a in ("--agent", str(i))] + ["--policy", path]
                            + (["--backbone", o.backend, "--tta", o.tta] + threads if o.onboard_backbone else []))
-        self.spawn("world", "world", scene + (["--images", "jpeg"] if o.images or needs_images(o.backend) else []))
+        # the drones' world waits for fusion's estimate of the last tick as long as fusion may take
+        follow = ["--follow-wait-ms", str(o.fusion_deadline_ms + 20)] if o.world == "drones" and not o.rate else []
+        self.spawn("world", "world", scene + (["--images", "jpeg"] if o.images or needs_images(o.backend) else [])
+                   + follow)
         ticks = ["--ticks", str(o.frames)] if o.frames else []
         self.spawn("coordinator", "coordinator", scene + ticks + [
             "--policy", self.policy, "--rate", str(o.rate), "--ready-deadline-ms", str(o.ready_deadline_ms),

@@ -16,12 +16,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .. import dome as dome_mod
 from ..errors import InputError
 from ..metrics import visibility_reward
 from ..policy.actor import choose_views
 from ..policy.agents import Agents
-from .reinforce import kappa_at, make_env, policy_meta, save
+from .reinforce import kappa_at, make_env, policy_meta, save, training_dome
 
 
 def train(args, command=None):
@@ -40,7 +39,7 @@ def train(args, command=None):
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
-    dome = dome_mod.from_spec(args.dome)
+    dome = training_dome(args)
     dome.check_cameras(args.cameras)
     out = Path(args.out)
     log_path = Path(args.log) if args.log else out.with_suffix(".csv")

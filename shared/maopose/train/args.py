@@ -21,6 +21,10 @@ class Args:
     """people in every training scene (0: each scene's default; a list of scenes needs one count)"""
     dome: str = "hd"
     """hd | vga | WxH"""
+    world: str = "dome"
+    """dome (the studio) | drones (open space: the virtual dome over a target, scene street)"""
+    drones: str = ""
+    """the drones' world's settings, KEY=VALUE,... as `maopose eval --drones` (default: DroneConfig's)"""
     shift_cm: float = 0.0
     """move each training and validation scene's people together by a seeded floor offset up to this
     far (cm), so that no one rig fits every scene (0: scenes as generated)"""

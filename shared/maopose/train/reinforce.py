@@ -23,7 +23,8 @@ from ..policy import checkpoint
 from ..policy.agents import Agents
 from ..world import features
 from ..world.detector import DetectorConfig
-from .env import BatchedEnv
+from ..world.drones import DroneConfig, virtual_dome
+from .env import BatchedEnv, FlyingEnv
 from .imitate import imitate
 
 VARIANTS = {  # reward kind, Consensus on, movement penalty
@@ -56,6 +57,15 @@ def kappa_at(args, iteration):
             min(args.kappa_el + args.kappa_el_rate * iteration, args.kappa_max))
 
 
+def training_dome(args):
+    """The viewpoints the agents train on: the studio's dome, or the drones' virtual dome."""
+    if args.world == "drones":
+        return virtual_dome(DroneConfig.from_overrides(args.drones))
+    if args.world != "dome":
+        raise InputError(f"--world {args.world!r}: expected dome or drones")
+    return dome_mod.from_spec(args.dome)
+
+
 def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=False, rollouts_per_scene=1,
              credit="team"):
     scenes = args.scene.split(",")
@@ -63,11 +73,16 @@ def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=Fal
     if len(set(scenes)) > 1 and people is None:
         raise InputError(f"--scene {args.scene}: a list of scenes needs --people N (one count for all)")
     detector = DetectorConfig.from_overrides(args.detector)
+    # the drones' virtual dome is centred on the target's true position a tick before, so that what
+    # every viewpoint sees can be computed beforehand (an evaluation centres it on the estimate)
     worlds = [make_world(EvalSettings(scene=scenes[k % len(scenes)], frames=args.frames, fps=args.fps,
-                                      people=people, detector=detector), seed=s, dome=dome, shift_cm=args.shift_cm)
+                                      people=people, detector=detector, world=args.world, cameras=(args.cameras,),
+                                      drones=DroneConfig.from_overrides(args.drones)),
+                         seed=s, dome=dome, shift_cm=args.shift_cm, centre_from="truth")
               for k, s in enumerate(seeds)]
-    return BatchedEnv(worlds, args.cameras, seed=[args.seed, seeds[0]], reward=reward, movement=movement,
-                      episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene, credit=credit)
+    kind = FlyingEnv if args.world == "drones" else BatchedEnv
+    return kind(worlds, args.cameras, seed=[args.seed, seeds[0]], reward=reward, movement=movement,
+                episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene, credit=credit)
 
 
 def policy_meta(args, dome, variant, shared, prophet, command):
@@ -75,7 +90,8 @@ def policy_meta(args, dome, variant, shared, prophet, command):
     return {"variant": variant, "cameras": args.cameras,
             "feature_shape": list(features.feature_shape(tuple(dome.resolution[0])).as_tuple()),
             "grid_hw": [dome.grid_h, dome.grid_w], "elevation_span_rad": float(np.ptp(dome.elevation_range)),
-            "dome": {"spec": args.dome, "viewpoints": dome.size}, "shared": shared, "hidden": args.hidden,
+            "dome": {"spec": args.dome if args.world == "dome" else "drones", "viewpoints": dome.size},
+            "world": args.world, "shared": shared, "hidden": args.hidden,
             "encoder_activation": args.encoder_activation, "prophet": prophet, "fps": args.fps,
             "detector": DetectorConfig.from_overrides(args.detector).as_dict(),  # the one make_env's worlds see
             "training": {"args": asdict(args), "command": command, "commit": checkpoint.git_commit()}}
@@ -101,7 +117,7 @@ def train(args, command=None):
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)  # small networks: one thread is fastest, and leaves cores to others
     reward, communicate, movement = VARIANTS[args.variant]
-    dome = dome_mod.from_spec(args.dome)
+    dome = training_dome(args)
     dome.check_cameras(args.cameras)
     out = Path(args.out)
     log_path = Path(args.log) if args.log else out.with_suffix(".csv")
@@ -133,6 +149,9 @@ def train(args, command=None):
         raise InputError(f"--rollouts-per-scene {args.rollouts_per_scene}: expected at least 1")
     if args.imitate_rounds < 0:
         raise InputError(f"--imitate-rounds {args.imitate_rounds}: expected 0 or more")
+    if args.imitate_rounds and args.world == "drones":
+        raise InputError("--imitate-rounds with --world drones: the Greedy oracle it imitates reads every "
+                         "viewpoint's view, which the drones' flying environment does not compute")
     env = make_env(args, list(range(1000, 1000 + args.train_scenes)), dome, args.episode_steps, reward, movement,
                    args.rollouts_per_scene, args.credit)
     val_env = make_env(args, list(range(2000, 2000 + args.val_scenes)), dome, None, reward, movement)

@@ -1,5 +1,5 @@
 """Seeded procedural crowds on real body sizes: `mafia`, `ultimatum`, `haggling`, `walk`, `groups`,
-`mingle`.
+`mingle` on the dome's floor, and `street`, a crowd walking over an open area (the drones' world).
 
 Motion is written as smooth functions of continuous time (sums of a few sinusoids, walking phase from
 the distance travelled), so one scene sampled at 10, 2 or 1 fps shows the same people doing the same
@@ -17,9 +17,10 @@ from ..errors import InputError
 from ..skeleton import INDEX, J
 from .people import People, body_sizes_cm, load_panoptic_poses
 
-SCENES = ("mafia", "ultimatum", "haggling", "walk", "groups", "mingle")
+SCENES = ("mafia", "ultimatum", "haggling", "walk", "groups", "mingle", "street")
 # None: drawn per seed from CROWD_SIZES
-DEFAULT_PEOPLE = {"mafia": 7, "ultimatum": 7, "haggling": 3, "walk": 5, "groups": 7, "mingle": None}
+DEFAULT_PEOPLE = {"mafia": 7, "ultimatum": 7, "haggling": 3, "walk": 5, "groups": 7, "mingle": None, "street": 12}
+STREET_AREA_M = 12.0
 CROWD_SIZES = (4, 9)                 # a drawn crowd: this many people or more, fewer than the second
 PERSONAL_SPACE_CM = 55.0             # floor distance between two people's centres, at least
 MAX_PEOPLE = 40
@@ -27,8 +28,8 @@ SCENE_HELP = " | ".join(SCENES) + " | panoptic:DIR | panoptic-video:DIR"  # what
 UP = np.array([0.0, -1.0, 0.0])  # Panoptic: y points down, the floor is y = 0
 
 
-def make_people(scene, frames, fps=10.0, people=None, seed=0):
-    """People for a scene name or `panoptic:DIR` (real frames)."""
+def make_people(scene, frames, fps=10.0, people=None, seed=0, area_m=STREET_AREA_M):
+    """People for a scene name or `panoptic:DIR` (real frames); `area_m` the side of the street's floor."""
     if scene.startswith("panoptic-video:"):  # a recorded sequence folder: its 3D poses are the truth
         scene = "panoptic:" + str(Path(scene.split(":", 1)[1]) / "hdPose3d_stage1_coco19")
     if scene.startswith("panoptic:"):
@@ -49,12 +50,13 @@ def make_people(scene, frames, fps=10.0, people=None, seed=0):
         raise InputError(f"--frames {frames}: expected at least 1")
     t = np.arange(frames) / fps
     state = rng.bit_generator.state   # the avoidance replays the paths on its own grid, from the same draws
-    root, heading, activity = _ROOTS[scene](rng, t, n)
+    roots = _ROOTS[scene] if scene != "street" else lambda rng, t, n: _street(rng, t, n, 50.0 * area_m)
+    root, heading, activity = roots(rng, t, n)
     after = rng.bit_generator.state
     rng.bit_generator.state = state
 
     def roots_at(times):
-        return _ROOTS[scene](rng, times, n)[0]
+        return roots(rng, times, n)[0]
 
     root = root + keep_apart(roots_at, t)
     rng.bit_generator.state = after
@@ -183,6 +185,35 @@ def _mingle(rng, t, n):
     centre = spots[np.arange(T)[:, None], now]
     heading = np.where(moving, np.arctan2(velocity[..., 1], velocity[..., 0]), _facing(root, centre))
     return root, heading + _smooth(rng, t, (n,), 0.3), np.full(n, 0.9)
+
+
+def _street(rng, t, n, half_cm, legs=64):
+    """A crowd walking over a floor of half-side half_cm: each person walks from goal to goal (drawn
+    over the whole floor) at their own pace and waits a little at each; person 0, the target, walks
+    from one side of the floor to the other and back, crossing all of it. The schedule is drawn up
+    front, so positions are a function of time alone."""
+    inner = half_cm - 60.0
+    goals = rng.uniform(-inner, inner, (n, legs, 2))
+    side = np.where(np.arange(legs) % 2 == 0, 1.0, -1.0) * rng.choice([-1.0, 1.0])
+    goals[0, :, 0] = side * rng.uniform(0.8 * inner, inner, legs)        # across, edge to edge
+    start = rng.uniform(-inner, inner, (n, 1, 2))
+    start[0, 0, 0] = -goals[0, 0, 0]
+    points = np.concatenate([start, goals], 1)                                     # (n, legs + 1, 2)
+    speed = rng.uniform(100.0, 150.0, (n, 1))                                      # cm/s
+    walk_s = np.linalg.norm(np.diff(points, axis=1), axis=-1) / speed              # (n, legs)
+    wait_s = rng.uniform(0.0, 2.0, (n, legs))
+    wait_s[0] = rng.uniform(0.0, 0.5, legs)
+    arrive = np.cumsum(walk_s + wait_s, 1) - wait_s                                # reaching goal k
+    leave = np.concatenate([np.zeros((n, 1)), (arrive + wait_s)[:, :-1]], 1)       # leaving for goal k
+    k = np.clip((t[:, None, None] >= leave[None]).sum(-1) - 1, 0, legs - 1)        # (T, n) the leg under way
+    who = np.arange(n)
+    s = np.clip((t[:, None] - leave[who, k]) / walk_s[who, k], 0.0, 1.0)
+    s = s * s * (3 - 2 * s)                                                        # ease in and out
+    a, b = points[who, k], points[who, k + 1]
+    root = a + s[..., None] * (b - a)
+    d = b - a
+    heading = np.arctan2(d[..., 1], d[..., 0])
+    return root, heading, np.full(n, 0.3)
 
 
 def avoidance_offsets(root, dt_s, space_cm=PERSONAL_SPACE_CM, return_per_s=0.5, rounds=4):
