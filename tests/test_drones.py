@@ -133,3 +133,35 @@ def test_up_refuses_bad_drone_runs_before_starting_anything(args, message, capsy
     assert main(["up", "--quiet", "--world", "drones", "--cameras", "4"] + args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
+
+
+def test_report_rewrites_only_the_drones_table_and_keeps_the_rest(tmp_path):
+    from maopose.report import DRONES_HEADING, update_drones
+
+    out = tmp_path / "RESULTS.md"
+    out.write_text(f"# Results\n\n## Table 3\n\nkept\n\n{DRONES_HEADING}\n\nold table\n\n## After\n\nkept too\n")
+    update_drones(str(out), str(tmp_path), frames=4, seeds=1, jobs=1, progress=None)
+    text = out.read_text()
+    assert "kept\n" in text and "kept too" in text and "old table" not in text
+    assert text.count(DRONES_HEADING) == 1
+    rows = [line for line in text.splitlines() if line.startswith("| 4 | ")]
+    assert [r.split(" | ")[1] for r in rows] == ["fixed", "fixed-dome", "follow", "anglespread", "random", "greedy"]
+
+
+def test_the_flying_environment_images_its_drones_where_they_flew_from_the_formation():
+    from maopose.baselines import formation
+    from maopose.train.env import FlyingEnv
+
+    worlds = [make_world(SETTINGS, seed=s, centre_from="truth") for s in (1000, 1001)]
+    env = FlyingEnv(worlds, 4, reward="supervised", episode_steps=6, rollouts_per_scene=2)
+    obs = env.reset(start=0)
+    start = env.viewpoints.copy()
+    rings = np.unique(env.dome.elevation[formation(env.dome, 4, 0.0)])
+    assert all(len(set(v)) == 4 for v in start) and np.isin(env.dome.elevation[start], rings).all()  # in formation
+    assert (start[0] == start[1]).all()                                  # the K rollouts of a scene start alike
+    far = (start + 24) % env.dome.size                                   # two rings up: a long way to fly
+    _, reward, _, info = env.step(far)
+    limit = DroneConfig().max_speed_cm_s / 10.0
+    assert (info["distance_cm"] > 0).all() and (info["distance_cm"] <= limit + 1e-6).all()
+    assert reward.shape == (4, 4) and np.isfinite(reward).all() and np.isfinite(info["mpjpe_mm"]).all()
+    assert obs.feature.shape[:2] == (4, 4)

@@ -91,10 +91,7 @@ class FixedPlanner(Planner):
             self.check(self.dome, n_cameras)
             self.rig = self.viewpoints.copy()
             return
-        lo, hi = self.dome.elevation_range
-        az = 2 * np.pi * np.arange(n_cameras) / n_cameras
-        el = np.where(np.arange(n_cameras) % 2 == 0, lo + (hi - lo) / 3, lo + 2 * (hi - lo) / 3)
-        self.rig = snap_distinct(self.dome, az, el)
+        self.rig = formation(self.dome, n_cameras)
 
     def select(self, tick, previous, reconstructor):
         return self.rig
@@ -280,6 +277,15 @@ class FollowPlanner(FixedPlanner):
     """The drones' follow controller: the cameras keep one formation round the target's estimate
     (the fixed rig's viewpoints on the virtual dome that moves with it)."""
     name = "follow"
+
+
+def formation(dome, n_cameras, azimuth=0.0):
+    """The follow controller's formation (the fixed rig's viewpoints), turned by `azimuth` (rad):
+    where a rig of drones is launched round its target."""
+    lo, hi = dome.elevation_range
+    az = azimuth + 2 * np.pi * np.arange(n_cameras) / n_cameras
+    el = np.where(np.arange(n_cameras) % 2 == 0, lo + (hi - lo) / 3, lo + 2 * (hi - lo) / 3)
+    return snap_distinct(dome, az, el)
 
 
 class EdgeRigPlanner(FixedPlanner):

@@ -7,7 +7,7 @@ so that an in-process evaluation and a distributed run choose the same viewpoint
 
 import numpy as np
 
-from ..baselines import Planner, fixed_rig, make_baseline, match_identities
+from ..baselines import Planner, fixed_rig, formation, make_baseline, match_identities
 from ..errors import InputError
 from ..world import features
 from . import checkpoint
@@ -43,7 +43,10 @@ class LearnedPlanner(Planner):
         super().reset(world, n_cameras, rng)
         self.resolution = self.check(world.dome, n_cameras)
         self.last = None
-        self.initial = rng.choice(self.dome.size, n_cameras, replace=False)
+        # drones are launched in the follow controller's formation round their target (as they are
+        # trained); the dome's cameras start anywhere
+        self.initial = formation(self.dome, n_cameras) if world.target is not None else \
+            rng.choice(self.dome.size, n_cameras, replace=False)
         self.camera_agents = [CameraAgent(self.weights(i), i, self.dome, self.kappa, self.communicate)
                               for i in range(n_cameras)]
 

@@ -16,6 +16,7 @@ from ..metrics import joint_errors_mm, visibility_per_person, visibility_reward
 from ..policy.observation import observe
 from ..skeleton import J
 from ..world import features
+from ..baselines import formation
 from ..errors import InputError
 from ..world.drones import Flight
 from .rewards import COLLISION_PENALTY, check_credit, movement_penalty, shared_reward
@@ -82,6 +83,10 @@ class BatchedEnv:
         self.frames = min(w.frames for w in worlds)
 
     # --- the episode -------------------------------------------------------------------------------
+    def validation_start(self):
+        """(B, N) where a validation episode's cameras start."""
+        return np.tile(np.arange(self.n), (self.B, 1))
+
     def reset(self, viewpoints=None, start=None):
         """Start an episode at frame `start` (0, or random when episodes are shorter than the scenes)
         with the cameras at `viewpoints` (B, N), or at random distinct ones (the same in the K
@@ -190,9 +195,17 @@ class FlyingEnv(BatchedEnv):
         super().__init__(worlds, n_cameras, **kwargs)
 
     def reset(self, viewpoints=None, start=None):
+        """As BatchedEnv's, but the drones start in the follow controller's formation (turned by a
+        random azimuth, the same in the K rollouts of a scene), as a rig is launched round its target."""
+        if viewpoints is None:
+            turns = self.rng.uniform(0, 2 * np.pi, self.B // self.K)
+            viewpoints = np.stack([formation(self.dome, self.n, a) for a in turns]).repeat(self.K, axis=0)
         self.flights = [Flight(np.zeros((self.n, 3))) for _ in range(self.B)]
         self._launch = True
         return super().reset(viewpoints, start)
+
+    def validation_start(self):
+        return np.tile(formation(self.dome, self.n), (self.B, 1))
 
     def _views(self):
         out = []

@@ -100,7 +100,7 @@ def policy_meta(args, dome, variant, shared, prophet, command):
 @torch.no_grad()
 def validate(agents, env, args, kappa, communicate):
     """Mean MPJPE and CamDist of the mode actions over whole validation scenes."""
-    obs = env.reset(viewpoints=np.tile(np.arange(args.cameras), (env.B, 1)), start=0)
+    obs = env.reset(viewpoints=env.validation_start(), start=0)
     mpjpe, dist, done = [], [], False
     while not done:
         targets, _, _ = agents.act(obs, env.viewpoints, env.dome, env.local_bin, kappa, sample=False,
