@@ -156,8 +156,8 @@ def test_the_flying_environment_images_its_drones_where_they_flew_from_the_forma
     env = FlyingEnv(worlds, 4, reward="supervised", episode_steps=6, rollouts_per_scene=2)
     obs = env.reset(start=0)
     start = env.viewpoints.copy()
-    rings = np.unique(env.dome.elevation[formation(env.dome, 4, 0.0)])
-    assert all(len(set(v)) == 4 for v in start) and np.isin(env.dome.elevation[start], rings).all()  # in formation
+    rings = np.round(env.dome.elevation[formation(env.dome, 4, 0.0)], 6)
+    assert all(len(set(v)) == 4 for v in start) and np.isin(np.round(env.dome.elevation[start], 6), rings).all()
     assert (start[0] == start[1]).all()                                  # the K rollouts of a scene start alike
     far = (start + 24) % env.dome.size                                   # two rings up: a long way to fly
     _, reward, _, info = env.step(far)
