@@ -149,9 +149,10 @@ class Flight:
 def fly(flight, goals, dt_s, config, obstacles_cm, around_cm=None):
     """One tick of flight towards `goals` (N, 3): round the sphere about `around_cm` (the target)
     rather than through it, at the speed that still stops at the goal within the acceleration limit,
-    pushed away from drones and people nearer than twice their clearance; the velocity change is
-    clipped to the acceleration limit and the speed to the speed limit. Returns the distance each
-    drone flew (cm)."""
+    pushed away from drones and people nearer than their clearance and a stopping distance; the
+    velocity change is clipped to the acceleration limit and the speed to the speed limit. Returns the
+    distance each drone flew (cm). A point mass, written here: what the capture needs of a drone is
+    where it can be a tick later, and a flight simulator would bring a physics engine for it."""
     p, v = flight.positions, flight.velocities
     if around_cm is not None:
         goals = _along_sphere(p, goals, np.asarray(around_cm), 2 * config.max_speed_cm_s * dt_s)
