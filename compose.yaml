@@ -6,7 +6,9 @@
 #   docker compose -f compose.yaml -f deploy/compose.tls.yaml up       the bus over TLS, with passwords
 #   docker compose -f compose.yaml -f deploy/compose.realtime.yaml up  SCHED_FIFO on the tick's path (docs/DEPLOY.md)
 # Configuration by environment (or a .env file beside this one): MAOPOSE_SCENE, MAOPOSE_SEED,
-# MAOPOSE_PEOPLE, MAOPOSE_DETECTOR, MAOPOSE_RATE, MAOPOSE_POLICY_CHECKPOINT, MAOPOSE_ROUTER, MAOPOSE_ROUTER_CONFIG,
+# MAOPOSE_PEOPLE, MAOPOSE_DETECTOR, MAOPOSE_WORLD and MAOPOSE_DRONES (drones: MAOPOSE_WORLD=drones
+# MAOPOSE_SCENE=street MAOPOSE_POLICY_CHECKPOINT=models/maopose-drones-5cam.pt), MAOPOSE_RATE,
+# MAOPOSE_POLICY_CHECKPOINT, MAOPOSE_ROUTER, MAOPOSE_ROUTER_CONFIG,
 # MAOPOSE_ZENOH_MODE, MAOPOSE_ZENOH_CONFIG (TLS: docs/DEPLOY.md), MAOPOSE_RT_PRIORITY (SCHED_FIFO for world,
 # coordinator, backbones and agents; 0: off), MAOPOSE_SESSIONS (the recorder's folder on the host);
 # for the build, MAOPOSE_BASE and MAOPOSE_TORCH_INDEX.
@@ -46,6 +48,8 @@ x-environment: &environment
   MAOPOSE_PEOPLE: ${MAOPOSE_PEOPLE:-0}
   MAOPOSE_DOME: ${MAOPOSE_DOME:-hd}
   MAOPOSE_DETECTOR: ${MAOPOSE_DETECTOR:-}
+  MAOPOSE_WORLD: ${MAOPOSE_WORLD:-dome}
+  MAOPOSE_DRONES: ${MAOPOSE_DRONES:-}
   MAOPOSE_CAMERAS: "5"
 
 x-realtime-environment: &realtime_environment  # the services a tick's commit waits for
