@@ -165,3 +165,23 @@ def test_the_flying_environment_images_its_drones_where_they_flew_from_the_forma
     assert (info["distance_cm"] > 0).all() and (info["distance_cm"] <= limit + 1e-6).all()
     assert reward.shape == (4, 4) and np.isfinite(reward).all() and np.isfinite(info["mpjpe_mm"]).all()
     assert obs.feature.shape[:2] == (4, 4)
+
+
+def test_foxglove_draws_each_drone_where_it_flew_and_the_virtual_dome_round_its_target():
+    from maopose.record.scene import SceneDrawer, drawings
+
+    world = make_world(SETTINGS, seed=2000)
+    vps = np.array([1, 5, 9, 13])
+    rig, _ = world.place(3, vps, None)
+    drawer = SceneDrawer(world.dome)
+    frame = {"camera": 2, "viewpoint": int(vps[2]), "capture_ns": 10**9, "resolution_px": [1280, 720],
+             "camera_pose": np.concatenate([rig.R[2], rig.t[2][:, None]], 1)}
+    at, looking = drawer.camera_place(frame)
+    assert np.allclose(at, rig.positions[2]) and np.allclose(looking.as_matrix(), rig.R[2].T)
+    assert len(drawings(drawer, "frame", frame)) == 3                      # its pose, the frusta, its calibration
+    centre = world.look_point(3)
+    assert len(drawings(drawer, "drones", {"capture_ns": 10**9, "centre_cm": centre})) == 2 and drawer.moving
+    placed = drawer.viewpoint_positions(centre)
+    assert np.allclose(placed.mean(0)[[0, 2]], centre[[0, 2]], atol=1.0)  # round the target, not the origin
+    commit = {"tick": 10, "commit_ns": 1, "capture_ns": 0, "consensus_s": 0.0, "fallbacks": [], "targets": [0]}
+    assert len(drawings(drawer, "commit", commit)) == 1                  # no viewpoints redrawn at the origin

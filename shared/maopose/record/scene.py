@@ -107,7 +107,7 @@ class SceneDrawer:
         """Every candidate viewpoint as a small sphere; those in use are drawn larger. `centre_cm`:
         the drones' virtual dome, drawn round where it is this tick (its target marked)."""
         active = set(int(v) for v in active)
-        positions = self.dome.positions if centre_cm is None else self.dome.positions - self.dome.center + centre_cm
+        positions = self.viewpoint_positions(centre_cm)
         spheres = [fg.SpherePrimitive(pose=fg.Pose(position=_vec(p * CM), orientation=IDENTITY),
                                       size=_vec([0.12 if v in active else 0.06] * 3), color=_color(DOME_COLOR))
                    for v, p in enumerate(positions)]
@@ -116,6 +116,18 @@ class SceneDrawer:
             scale_invariant=True, color=_color(TARGET_COLOR), text="target")]
         entity = fg.SceneEntity(timestamp=timestamp(ns), frame_id=DOME, id="viewpoints", spheres=spheres, texts=texts)
         return [(TOPIC_TF, self.dome_frame(ns)), (TOPIC_DOME, fg.SceneUpdate(entities=[entity]))]
+
+    def viewpoint_positions(self, centre_cm=None):
+        """(V, 3) cm: the dome's viewpoints, or the drones' virtual dome placed round `centre_cm`."""
+        return self.dome.positions if centre_cm is None else self.dome.positions - self.dome.center + centre_cm
+
+    def camera_place(self, frame):
+        """Where a frame's camera was (cm) and its camera -> dome rotation: its viewpoint's, or where
+        a drone flew (the frame's `camera_pose`)."""
+        if frame.get("camera_pose") is None:
+            return self.dome.positions[frame["viewpoint"]], self.camera_in_dome[frame["viewpoint"]]
+        R, t = frame["camera_pose"][:, :3], frame["camera_pose"][:, 3]
+        return -R.T @ t, Rotation.from_matrix(R.T)
 
     def drones(self, m):
         """A `drones` message: the virtual dome where it is this tick, round its target."""
@@ -126,10 +138,7 @@ class SceneDrawer:
         """A `frame` message -> the camera's pose, the frusta of every camera so far and its calibration."""
         cam, vp, ns = frame["camera"], frame["viewpoint"], frame["capture_ns"]
         child = camera_frame(cam)
-        at, looking = self.dome.positions[vp], self.camera_in_dome[vp]
-        if frame.get("camera_pose") is not None:  # a drone: where it flew, not its viewpoint
-            R, t = frame["camera_pose"][:, :3], frame["camera_pose"][:, 3]
-            at, looking = -R.T @ t, Rotation.from_matrix(R.T)
+        at, looking = self.camera_place(frame)
         pose = fg.FrameTransform(timestamp=timestamp(ns), parent_frame_id=DOME, child_frame_id=child,
                                  translation=_vec(at * CM), rotation=_quat(looking))
         width, height = (int(x) for x in frame["resolution_px"])
