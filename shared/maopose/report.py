@@ -12,6 +12,7 @@ from pathlib import Path
 from .errors import InputError
 from .evaluate import EvalSettings, evaluate, plot
 from .policy import checkpoint
+from .world.scenes import DEFAULT_PEOPLE
 
 BASELINES = ("random", "anglespread", "fixed", "best-static", "greedy-lagged", "greedy")
 # by camera count: the frame-late oracle (four detector draws a set) left out, for time
@@ -175,7 +176,8 @@ def drones_table(models_dir, frames, seeds, jobs, progress, counts=None):
         rows[n] = evaluate(settings, jobs=jobs, progress=progress)[1]
     config = EvalSettings().drones
     lines = [DRONES_HEADING, "",
-             f"`maopose eval --world drones`: scene `street` ({config.area_m:g} m x {config.area_m:g} m, 12 people "
+             f"`maopose eval --world drones`: scene `street` ({config.area_m:g} m x {config.area_m:g} m, "
+             f"{DEFAULT_PEOPLE['street']} people "
              f"walking, person {config.target} the target, crossing the whole floor), {frames} frames at 10 fps, "
              f"seeds 0-{seeds - 1}; drones with a {config.fov_deg:g}-degree camera, at most "
              f"{config.max_speed_cm_s / 100:g} m/s and {config.max_accel_cm_s2 / 100:g} m/s^2, on a virtual dome of "
