@@ -224,8 +224,8 @@ def stack_options(args):
     if args.layout and hand_laid:
         raise InputError(f"--layout {args.layout}: leave out --cameras-per-backbone, --agents-per-process and "
                          "--onboard-backbone, which lay the processes out by hand")
+    args.scene = args.scene or ("street" if args.world == "drones" else "mafia")  # and for the benchmarks
     values = {f.name: getattr(args, f.name) for f in fields(StackOptions) if hasattr(args, f.name)}
-    values["scene"] = args.scene or ("street" if args.world == "drones" else "mafia")
     values["layout"] = args.layout or ("custom" if hand_laid else "auto")
     return StackOptions(**values)
 
