@@ -10,7 +10,8 @@ from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
 from maopose.fusion.ticks import TickViews, due_ticks
 from maopose.fusion.views import fuse_views, known_ids, people_of
-from maopose.metrics import MISSING_ERROR_MM, match_people, mpjpe_mm, visibility_per_person, visibility_reward
+from maopose.metrics import (MISSING_ERROR_MM, match_people, mpjpe_mm, target_mpjpe_mm, visibility_per_person,
+                             visibility_reward)
 from maopose.plumbing.node import add_fusion_args, dome_of, parser
 from maopose.plumbing.schema import joints_to_wire
 from maopose.plumbing.settings import DEFAULT_FUSION_DEADLINE_MS, env
@@ -68,7 +69,7 @@ def main(argv=None):
             error_mm = mpjpe_mm(estimate, *truth) if truth[0].shape == estimate.shape else MISSING_ERROR_MM
             bus.telemetry.mpjpe_mm.set(error_mm)
             bus.put(bus.keys.eval, "eval", tick=t, mpjpe_mm=error_mm, viewpoints=[int(v) for v in viewpoints],
-                    target_mpjpe_mm=target_error_mm(target, estimate, truth))
+                    target_mpjpe_mm=target_error_mm(target, estimate, *truth))
         for t, views in due:
             last_fused = t
             try:
@@ -79,13 +80,12 @@ def main(argv=None):
     bus.close()
 
 
-def target_error_mm(target, estimate, truth):
-    """The followed person's MPJPE (the drones' world), or None."""
-    joints, valid = truth
+def target_error_mm(target, estimate, joints, valid):
+    """The followed person's MPJPE (the drones' world), or None where there is none to give."""
     if target is None or target >= len(joints) or joints.shape != estimate.shape:
         return None
-    error = mpjpe_mm(estimate[target:target + 1], joints[target:target + 1], valid[target:target + 1])
-    return None if error != error else error   # NaN: the target had no valid joint
+    error = target_mpjpe_mm(estimate, joints, valid, target)
+    return None if np.isnan(error) else error
 
 
 def fuse(bus, recon, dome, tick, views):

@@ -9,7 +9,7 @@ import numpy as np
 from . import dome as dome_mod
 from .fusion.reconstruct import FusionConfig, Reconstructor
 from .errors import InputError
-from .metrics import mpjpe_mm, visibility_reward
+from .metrics import SUCCESS_MM, mpjpe_mm, target_mpjpe_mm, visibility_reward
 from .policy.planner import make_planner
 from .world.detector import DetectorConfig, default_detector
 from .world.drones import DroneConfig, DroneWorld
@@ -17,7 +17,6 @@ from .world.scenes import make_people, shift_floor
 from .world.simulation import World
 
 WORLDS = ("dome", "drones")
-SUCCESS_MM = 100.0   # a frame whose target is reconstructed better than this is a success
 
 
 @dataclass
@@ -51,8 +50,7 @@ def run_episode(world, planner, n_cameras, seed, fusion=FusionConfig(), keep_est
         out.viewpoints[t] = vps
         out.mpjpe_mm[t] = mpjpe_mm(estimate, truth, valid)
         if world.target is not None:
-            k = world.target
-            out.target_mpjpe_mm[t] = mpjpe_mm(estimate[k:k + 1], truth[k:k + 1], valid[k:k + 1])
+            out.target_mpjpe_mm[t] = target_mpjpe_mm(estimate, truth, valid, world.target)
         out.camdist_cm[t] = float(shot.travel_cm.mean())
         out.speed_cm_s[t] = float(shot.travel_cm.max()) * world.people.fps
         out.reward_q[t] = float(visibility_reward(shot.observation.detections))
@@ -140,9 +138,8 @@ def _run_task(args):
     out = {}
     for spec in settings.policies:
         planner = make_planner(spec, settings.world)
-        anchor = getattr(planner, "anchor", "target")
-        out[(spec, n, seed)] = run_episode(world if anchor == "target" else world.anchored(anchor), planner, n,
-                                           seed, settings.fusion)
+        anchored = world if planner.anchor == "target" else world.anchored(planner.anchor)
+        out[(spec, n, seed)] = run_episode(anchored, planner, n, seed, settings.fusion)
     return out
 
 

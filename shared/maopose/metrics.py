@@ -8,6 +8,7 @@ MISSING_ERROR_MM = 500.0   # the paper's error for a joint with no estimate at a
 # guesses at hidden ones at 0.15-0.81: at 0.5 fusion threw away half of what it sees (fixed rig on
 # mafia 116.7 mm against 92.2 at 0.2 and 91.4 at 0.1; docs/BENCHMARKS.md).
 VISIBLE_CONFIDENCE = 0.2
+SUCCESS_MM = 100.0   # the drones' world: a frame whose target is reconstructed better than this is a success
 
 
 def joint_errors_mm(estimate_cm, truth_cm, valid):
@@ -22,6 +23,12 @@ def mpjpe_mm(estimate_cm, truth_cm, valid):
     """Mean per-joint position error (mm) over the valid truth joints of one frame."""
     err = joint_errors_mm(estimate_cm, truth_cm, valid)
     return float(np.nanmean(err)) if np.isfinite(err).any() else float("nan")
+
+
+def target_mpjpe_mm(estimate_cm, truth_cm, valid, target):
+    """MPJPE (mm) of person `target` alone (the drones' world); NaN where it has no valid joint."""
+    k = slice(target, target + 1)
+    return mpjpe_mm(estimate_cm[k], truth_cm[k], valid[k])
 
 
 def mean_joint_distance(a, b, mask=None):

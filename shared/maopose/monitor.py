@@ -6,13 +6,11 @@ import time
 
 import numpy as np
 
+from .metrics import SUCCESS_MM
 from .timing import commit_timing, percentiles_ms
 
 # the stages timed as messages come; the Consensus round is read from the commits (commit_timing)
 STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "fusion")
-
-
-SUCCESS_MM = 100.0   # the drones' world: a tick whose target is reconstructed better than this (evaluate's)
 
 
 def stale_after_s(rate_hz):

@@ -43,6 +43,11 @@ class Cameras:
         return cls(dome.K[viewpoints], dome.dist[viewpoints], dome.R[viewpoints], dome.t[viewpoints],
                    dome.center, dome.radius_cm)
 
+    @classmethod
+    def around_centroid(cls, K, dist, R, t, scale_cm):
+        """Cameras placed anywhere (moving ones), normalised round the centroid of their centres."""
+        return cls(K, dist, R, t, -np.einsum("vji,vj->vi", R, t).mean(0), scale_cm)
+
     def __len__(self):
         return len(self.K)
 

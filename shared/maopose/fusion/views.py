@@ -28,15 +28,14 @@ def detections_of(views):
 def cameras_of(dome, views, viewpoints):
     """The Cameras of a tick's views: at their viewpoints' calibrations, or where each view's
     `camera_pose` says a moving camera was (normalised round their centroid, as the drones' world
-    normalises them: world/drones.placed_cameras)."""
+    normalises them)."""
     if all(v.get("camera_pose") is None for v in views):
         return Cameras.from_dome(dome, viewpoints)
     if any(v.get("camera_pose") is None for v in views):
         raise ValueError("some views carry a camera pose and some do not")
     pose = np.stack([v["camera_pose"] for v in views])
-    R, t = pose[:, :, :3], pose[:, :, 3]
-    centroid = -np.einsum("vji,vj->vi", R, t).mean(0)
-    return Cameras(dome.K[viewpoints], dome.dist[viewpoints], R, t, centroid, dome.radius_cm)
+    return Cameras.around_centroid(dome.K[viewpoints], dome.dist[viewpoints], pose[:, :, :3], pose[:, :, 3],
+                                   dome.radius_cm)
 
 
 def fuse_views(recon, dome, views):

@@ -10,14 +10,14 @@ but where it could fly to, so what it sees is imaged at each step from where it 
 
 import numpy as np
 
+from ..baselines import formation
+from ..errors import InputError
 from ..fusion.reconstruct import FusionConfig, Reconstructor, triangulate_normalized
 from ..fusion.triangulation import _weights, undistort
 from ..metrics import joint_errors_mm, visibility_per_person, visibility_reward
 from ..policy.observation import observe
 from ..skeleton import J
 from ..world import features
-from ..baselines import formation
-from ..errors import InputError
 from ..world.drones import Flight
 from .rewards import COLLISION_PENALTY, check_credit, movement_penalty, shared_reward
 

@@ -77,14 +77,12 @@ class DroneConfig:
 
     def check(self, n_drones, people):
         """One line for limits no run can keep."""
-        half = 50.0 * self.area_m
         if self.area_m * 100 < 2 * self.radius_cm:
             raise InputError(f"--drones area_m={self.area_m:g}: the virtual dome (radius {self.radius_cm / 100:g} m) "
                              f"does not fit on the floor; expected area_m of {2 * self.radius_cm / 100:g} or more")
-        perimeter = 8 * (half + self.margin_cm)
-        if n_drones * self.clearance_drones_cm * 2 > perimeter or n_drones > EDGE_STATIONS:
-            raise InputError(f"--cameras {n_drones}: too many drones for a {self.area_m:g} m area "
-                             f"(at most {EDGE_STATIONS} edge stations, {self.clearance_drones_cm:g} cm apart)")
+        if n_drones > EDGE_STATIONS:
+            raise InputError(f"--cameras {n_drones}: too many drones for the fixed rig's {EDGE_STATIONS} stations "
+                             f"round a {self.area_m:g} m area")
         low, high = self.height_cm
         el = np.radians(self.elevation_deg)
         lowest = self.centre_height_cm + self.radius_cm * np.sin(el[0])
@@ -226,12 +224,6 @@ def _clip_norm(x, limit):
     return x * np.minimum(1.0, limit / np.maximum(n, 1e-9))
 
 
-def placed_cameras(rig, scale_cm):
-    """The fusion Cameras of cameras placed anywhere, normalised round their centroid (the bus's
-    fusion, which knows only the cameras' poses, normalises the same way)."""
-    return rig.cameras(rig.positions.mean(0), scale_cm)
-
-
 class DroneWorld(World):
     """The open-space world. `dome` is the anchor's viewpoints (the virtual dome round the origin for
     `target`); `centre_from` is where the virtual dome is centred each tick: `estimate` (what the
@@ -296,7 +288,7 @@ class DroneWorld(World):
 
     def cameras(self, tick, viewpoints=None):
         vps = np.arange(self.dome.size) if viewpoints is None else viewpoints
-        return placed_cameras(self.rig(tick, vps), self.dome.radius_cm)
+        return self.rig(tick, vps).moving_cameras(self.dome.radius_cm)
 
     def observe(self, tick, viewpoints=None):
         if self.anchor == "target" and self.centre_from == "estimate" and self._cache is not None:
@@ -309,8 +301,7 @@ class DroneWorld(World):
         `previous` None, they are launched there. Returns their Rig and the distance each flew (cm)."""
         goals = self.goals(tick, np.asarray(viewpoints))
         if flight is None:
-            if self.flight is None or previous is None:
-                self.flight = Flight(goals.copy())
+            self.flight = self.flight or Flight(goals.copy())
             flight = self.flight
         if previous is None:
             flight.positions, flight.velocities = goals.copy(), np.zeros_like(goals)
@@ -323,23 +314,20 @@ class DroneWorld(World):
     def shoot(self, tick, viewpoints, previous, flight=None):
         rig, travel = self.place(tick, viewpoints, previous, flight)
         obs = self._observe(tick, np.asarray(viewpoints), rig)
-        return Shot(placed_cameras(rig, self.dome.radius_cm), obs, travel, self.collided(tick, rig.positions))
+        return Shot(rig.moving_cameras(self.dome.radius_cm), obs, travel, self.collided(tick, rig.positions))
 
     def _obstacles(self, tick):
         joints, valid = self.truth(tick)
         return joints[valid]
 
-    def collided(self, tick, positions=None, kinds=False):
-        """(N,) drones (at `positions`, default this world's) nearer to a person's joint or to another
-        drone than their clearances (with `kinds`, the two apart: with people, with drones)."""
-        p = self.flight.positions if positions is None else positions
-        near_drone = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(len(p)) * 1e9
-        with_drones = near_drone.min(1) < self.config.clearance_drones_cm
+    def collided(self, tick, positions):
+        """(N,) drones at `positions` nearer to a person's joint or to another drone than their clearances."""
+        near_drone = np.linalg.norm(positions[:, None] - positions[None], axis=-1) + np.eye(len(positions)) * 1e9
+        hit = near_drone.min(1) < self.config.clearance_drones_cm
         people = self._obstacles(tick)
-        with_people = np.zeros(len(p), bool)
         if len(people):
-            with_people = np.linalg.norm(p[:, None] - people[None], axis=-1).min(1) < self.config.clearance_people_cm
-        return (with_people, with_drones) if kinds else with_people | with_drones
+            hit |= np.linalg.norm(positions[:, None] - people[None], axis=-1).min(1) < self.config.clearance_people_cm
+        return hit
 
     def follow(self, tick, estimate_cm):
         """Centre the next tick's virtual dome under the target's estimated body centre (where there is

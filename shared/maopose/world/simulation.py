@@ -38,8 +38,10 @@ class Rig:
         return cls(dome.K[viewpoints], dome.dist[viewpoints], dome.R[viewpoints], dome.t[viewpoints],
                    dome.resolution[viewpoints], dome.positions[viewpoints])
 
-    def cameras(self, center_cm, scale_cm):
-        return Cameras(self.K, self.dist, self.R, self.t, center_cm, scale_cm)
+    def moving_cameras(self, scale_cm):
+        """The fusion Cameras, normalised round their centroid: the bus's fusion, which knows only the
+        poses a moving camera's frames carry, normalises them the same way."""
+        return Cameras.around_centroid(self.K, self.dist, self.R, self.t, scale_cm)
 
 
 @dataclass
