@@ -439,6 +439,29 @@ def _cmd_view(args):
     return 1 if found else 0
 
 
+def _cmd_refine(args):
+    from .dynamics.run import refine
+    result = refine(args.session, args.eval, args.seed, args.policy, args.cameras, args.person, args.seconds,
+                    args.out, args.steps, args.contacts, args.quiet, args.unseen)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        ratios = ", ".join(f"{k} {result[k]:.3g}" for k in ("foot_skate_ratio", "jerk_ratio", "mpjpe_ratio",
+                                                             "gap_mpjpe_ratio_vs_interpolation", "contact_f1")
+                           if result.get(k) is not None)
+        print(f"refined person {result['person']}: {result['windows']} windows, {result['converged_windows']} "
+              f"converged, no fall in {result['no_fall_fraction']:.0%}; {ratios}; penetration "
+              f"{result['penetration_cm']:.2f} cm; {result['seconds']:.0f} s" + (f"; wrote {args.out}" if args.out else ""))
+    return 0
+
+
+def _cmd_train_contacts(args):
+    from .dynamics.run import train_contacts
+    result = train_contacts(args.out, seeds=range(args.seeds), epochs=args.epochs)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
 def build_parser():
     parser = _Parser(prog="maopose", description="Active multi-camera 3D human pose estimation (MAO-Pose).")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -567,6 +590,33 @@ def build_parser():
     add_bus_args(p)  # --prefix: the prefix published under (the recorded one is replaced)
     p.set_defaults(func=_cmd_replay)
 
+    p = sub.add_parser("refine", help="physically plausible motion of one person from captured 3D poses: contacts, "
+                       "a MuJoCo character, PPO tracking policies over short windows -> REFINED.mcap")
+    p.add_argument("session", nargs="?", help="SESSION.mcap (a recorded session with 3D poses)")
+    p.add_argument("--eval", metavar="SCENE", help="refine a run of the pipeline in this process instead, as "
+                   "maopose eval runs it (procedural scenes: scored against the world's truth)")
+    p.add_argument("--seed", type=int, default=2000, help="--eval: the scene's seed (2000 on: held out)")
+    p.add_argument("--policy", help="--eval: the camera policy (default: the shipped maopose-<N>cam.pt)")
+    p.add_argument("--cameras", type=int, default=5, help="--eval: how many cameras")
+    p.add_argument("--person", type=int, help="the person's 3D pose id (default: the first)")
+    p.add_argument("--seconds", metavar="A:B", help="the part of the session to refine (default: all; --eval 0:4)")
+    p.add_argument("--unseen", metavar="A:B", help="take the person out of sight for A:B seconds of the clip (the "
+                   "estimate carried, as fusion does), to measure how the gap is filled")
+    p.add_argument("--out", metavar="REFINED.mcap", help="write the refined skeleton beside the raw one")
+    p.add_argument("--steps", type=int, default=20_000, help="PPO control steps per window (0: one update)")
+    p.add_argument("--contacts", choices=("learned", "rule"), default="learned",
+                   help="contact estimation: models/contacts.pt, or the height/speed rule")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_refine)
+
+    p = sub.add_parser("train-contacts", help="train the end-effector contact classifier on simulated runs -> "
+                       "models/contacts.pt and its card")
+    p.add_argument("--out", default=str(Path(__file__).resolve().parents[2] / "models" / "contacts.pt"))
+    p.add_argument("--seeds", type=int, default=6, help="training seeds 0..N-1 of each scene")
+    p.add_argument("--epochs", type=int, default=20, help="passes over the examples (minibatches of 4,096)")
+    p.set_defaults(func=_cmd_train_contacts)
+
     p = sub.add_parser("bench", help="benchmarks: fusion | env | reward | consensus | bus | pipeline | host | "
                        "faults | fuzz | soak | render | backbone")
     p.add_argument("what", choices=("fusion", "env", "reward", "consensus", "bus", "pipeline", "host", "faults",
@@ -594,6 +644,10 @@ def main(argv=None):
         sys.stderr.write(f"maopose: error: {exc}\n")
         return 1
     except ModuleNotFoundError as exc:
+        if exc.name == "mujoco":   # the physics of maopose refine
+            sys.stderr.write("maopose: error: maopose refine needs MuJoCo, which is not installed: "
+                             "pip install 'maopose[dynamics]' (mujoco==4.0.0)\n")
+            return 2
         if exc.name != "torch":
             raise
         # the stack and evaluation run without it; training, ACTOR and the torch benchmarks do not

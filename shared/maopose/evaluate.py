@@ -29,6 +29,7 @@ class Episode:
     target_mpjpe_mm: np.ndarray = None   # (T,) the followed person's, in a world that follows one
     speed_cm_s: np.ndarray = None        # (T,) the fastest camera's speed
     estimates_cm: list = field(default_factory=list)
+    fresh: list = field(default_factory=list)      # (P, J) per frame: triangulated then, not carried
 
 
 def run_episode(world, planner, n_cameras, seed, fusion=FusionConfig(), keep_estimates=False):
@@ -57,6 +58,7 @@ def run_episode(world, planner, n_cameras, seed, fusion=FusionConfig(), keep_est
         out.collisions[t] = shot.collisions.sum()
         if keep_estimates:
             out.estimates_cm.append(estimate)
+            out.fresh.append(recon.fresh)
         if hasattr(planner, "observe"):
             planner.observe(t, vps, shot.observation)
         previous = vps

@@ -62,6 +62,7 @@ class Reconstructor:
         self.filter = OneEuroFilter(config.min_cutoff_hz, config.beta)
         self.memory = None      # (P, J, 3) last estimate of every joint, filled from earlier ticks
         self.tracker = Tracker()
+        self.fresh = None       # (P, J) the joints the last tick triangulated (the rest carried)
 
     def update(self, cams, detections, known_ids=None):
         """detections (V, P, J, 3), person index = identity (NaN rows for people a view missed), or,
@@ -81,6 +82,7 @@ class Reconstructor:
         """Filter this tick's triangulated joints (..., P, J, 3) and fill the gaps from earlier ticks."""
         if self.config.filter:
             fresh = self.filter(fresh, self.dt)
+        self.fresh = np.isfinite(fresh).all(-1)     # (P, J) triangulated this tick
         if self.memory is None or self.memory.shape != fresh.shape:
             grown = np.full(fresh.shape, np.nan)
             if self.memory is not None:

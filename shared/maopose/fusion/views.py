@@ -52,6 +52,14 @@ def fuse_views(recon, dome, views):
     return cams, detections, viewpoints, recon.update(cameras, detections, known_ids=False)
 
 
-def people_of(estimate):
-    """(P, J, 3) estimate -> (P, J, 4) with a confidence column, as `pose3d` carries it."""
-    return np.concatenate([estimate, np.isfinite(estimate).all(-1, keepdims=True).astype(float)], -1)
+HELD_CONFIDENCE = 0.5   # a joint not triangulated this tick, carried from an earlier one
+
+
+def people_of(estimate, fresh=None):
+    """(P, J, 3) estimate -> (P, J, 4) with a confidence column, as `pose3d` carries it: 1 for a joint
+    triangulated this tick (`fresh`, (P, J) bool; all when None), HELD_CONFIDENCE for one carried
+    from an earlier tick, 0 for one never seen."""
+    known = np.isfinite(estimate).all(-1)
+    now = known if fresh is None or fresh.shape != known.shape else known & fresh
+    confidence = np.where(now, 1.0, np.where(known, HELD_CONFIDENCE, 0.0))
+    return np.concatenate([estimate, confidence[..., None]], -1)

@@ -84,7 +84,7 @@ def fusion_only(path):
             raise SessionError(f"{path}: tick {tick} was fused from cameras {pose['views']} but the 2D poses of "
                                f"{missing} are not in the file")
         _, _, _, estimate = fuse_views(recon, dome, {c: views[tick][c] for c in pose["views"]})
-        again = joints_to_wire(people_of(estimate))
+        again = joints_to_wire(people_of(estimate, recon.fresh))
         if again.shape != pose["people"].shape:
             worst = float("inf")
             continue

@@ -12,6 +12,7 @@ from ..errors import InputError
 from ..skeleton import J
 
 PANOPTIC_FPS = 29.97
+END_EFFECTORS = ("l_ankle", "r_ankle", "l_wrist", "r_wrist")   # the feet and hands that touch things
 DEFAULT_POSES = DATA_DIR / "panoptic" / "160906_band1" / "hdPose3d_stage1_coco19"
 
 
@@ -21,6 +22,7 @@ class People:
     valid: np.ndarray       # (T, P, J) joint annotated / person present
     ids: np.ndarray         # (P,) person ids
     fps: float
+    contacts: np.ndarray = None   # (T, P, 4) END_EFFECTORS on the floor (procedural scenes' truth)
 
     @property
     def frames(self):

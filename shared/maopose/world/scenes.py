@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..skeleton import INDEX, J
+from . import gait
 from .people import People, body_sizes_cm, load_panoptic_poses
 
 SCENES = ("mafia", "ultimatum", "haggling", "walk", "groups", "mingle", "street")
@@ -49,18 +50,20 @@ def make_people(scene, frames, fps=10.0, people=None, seed=0, area_m=STREET_AREA
     if frames < 1:
         raise InputError(f"--frames {frames}: expected at least 1")
     t = np.arange(frames) / fps
-    state = rng.bit_generator.state   # the avoidance replays the paths on its own grid, from the same draws
+    state = rng.bit_generator.state   # the avoidance and the feet replay the paths on their own grid
     roots = _ROOTS[scene] if scene != "street" else lambda rng, t, n: _street(rng, t, n, 50.0 * area_m)
     root, heading, activity = roots(rng, t, n)
     after = rng.bit_generator.state
-    rng.bit_generator.state = state
 
     def roots_at(times):
-        return roots(rng, times, n)[0]
+        rng.bit_generator.state = state
+        return roots(rng, times, n)[:2]
 
-    root = root + keep_apart(roots_at, t)
+    offsets, grid, grid_root, grid_heading = keep_apart(roots_at, t)
+    root = root + offsets
     rng.bit_generator.state = after
-    return People(_bodies(rng, t, root, heading, activity), np.ones((frames, n, J), bool), np.arange(n), fps)
+    joints, contacts = _bodies(rng, t, root, heading, activity, grid, grid_root, grid_heading)
+    return People(joints, np.ones((frames, n, J), bool), np.arange(n), fps, contacts)
 
 
 def shift_floor(people, max_cm, seed):
@@ -69,7 +72,7 @@ def shift_floor(people, max_cm, seed):
     rng = np.random.default_rng([seed, zlib.crc32(b"shift")])
     radius, angle = max_cm * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi)
     offset = np.array([radius * np.cos(angle), 0.0, radius * np.sin(angle)])
-    return People(people.joints_cm + offset, people.valid, people.ids, people.fps)
+    return People(people.joints_cm + offset, people.valid, people.ids, people.fps, people.contacts)
 
 
 # --- root trajectories: (T, P, 2) floor position (x, z) cm, (T, P) heading rad, gesture activity -----
@@ -131,7 +134,7 @@ def _walk(rng, t, n):
     offset = rng.uniform(-80, 80, n)
     half = np.sqrt(np.maximum(170 ** 2 - offset ** 2, 60 ** 2))
     speed = rng.uniform(90, 140, n)  # cm/s
-    s = (t[:, None] * speed / (2 * half) + rng.uniform(0, 1, n)) % 1.0
+    s = (t[:, None] * speed / (4 * half) + rng.uniform(0, 1, n)) % 1.0   # a lap is 4 half-chords
     u = half * (1 - 2 * np.abs(2 * s - 1))  # triangle wave along the chord
     d = np.stack([np.cos(angle), np.sin(angle)], -1)
     normal = np.stack([-d[:, 1], d[:, 0]], -1)
@@ -246,20 +249,18 @@ def avoidance_offsets(root, dt_s, space_cm=PERSONAL_SPACE_CM, return_per_s=0.5, 
     return offsets
 
 
-AVOID_DT_S = 0.05
+AVOID_DT_S = gait.GRID_S
 
 
 def keep_apart(roots_at, t):
-    """Floor paths (T, P, 2) at times t from roots_at(times), with no one walking through another:
-    the avoidance is stepped on a fixed grid of AVOID_DT_S from time 0 and sampled at t, so the same
-    scene at any rate moves the same."""
+    """Offsets (T, P, 2) at times t that keep floor paths from roots_at(times) -> (paths, headings)
+    from walking through one another: the avoidance is stepped on a fixed grid of AVOID_DT_S from
+    time 0 and sampled at t, so the same scene at any rate moves the same. Also returns the grid, the
+    avoiding paths on it and the headings, for the feet."""
     grid = np.arange(0.0, t[-1] + 2 * AVOID_DT_S, AVOID_DT_S)
-    offsets = avoidance_offsets(roots_at(grid), AVOID_DT_S)
-    at = np.clip(t / AVOID_DT_S, 0, len(grid) - 1)
-    lo = np.floor(at).astype(int)
-    hi = np.minimum(lo + 1, len(grid) - 1)
-    w = (at - lo)[:, None, None]
-    return (1 - w) * offsets[lo] + w * offsets[hi]
+    paths, headings = roots_at(grid)
+    offsets = avoidance_offsets(paths, AVOID_DT_S)
+    return gait.sample(grid, offsets, t), grid, paths + offsets, headings
 
 
 _ROOTS = {"mafia": _mafia, "ultimatum": _ultimatum, "haggling": _haggling, "walk": _walk, "groups": _groups,
@@ -271,8 +272,9 @@ def _rot2(a):
 
 
 # --- bodies ----------------------------------------------------------------------------------------
-def _bodies(rng, t, root, heading, activity):
-    """coco19 joints (T, P, 19, 3) from floor positions, headings and gesture activity."""
+def _bodies(rng, t, root, heading, activity, grid, grid_root, grid_heading):
+    """coco19 joints (T, P, 19, 3) from floor positions, headings and gesture activity, and the feet's
+    true floor contacts (T, P, 4) in END_EFFECTORS order (hands never touch anything here)."""
     T, n = heading.shape
     size = body_sizes_cm()
     scale = rng.normal(1.0, 0.05, n)  # people differ in height by ~5 %
@@ -283,7 +285,7 @@ def _bodies(rng, t, root, heading, activity):
 
     velocity = np.gradient(root, t, axis=0) if T > 1 else np.zeros_like(root)
     speed = np.linalg.norm(velocity, axis=-1)
-    gait = np.clip(speed / 100.0, 0, 1)  # 0 standing .. 1 brisk walk
+    gait_amount = np.clip(speed / 100.0, 0, 1)  # 0 standing .. 1 brisk walk
     dt = np.diff(t, prepend=t[0])
     phase = 2 * np.pi * np.cumsum(speed * dt[:, None], axis=0) / (1.4 * 100 * scale) + rng.uniform(0, 2 * np.pi, n)
 
@@ -293,27 +295,32 @@ def _bodies(rng, t, root, heading, activity):
         return (-up * (np.cos(swing)[..., None] * ca) + fwd * (np.sin(swing)[..., None] * ca)
                 + side * np.sin(abduct)[..., None])
 
-    # Legs: walking swing plus a little weight shifting while standing.
-    leg_swing = 0.45 * gait * np.sin(phase)
+    # Legs: feet planted on the floor by the stepping controller, knees between; the pelvis sits
+    # lower when walking, and the torso sways a little from side to side.
+    grid_left = np.stack([-np.sin(grid_heading), np.cos(grid_heading)], -1)     # (x, z) of `left`
+    feet, lift, planted = gait.footsteps(grid, grid_root, grid_left, L["hip_half"])
+    feet, lift = gait.sample(grid, feet, t), gait.sample(grid, lift, t)
+    planted = gait.sample(grid, planted.astype(float), t) > 0.5
     sway = _smooth(rng, t, (n,), 0.05)
     ground = np.stack([root[..., 0], np.zeros((T, n)), root[..., 1]], -1)
-    hip_height = (L["thigh"] + L["shin"] + 8.0) * (1 - 0.03 * gait)
-    lean = 0.08 * gait + _smooth(rng, t, (n,), 0.08)
+    stride = np.clip(speed / 100.0, 0, 2)      # longer steps at speed: a lower pelvis reaches them
+    hip_height = gait.ANKLE_CM + (L["thigh"] + L["shin"]) * (0.97 - 0.05 * stride)
+    lean = 0.08 * gait_amount + _smooth(rng, t, (n,), 0.08)
     pelvis = ground + up * hip_height[..., None]
     joints = np.zeros((T, n, J, 3))
     joints[:, :, INDEX["body_center"]] = pelvis
-    for name, sign, swing in (("l", 1, leg_swing + sway), ("r", -1, -leg_swing - sway)):
-        side = left * sign
-        hip = pelvis + side * L["hip_half"][None, :, None]
-        knee_flex = 0.6 * gait * np.clip(np.sin(phase + (0 if sign > 0 else np.pi) + 1.2), 0, 1)
-        knee = hip + limb(swing, np.full_like(swing, 0.04), side) * L["thigh"][None, :, None]
-        ankle = knee + limb(swing - knee_flex, np.full_like(swing, 0.02), side) * L["shin"][None, :, None]
+    for k, (name, sign) in enumerate((("l", 1), ("r", -1))):
+        hip = pelvis + left * sign * L["hip_half"][None, :, None]
+        ankle = np.stack([feet[..., k, 0], -(gait.ANKLE_CM + lift[..., k]), feet[..., k, 1]], -1)
+        knee, ankle = gait.knees(hip, ankle, fwd, L["thigh"][None, :], L["shin"][None, :])
         joints[:, :, INDEX[f"{name}_hip"]] = hip
         joints[:, :, INDEX[f"{name}_knee"]] = knee
         joints[:, :, INDEX[f"{name}_ankle"]] = ankle
+    contacts = np.zeros((T, n, 4), bool)
+    contacts[..., :2] = planted
 
     # Torso, leaning forward a little when walking or listening.
-    spine = up * np.cos(lean)[..., None] + fwd * np.sin(lean)[..., None]  # up, tilted forward
+    spine = up * np.cos(lean)[..., None] + fwd * np.sin(lean)[..., None] + left * sway[..., None]  # up, tilted
     neck = pelvis + spine * L["torso"][None, :, None]
     joints[:, :, INDEX["neck"]] = neck
 
@@ -322,7 +329,7 @@ def _bodies(rng, t, root, heading, activity):
     for name, sign, walk_phase in (("l", 1, np.pi), ("r", -1, 0.0)):
         side = left * sign
         shoulder = neck - spine * 4.0 + side * L["shoulder_half"][None, :, None]
-        swing = (0.35 * gait * np.sin(phase + walk_phase)
+        swing = (0.35 * gait_amount * np.sin(phase + walk_phase)
                  + gesture * (0.5 + 0.45 * _smooth(rng, t, (n,), 1.0, (0.1, 0.6))))
         abduct = 0.15 + gesture * np.abs(_smooth(rng, t, (n,), 0.5, (0.1, 0.5)))
         elbow_flex = 0.2 + gesture * (0.9 + 0.6 * _smooth(rng, t, (n,), 1.0, (0.15, 0.7)))
@@ -345,4 +352,4 @@ def _bodies(rng, t, root, heading, activity):
     for name, sign in (("l", 1), ("r", -1)):
         joints[:, :, INDEX[f"{name}_eye"]] = nose + (head_up * 3.5 - face * 2.0 + head_left * sign * 3.2) * h
         joints[:, :, INDEX[f"{name}_ear"]] = nose + (head_up * 1.5 - face * 9.5 + head_left * sign * 7.5) * h
-    return joints
+    return joints, contacts

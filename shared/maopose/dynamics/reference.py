@@ -1,0 +1,126 @@
+"""The reference motion a character tracks: a person's estimate with its failed frames filled by
+linear interpolation (as the paper does), brought to the control rate, and turned into joint angles
+q̂ by inverse kinematics on the character itself."""
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from ..skeleton import J
+from .character import CONTROL_HZ, to_sim
+
+# IK weights: the torso's joints anchor the root; the face sites are many and small
+JOINT_WEIGHT = np.ones(J)
+JOINT_WEIGHT[[0, 2, 3, 6, 9, 12]] = 2.0
+JOINT_WEIGHT[[15, 16, 17, 18]] = 0.3
+FLAT_FOOT_WEIGHT = 0.05      # m of residual per unit of sole tilt: soles flat unless the joints say not
+SMOOTH_WEIGHT = 0.02         # m per radian of change from the last frame: ill-seen angles hold still
+
+
+def fill_gaps(joints_cm):
+    """(T, J, 3) with NaN where unseen -> every joint filled by linear interpolation in time (held
+    at the ends), and the (T,) mask of frames where the person was seen at all. A joint never seen
+    raises ValueError."""
+    x = np.array(joints_cm, float)
+    T = len(x)
+    flat = x.reshape(T, -1)
+    seen = np.isfinite(flat)
+    if not seen.any(0).all():
+        missing = sorted({int(c) // 3 for c in np.flatnonzero(~seen.any(0))})
+        raise ValueError(f"joints {missing} never seen")
+    t = np.arange(T)
+    # one interpolation per coordinate column (57 of them), not a hot path
+    filled = np.stack([np.interp(t, t[seen[:, c]], flat[seen[:, c], c]) for c in range(flat.shape[1])], -1)
+    return filled.reshape(x.shape), np.isfinite(x).all(-1).any(-1)
+
+
+def upsample(joints, fps, hz=CONTROL_HZ):
+    """(T, ...) samples at fps -> (times_s, samples at hz) through a cubic spline."""
+    t = np.arange(len(joints)) / fps
+    out_t = np.arange(0.0, t[-1] + 1e-9, 1.0 / hz)
+    return out_t, CubicSpline(t, joints, axis=0)(out_t)
+
+
+@dataclass
+class Reference:
+    times_s: np.ndarray      # (T,) control steps
+    qpos: np.ndarray         # (T, nq) q̂: the root's position and quaternion, then the hinge angles
+    qvel: np.ndarray         # (T, nv)
+    joints_m: np.ndarray     # (T, J, 3) the estimate at the control rate, simulation frame
+    fit_m: np.ndarray        # (T, J, 3) what the character reaches of it (its IK)
+    contacts: np.ndarray     # (T, 4) estimated contacts at the control rate
+
+    @property
+    def frames(self):
+        return len(self.times_s)
+
+
+def _pack(character, x):
+    """IK unknowns (root position 3, root rotation vector 3, hinge angles) -> qpos."""
+    q = np.zeros(character.nq)
+    q[:3] = x[:3]
+    q[3:7] = Rotation.from_rotvec(x[3:6]).as_quat(scalar_first=True)
+    q[character.hinge_qpos] = x[6:]
+    return q
+
+
+def inverse_kinematics(character, joints_m):
+    """q̂ (T, nq) and the joints it reaches (T, J, 3) for targets (T, J, 3) in the simulation frame,
+    frame by frame by least squares on the character's own forward kinematics, each frame started
+    from the last."""
+    data = mujoco.MjData(character.model)
+    model = character.model
+    lo, hi = character.hinge_range.T          # radians, as compiled
+    n = 6 + len(character.hinges)
+    lower = np.concatenate([np.full(6, -np.inf), lo])
+    upper = np.concatenate([np.full(6, np.inf), hi])
+    feet = model.site_bodyid[character.soles]
+    x = np.zeros(n)
+    x[:3] = joints_m[0, 2]
+    x[3:6] = _heading_rotvec(joints_m[0])
+    qs, fits = [], []
+    w = np.repeat(JOINT_WEIGHT, 3)
+    for target in joints_m:
+        previous = x.copy()
+
+        def residual(v):
+            character.fk(data, _pack(character, v))
+            tilt = data.xmat[feet].reshape(-1, 3, 3)[:, :2, 2].ravel()     # the soles' normals off vertical
+            return np.concatenate([w * (data.site_xpos[character.sites] - target).ravel(),
+                                   FLAT_FOOT_WEIGHT * tilt, SMOOTH_WEIGHT * (v[6:] - previous[6:])])
+
+        x = least_squares(residual, np.clip(x, lower + 1e-6, upper - 1e-6), bounds=(lower, upper),
+                          x_scale=1.0, max_nfev=60, xtol=1e-5, ftol=1e-6).x
+        q = _pack(character, x)
+        qs.append(q)
+        fits.append(character.fk(data, q).copy())
+    return np.array(qs), np.array(fits)
+
+
+def _heading_rotvec(joints):
+    """The root's rotation for a first guess: facing away from the hips' right-to-left line."""
+    left = joints[6] - joints[12]
+    yaw = np.arctan2(left[1], left[0]) - np.pi / 2
+    return np.array([0.0, 0.0, yaw])
+
+
+def velocities(character, qpos, hz=CONTROL_HZ):
+    """qvel (T, nv) by finite differences of qpos on the character's joint space."""
+    qvel = np.zeros((len(qpos), character.model.nv))
+    for t in range(len(qpos) - 1):
+        mujoco.mj_differentiatePos(character.model, qvel[t], 1.0 / hz, qpos[t], qpos[t + 1])
+    if len(qpos) > 1:
+        qvel[-1] = qvel[-2]
+    return qvel
+
+
+def make_reference(character, joints_cm, contacts, fps):
+    """The Reference of one person's filled (T, J, 3) cm estimate at fps, with its (T, 4) contacts."""
+    times, joints = upsample(to_sim(joints_cm), fps)
+    step = np.clip(np.round(times * fps).astype(int), 0, len(contacts) - 1)
+    qpos, fit = inverse_kinematics(character, joints)
+    return Reference(times, qpos, velocities(character, qpos), joints, fit, np.asarray(contacts)[step])

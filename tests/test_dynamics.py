@@ -1,0 +1,185 @@
+"""Human dynamics: planted feet and true contacts in the world, contact estimation, the MuJoCo
+character and its inverse kinematics, tracking in physics, and `maopose refine` end to end."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from maopose.dynamics.character import Bones, Character, to_sim, from_sim, MASS_FRACTION  # noqa: E402
+from maopose.dynamics.contacts import rule_contacts, scores  # noqa: E402
+from maopose.dynamics.reference import fill_gaps, make_reference  # noqa: E402
+from maopose.dynamics.refine import gaps, windows_of  # noqa: E402
+from maopose.dynamics.tracking import Tracker  # noqa: E402
+from maopose.plumbing import schema  # noqa: E402
+from maopose.record.session import Session, SessionWriter  # noqa: E402
+from maopose.skeleton import INDEX  # noqa: E402
+from maopose.world.scenes import make_people  # noqa: E402
+
+FEET = [INDEX["l_ankle"], INDEX["r_ankle"]]
+
+
+@pytest.mark.parametrize("scene", ["mafia", "ultimatum", "walk", "street"])
+def test_planted_feet_do_not_slide_and_walkers_step(scene):
+    people = make_people(scene, 200, 10.0, seed=5)
+    feet = people.joints_cm[:, :, FEET]
+    planted = people.contacts[1:, :, :2] & people.contacts[:-1, :, :2]
+    slide = np.linalg.norm(np.diff(feet[..., [0, 2]], axis=0), axis=-1)[planted]
+    # cm per frame: a planted foot stays put (but for a few cm where `walk` turns back at once and a
+    # leg reaches its length)
+    assert slide.mean() < 0.05 and np.percentile(slide, 99) < 2.0
+    assert (-feet[..., 1]).min() > 7.9                        # never into the floor
+    assert not people.contacts[..., 2:].any()                 # no one leans on anything with a hand
+    assert (~people.contacts[..., :2].any(-1)).mean() < 0.01  # hardly ever both feet up (walking, not running)
+    if scene != "mafia":
+        assert 0.3 < people.contacts[..., :2].mean() < 0.95   # they step
+
+
+def test_the_feet_land_in_the_same_places_at_any_rate():
+    ten = make_people("ultimatum", 101, 10.0, seed=1)
+    two = make_people("ultimatum", 21, 2.0, seed=1)
+    diff = np.abs(ten.joints_cm[::5][:, :, FEET] - two.joints_cm[:, :, FEET])
+    assert np.median(diff) < 1.0
+
+
+def test_contact_scores_and_the_rule_on_the_truth():
+    people = make_people("ultimatum", 120, 10.0, seed=3)
+    truth = people.contacts[:, 0]
+    s = scores(truth, truth)
+    assert s == {"precision": 1.0, "recall": 1.0, "f1": 1.0}
+    assert scores(~truth, truth)["f1"] == 0.0
+    assert scores(rule_contacts(people.joints_cm[:, 0], 10.0), truth)["f1"] > 0.8
+
+
+def test_the_character_has_the_persons_bones_and_anthropometric_masses():
+    people = make_people("mafia", 20, 10.0, seed=1)
+    joints = people.joints_cm[:, 0]
+    bones = Bones.measure(joints)
+    assert abs(bones.thigh - np.linalg.norm(joints[0, INDEX["l_hip"]] - joints[0, INDEX["l_knee"]]) / 100) < 0.005
+    character = Character(bones)
+    total = character.model.body_subtreemass[1]
+    assert abs(total - bones.mass_kg) < 1e-3 * bones.mass_kg
+    sides = {k: 1 if k in ("head", "trunk") else 2 for k in MASS_FRACTION}   # limbs: per side
+    assert abs(sum(f * sides[k] for k, f in MASS_FRACTION.items()) - 1.0) < 0.001
+    assert character.nu == len(character.hinges) == 26
+    assert np.allclose(from_sim(to_sim(joints)), joints)
+
+
+def test_inverse_kinematics_reaches_the_estimate_and_fills_gaps_linearly():
+    people = make_people("ultimatum", 21, 10.0, seed=2)
+    joints = people.joints_cm[:, 1].copy()
+    holed = joints.copy()
+    holed[5:10] = np.nan
+    filled, seen = fill_gaps(holed)
+    assert not seen[5:10].any() and seen[:5].all()
+    assert np.allclose(filled[7], filled[4] + (filled[10] - filled[4]) * 3 / 6)
+    character = Character(Bones.measure(joints))
+    ref = make_reference(character, joints, people.contacts[:, 1], 10.0)
+    assert ref.frames == 61                                   # 2 s at the 30 Hz control rate
+    error_mm = np.linalg.norm(ref.fit_m - ref.joints_m, axis=-1).mean() * 1000
+    assert error_mm < 15
+
+
+def test_a_standing_character_tracks_its_reference_in_physics_and_a_bad_one_falls():
+    people = make_people("mafia", 21, 10.0, seed=2)
+    joints = people.joints_cm[:, 0]
+    character = Character(Bones.measure(joints))
+    ref = make_reference(character, joints, people.contacts[:, 0], 10.0)
+    env = Tracker(character, ref, 0, ref.frames, 2)
+    env.reset(0, 0)
+    for _ in range(ref.frames - 1):
+        _, reward, done, fell, terms = env.step(0, np.zeros(character.nu))
+        assert 0.0 <= reward <= 1.0 and set(terms) == {"q", "v", "ori", "contact", "reg"}
+    assert not fell and done
+    assert env.contacts(0)[:2].all()                          # standing on both feet
+    assert np.abs(env.data[0].site_xpos[character.soles][:, 2]).max() < 0.01
+    lying = ref.qpos[0].copy()
+    lying[2], lying[3:7] = 0.15, [np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]   # on its side
+    env.reset(1, 0, qpos=lying)
+    assert env.fallen(1, 0)
+
+
+def test_windows_cover_the_clip_and_gaps_are_long_unseen_runs():
+    assert windows_of(121) == [(0, 30), (15, 45), (30, 60), (45, 75), (60, 90), (75, 105), (90, 120), (91, 121)]
+    with pytest.raises(ValueError):
+        windows_of(20)
+    fresh = np.ones((30, 19), bool)
+    fresh[3:5] = False           # 0.2 s: not a gap
+    fresh[10:16] = False         # 0.6 s of the whole person: a gap of every joint
+    fresh[20:25, 5] = False      # 0.5 s of a wrist: a gap of that joint
+    found = gaps(fresh, 10.0)
+    assert np.flatnonzero(found.all(1)).tolist() == list(range(10, 16))
+    assert np.flatnonzero(found[:, 5]).tolist() == list(range(10, 16)) + list(range(20, 25))
+    assert found.sum() == 6 * 19 + 5
+
+
+def _session(path, frames=25, people=2, scene="ultimatum", seed=4):
+    """A session as the recorder writes it: pose3d (fresh and held joints) and truth messages."""
+    world = make_people(scene, frames, 10.0, people, seed)
+    writer = SessionWriter(path, {"scene": scene, "people": people, "frames": frames, "seed": seed, "fps": 10.0,
+                                  "dome": "hd", "prefix": "maopose", "world": "dome", "drones": ""})
+    rng = np.random.default_rng(0)
+    for t in range(frames):
+        ns = int(1e9 + t * 1e8)
+        est = world.joints_cm[t] + rng.normal(0, 1.5, world.joints_cm[t].shape)
+        conf = np.ones(est.shape[:2])
+        if 8 <= t < 14:
+            conf[1] = 0.5        # person 1 unseen for 0.6 s: carried
+        wire = np.concatenate([est, conf[..., None]], -1)
+        writer.raw("maopose/pose3d", "pose3d", schema.encode(
+            "pose3d", tick=t, capture_ns=ns, people=wire, ids=np.arange(people, dtype=np.int32), views=[0, 1],
+            backbone_s=np.zeros(2), stage_s=0.0, published_ns=ns), ns)
+        writer.raw("maopose/truth", "truth", schema.encode(
+            "truth", tick=t, capture_ns=ns, joints_cm=world.joints_cm[t], valid=np.ones((people, 19), bool),
+            stage_s=0.0), ns)
+    writer.close()
+    return world
+
+
+def _refine(*argv):
+    return subprocess.run([sys.executable, "-m", "maopose.cli", "refine", *argv], capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_refine_a_session_writes_the_refined_skeleton_beside_the_raw_one(tmp_path):
+    _session(tmp_path / "s.mcap")
+    out = tmp_path / "refined.mcap"
+    run = _refine(str(tmp_path / "s.mcap"), "--person", "1", "--steps", "0", "--out", str(out), "--json",
+                  "--quiet", "--contacts", "rule")
+    assert run.returncode == 0, run.stderr
+    figures = json.loads(run.stdout)
+    for key in ("foot_skate_ratio", "penetration_cm", "jerk_ratio", "mpjpe_ratio", "gap_mpjpe_ratio_vs_interpolation",
+                "contact_f1", "no_fall_fraction", "seconds"):
+        assert key in figures
+    assert figures["gap_joint_frames"] == 6 * 19 and figures["person"] == 1
+    assert figures["penetration_cm"] < 1.0
+    assert len(figures["window_report"]) == figures["windows"] >= 2
+    assert all({"converged", "fell", "mean_reward"} <= set(w) for w in figures["window_report"])
+    topics = {}
+    for m in Session(out).messages():
+        topics[m.topic] = topics.get(m.topic, 0) + 1
+    assert topics["/refined"] == topics["/pose3d"] == topics["/truth"] == topics["/refined/contacts"] == 25
+    assert topics["/refined/figures"] == 1
+
+
+def test_refine_bad_input_says_what_in_one_line(tmp_path):
+    _session(tmp_path / "s.mcap")
+    empty = tmp_path / "empty.mcap"
+    writer = SessionWriter(empty, {"scene": "mafia", "fps": 10.0, "prefix": "maopose"})
+    writer.close()
+    cases = [((str(empty),), "no 3D poses"),
+             ((str(tmp_path / "s.mcap"), "--person", "7"), "--person 7: not in"),
+             ((str(tmp_path / "s.mcap"), "--seconds", "1:9"), "outside"),
+             ((str(tmp_path / "s.mcap"), "--seconds", "0:0.8"), "too short"),
+             ((str(tmp_path / "s.mcap"), "--seconds", "soon"), "expected A:B"),
+             ((str(tmp_path / "nothing.mcap"),), "no such file"),
+             ((), "give a SESSION.mcap or --eval SCENE")]
+    for argv, said in cases:
+        run = _refine(*argv, "--quiet")
+        assert run.returncode == 2, (argv, run.stderr)
+        lines = run.stderr.strip().splitlines()
+        assert len(lines) == 1 and said in lines[0], (argv, run.stderr)
