@@ -102,14 +102,23 @@ def _in_body_frame(x, v):
     return np.stack([(v * forward).sum(-1), (v * left).sum(-1), v[:, 2]], -1)
 
 
-# The hinges of each ball joint, as (name suffix, axis); a ball as three hinges lets each take its
-# own position servo and keeps q a vector of angles.
-_BALL = (("x", "1 0 0"), ("y", "0 1 0"), ("z", "0 0 1"))
+# Each ball joint as three hinges about the body's x (forward: abduction, + to the left), y (left:
+# flexion, + turns a limb hanging down backwards) and z (up: twist) axes, so that each takes its own
+# servo and q is a vector of angles. Ranges (degrees) are a body's (Kapandji; hip flexion 120°,
+# extension 30°, abduction 45°, twist ±45°, ...): without them inverse kinematics on a noisy
+# estimate twists hips half a turn to reach a knee. Left side; the right mirrors x and z.
+RANGES_DEG = {"hip": ((-30, 45), (-120, 30), (-45, 45)), "ankle": ((-30, 30), (-45, 45)),
+              "spine": ((-30, 30), (-30, 60), (-40, 40)), "neck": ((-45, 45), (-45, 60), (-80, 80)),
+              "shoulder": ((-30, 170), (-180, 60), (-90, 90))}
 
 
-def _joint(name, group, axes, limit_deg=170):
-    return "".join(f'<joint name="{name}_{s}" type="hinge" axis="{a}" range="-{limit_deg} {limit_deg}" '
-                   f'class="{group}"/>' for s, a in axes)
+def _joint(name, group, side="l"):
+    out = []
+    for (axis, vector), (lo, hi) in zip((("x", "1 0 0"), ("y", "0 1 0"), ("z", "0 0 1")), RANGES_DEG[group]):
+        if side == "r" and axis != "y":
+            lo, hi = -hi, -lo
+        out.append(f'<joint name="{name}_{axis}" type="hinge" axis="{vector}" range="{lo} {hi}" class="{group}"/>')
+    return "".join(out)
 
 
 def build_xml(bones):
@@ -134,35 +143,35 @@ def build_xml(bones):
              f'size="0.09" mass="{0.25 * mass["trunk"]:.3f}"/><site name="body_center"/>')
     for side, sign in (("l", 1), ("r", -1)):
         y = sign * b.hip_half
-        s.append(f'<body name="{side}_thigh" pos="0 {y:.4f} 0">{_joint(side + "_hip", "hip", _BALL, 150)}'
+        s.append(f'<body name="{side}_thigh" pos="0 {y:.4f} 0">{_joint(side + "_hip", "hip", side)}'
                  f'<site name="{side}_hip"/>'
                  f'<geom type="capsule" fromto="0 0 0 0 0 -{b.thigh:.4f}" size="0.07" mass="{mass["thigh"]:.3f}"/>'
                  f'<body name="{side}_shin" pos="0 0 -{b.thigh:.4f}">'
-                 f'<joint name="{side}_knee" type="hinge" axis="0 1 0" range="0 160" class="knee"/>'
+                 f'<joint name="{side}_knee" type="hinge" axis="0 1 0" range="0 150" class="knee"/>'
                  f'<site name="{side}_knee"/>'
                  f'<geom type="capsule" fromto="0 0 0 0 0 -{b.shin:.4f}" size="0.05" mass="{mass["shank"]:.3f}"/>'
                  f'<body name="{side}_foot" pos="0 0 -{b.shin:.4f}">'
-                 f'{_joint(side + "_ankle", "ankle", _BALL[:2], 60)}<site name="{side}_ankle"/>'
+                 f'{_joint(side + "_ankle", "ankle", side)}<site name="{side}_ankle"/>'
                  f'<geom name="{side}_foot" type="box" pos="0.05 0 {-(ANKLE_CM / 100.0) + SOLE_M / 2:.4f}" '
                  f'size="{FOOT_LENGTH_M / 2} {FOOT_WIDTH_M / 2} {SOLE_M / 2}" mass="{mass["foot"]:.3f}"/>'
                  f'<site name="{side}_sole" pos="0.05 0 {-(ANKLE_CM / 100.0):.4f}"/>'
                  '</body></body></body>')
-    s.append(f'<body name="torso" pos="0 0 0">{_joint("spine", "spine", _BALL, 90)}'
+    s.append(f'<body name="torso" pos="0 0 0">{_joint("spine", "spine")}'
              f'<geom type="capsule" fromto="0 0 0.08 0 0 {b.torso - 0.08:.4f}" size="0.13" '
              f'mass="{0.75 * mass["trunk"]:.3f}"/>'
              f'<body name="neck" pos="0 0 {b.torso:.4f}"><site name="neck"/>')
-    s.append(f'<body name="head" pos="0 0 0">{_joint("neck", "neck", _BALL, 80)}'
+    s.append(f'<body name="head" pos="0 0 0">{_joint("neck", "neck")}'
              f'<geom type="sphere" pos="{0.3 * b.head["nose"][0]:.4f} 0 {b.head["nose"][2]:.4f}" size="0.09" '
              f'mass="{mass["head"]:.3f}"/>'
              + "".join(f'<site name="{n}" pos="{v[0]:.4f} {v[1]:.4f} {v[2]:.4f}"/>' for n, v in b.head.items())
              + '</body>')
     for side, sign in (("l", 1), ("r", -1)):
         s.append(f'<body name="{side}_upper_arm" pos="0 {sign * b.shoulder_half:.4f} -{b.shoulder_drop:.4f}">'
-                 f'{_joint(side + "_shoulder", "shoulder", _BALL, 180)}<site name="{side}_shoulder"/>'
+                 f'{_joint(side + "_shoulder", "shoulder", side)}<site name="{side}_shoulder"/>'
                  f'<geom type="capsule" fromto="0 0 0 0 0 -{b.upper_arm:.4f}" size="0.045" '
                  f'mass="{mass["upper_arm"]:.3f}"/>'
                  f'<body name="{side}_forearm" pos="0 0 -{b.upper_arm:.4f}">'
-                 f'<joint name="{side}_elbow" type="hinge" axis="0 1 0" range="-160 0" class="elbow"/>'
+                 f'<joint name="{side}_elbow" type="hinge" axis="0 1 0" range="-150 0" class="elbow"/>'
                  f'<site name="{side}_elbow"/>'
                  f'<geom type="capsule" fromto="0 0 0 0 0 -{b.forearm:.4f}" size="0.035" '
                  f'mass="{mass["forearm"] + mass["hand"]:.3f}"/>'

@@ -7,18 +7,26 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 from scipy.interpolate import CubicSpline
+from scipy.ndimage import gaussian_filter1d
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from ..skeleton import J
+from ..skeleton import INDEX, J
+from ..world.gait import ANKLE_CM
 from .character import CONTROL_HZ, to_sim
+
+FEET = (INDEX["l_ankle"], INDEX["r_ankle"])
+UP = np.array([0.0, 0.0, 1.0])
 
 # IK weights: the torso's joints anchor the root; the face sites are many and small
 JOINT_WEIGHT = np.ones(J)
 JOINT_WEIGHT[[0, 2, 3, 6, 9, 12]] = 2.0
 JOINT_WEIGHT[[15, 16, 17, 18]] = 0.3
-FLAT_FOOT_WEIGHT = 0.05      # m of residual per unit of sole tilt: soles flat unless the joints say not
+FLAT_FOOT_WEIGHT = 0.5       # m of residual per unit of sole tilt: soles flat (the skeleton has no toes)
 SMOOTH_WEIGHT = 0.02         # m per radian of change from the last frame: ill-seen angles hold still
+FLOOR_WEIGHT = 20.0          # a sole in the floor, or off it in contact: nearly a constraint
+SMOOTH_S = 0.1               # the Gaussian the estimate is smoothed with in time
+MAX_ROOT_SPEED_M_S, MAX_JOINT_SPEED_RAD_S = 4.0, 15.0
 
 
 def fill_gaps(joints_cm):
@@ -68,10 +76,10 @@ def _pack(character, x):
     return q
 
 
-def inverse_kinematics(character, joints_m):
+def inverse_kinematics(character, joints_m, contacts=None):
     """q̂ (T, nq) and the joints it reaches (T, J, 3) for targets (T, J, 3) in the simulation frame,
     frame by frame by least squares on the character's own forward kinematics, each frame started
-    from the last."""
+    from the last; soles kept out of the floor, and on it where `contacts` (T, 4) says a foot is."""
     data = mujoco.MjData(character.model)
     model = character.model
     lo, hi = character.hinge_range.T          # radians, as compiled
@@ -84,14 +92,18 @@ def inverse_kinematics(character, joints_m):
     x[3:6] = _heading_rotvec(joints_m[0])
     qs, fits = [], []
     w = np.repeat(JOINT_WEIGHT, 3)
-    for target in joints_m:
+    planted = np.zeros((len(joints_m), 2), bool) if contacts is None else np.asarray(contacts)[:, :2]
+    for target, down in zip(joints_m, planted):
         previous = x.copy()
 
         def residual(v):
             character.fk(data, _pack(character, v))
-            tilt = data.xmat[feet].reshape(-1, 3, 3)[:, :2, 2].ravel()     # the soles' normals off vertical
+            tilt = (data.xmat[feet].reshape(-1, 3, 3)[:, :, 2] - UP).ravel()  # the soles' normals off up
+            sole = data.site_xpos[character.soles][:, 2]
+            floor = np.where(down, sole, np.minimum(sole, 0.0))              # on it if in contact, never in it
             return np.concatenate([w * (data.site_xpos[character.sites] - target).ravel(),
-                                   FLAT_FOOT_WEIGHT * tilt, SMOOTH_WEIGHT * (v[6:] - previous[6:])])
+                                   FLAT_FOOT_WEIGHT * tilt, FLOOR_WEIGHT * floor,
+                                   SMOOTH_WEIGHT * (v[6:] - previous[6:])])
 
         x = least_squares(residual, np.clip(x, lower + 1e-6, upper - 1e-6), bounds=(lower, upper),
                           x_scale=1.0, max_nfev=60, xtol=1e-5, ftol=1e-6).x
@@ -115,12 +127,34 @@ def velocities(character, qpos, hz=CONTROL_HZ):
         mujoco.mj_differentiatePos(character.model, qvel[t], 1.0 / hz, qpos[t], qpos[t + 1])
     if len(qpos) > 1:
         qvel[-1] = qvel[-2]
+    # what a body can do: a reference faster than this is noise, and servos chasing it blow up
+    qvel[:, :3] = np.clip(qvel[:, :3], -MAX_ROOT_SPEED_M_S, MAX_ROOT_SPEED_M_S)
+    qvel[:, 3:] = np.clip(qvel[:, 3:], -MAX_JOINT_SPEED_RAD_S, MAX_JOINT_SPEED_RAD_S)
     return qvel
 
 
-def make_reference(character, joints_cm, contacts, fps):
-    """The Reference of one person's filled (T, J, 3) cm estimate at fps, with its (T, 4) contacts."""
-    times, joints = upsample(to_sim(joints_cm), fps)
+def plant_feet(joints_cm, contacts):
+    """Each foot held still on the floor through each run of frames its contact is estimated in:
+    the ankle at the run's median floor position, at the height a flat foot puts it. A body whose
+    feet stand cannot follow an estimate whose feet wander by its noise. (T, J, 3) cm, Panoptic."""
+    x = np.array(joints_cm, float)
+    for k, joint in enumerate(FEET):
+        down = np.asarray(contacts)[:, k]
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], down.astype(int), [0]])))
+        for start, end in zip(edges[::2], edges[1::2]):          # the runs in contact, a few per clip
+            x[start:end, joint, [0, 2]] = np.median(x[start:end, joint][:, [0, 2]], axis=0)
+            x[start:end, joint, 1] = -ANKLE_CM
+    return x
+
+
+def make_reference(character, joints_cm, contacts, fps, smooth_s=SMOOTH_S):
+    """The Reference of one person's filled (T, J, 3) cm estimate at fps, with its (T, 4) contacts:
+    smoothed in time (a Gaussian of smooth_s), so that a servo is not asked to follow the
+    estimate's frame-to-frame noise, its feet planted where they are in contact, then brought to
+    the control rate."""
+    smooth = gaussian_filter1d(np.asarray(joints_cm, float), smooth_s * fps, axis=0, mode="nearest")
+    times, joints = upsample(to_sim(plant_feet(smooth, contacts)), fps)
     step = np.clip(np.round(times * fps).astype(int), 0, len(contacts) - 1)
-    qpos, fit = inverse_kinematics(character, joints)
-    return Reference(times, qpos, velocities(character, qpos), joints, fit, np.asarray(contacts)[step])
+    contacts = np.asarray(contacts)[step]
+    qpos, fit = inverse_kinematics(character, joints, contacts)
+    return Reference(times, qpos, velocities(character, qpos), joints, fit, contacts)

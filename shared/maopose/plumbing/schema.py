@@ -71,6 +71,7 @@ SPECS = {
     "commit": {**HEADER, "targets": INTS, "fallbacks": INTS, "next_capture_ns": INT, "commit_ns": INT,
                "consensus_s": FLOAT, "plan_s": _array(F64, ("N",)), "encode_s": _array(F64, ("N",)),
                "deadline_missed": BOOL, "last": BOOL},
+    # pose3d's fourth column: 1 triangulated this tick, 0.5 carried from an earlier tick, 0 never seen
     "pose3d": {**HEADER, "people": _array(F64, ("m", J, 4)), "ids": _array(("int32", "int64"), ("m",)),
                "views": INTS, "backbone_s": _array(F64, ("V",)), "stage_s": FLOAT, "published_ns": INT},
     "quality": {"tick": INT, "visibility": _array(F64, ("P",)), "reward_q": FLOAT},
