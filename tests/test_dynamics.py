@@ -183,3 +183,17 @@ def test_refine_bad_input_says_what_in_one_line(tmp_path):
         assert run.returncode == 2, (argv, run.stderr)
         lines = run.stderr.strip().splitlines()
         assert len(lines) == 1 and said in lines[0], (argv, run.stderr)
+
+
+def test_the_shipped_contact_classifier_beats_the_rule_on_a_held_out_run():
+    from maopose.dynamics.clips import eval_clips
+    from maopose.dynamics.contacts import learned_contacts, load_classifier
+    net = load_classifier()
+    learned, rule, truth = [], [], []
+    for clip in eval_clips("ultimatum", 2003, "0:8", 5, "fixed"):
+        filled, _ = fill_gaps(np.where(clip.fresh[..., None], clip.raw_cm, np.nan))
+        learned.append(learned_contacts(filled, clip.fps, net))
+        rule.append(rule_contacts(filled, clip.fps))
+        truth.append(clip.contacts)
+    learned, rule, truth = (np.concatenate(x) for x in (learned, rule, truth))
+    assert scores(learned, truth)["f1"] > max(0.85, scores(rule, truth)["f1"] + 0.1)

@@ -422,5 +422,5 @@ def test_the_shipped_foxglove_layout_is_the_generated_one_and_names_recorded_top
     shipped = (ROOT / "deploy/foxglove/maopose-layout.json").read_text()
     assert json.loads(shipped) == json.loads(maopose_layout().to_json())
     recorded_topics = {c["topic"] for c in inspect_session(recorded[0])["channels"]}
-    named = set(re.findall(r'"(/[a-z0-9_/]+)', shipped))
+    named = set(re.findall(r'"(/[a-z0-9_/]+)', shipped)) - {"/refined"}   # maopose refine's, not a run's
     assert {t.split(".")[0] for t in named} <= recorded_topics

@@ -4,11 +4,11 @@ for and made (`/refined/contacts`, JSON) and the figures (`/refined/figures`, JS
 
 import numpy as np
 
-from ..record.scene import TOPIC_POSE3D, TOPIC_TRUTH, TRUTH_COLOR, SceneDrawer, person_color
+from ..record.scene import TOPIC_POSE3D, TOPIC_REFINED, TOPIC_TRUTH, TRUTH_COLOR, SceneDrawer, person_color
 from ..record.session import SessionWriter
 from ..world.people import END_EFFECTORS
 
-TOPIC_REFINED, TOPIC_CONTACTS, TOPIC_FIGURES = "/refined", "/refined/contacts", "/refined/figures"
+TOPIC_CONTACTS, TOPIC_FIGURES = "/refined/contacts", "/refined/figures"
 REFINED_COLOR = (1.0, 0.55, 0.0, 1.0)
 CONTACTS_SCHEMA = {"title": "maopose.refined_contacts", "type": "object",
                    "properties": {"frame": {"type": "integer"},

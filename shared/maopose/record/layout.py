@@ -7,13 +7,13 @@ import sys
 
 import foxglove.layouts as fl
 
-from .scene import (TOPIC_CAMERAS, TOPIC_DOME, TOPIC_POSE3D, TOPIC_STATS, TOPIC_TRUTH, WORLD, calibration_topic,
-                    keypoints_topic)
+from .scene import (TOPIC_CAMERAS, TOPIC_DOME, TOPIC_POSE3D, TOPIC_REFINED, TOPIC_STATS, TOPIC_TRUTH, WORLD,
+                    calibration_topic, keypoints_topic)
 
 
 def maopose_layout(camera=0):
     scene_topics = {t: fl.BaseRendererSceneUpdateTopicSettings(visible=True)
-                    for t in (TOPIC_POSE3D, TOPIC_TRUTH, TOPIC_CAMERAS, TOPIC_DOME)}
+                    for t in (TOPIC_POSE3D, TOPIC_TRUTH, TOPIC_REFINED, TOPIC_CAMERAS, TOPIC_DOME)}
     # the whole dome from above its rim, floor at the bottom; the frusta carry the cameras' names,
     # and the app's lines from a frame to its children are grey, not the frusta's yellow
     camera_state = fl.ThreeDeeCameraState(distance=11.0, phi=55.0, theta_offset=30.0, target_offset=(0.0, 0.0, 0.5))

@@ -23,6 +23,7 @@ CM = 0.01  # metres per cm
 # Topics of the drawn channels (the raw bus messages keep their key expressions as topics).
 TOPIC_DOME, TOPIC_TF, TOPIC_CAMERAS = "/dome", "/tf", "/cameras"
 TOPIC_POSE3D, TOPIC_TRUTH, TOPIC_STATS = "/pose3d", "/truth", "/stats"
+TOPIC_REFINED = "/refined"      # maopose refine's physically plausible skeleton (dynamics/output.py)
 
 
 def drawn_topics(cameras):
