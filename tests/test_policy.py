@@ -1,4 +1,5 @@
 import math
+import re
 import subprocess
 import sys
 
@@ -171,7 +172,7 @@ def test_checkpoints_read_without_torch_as_torch_reads_them(hd_dome, tmp_path):
 
     from maopose.policy.planner import load_planner
 
-    shipped = sorted(p for p in Path("models").glob("*.pt") if not p.name.startswith("backbone-"))  # agents
+    shipped = sorted(p for p in Path("models").glob("*.pt") if not p.name.startswith(("backbone-", "contacts")))  # agents
     agents = _agents(hd_dome)
     optimizer = torch.optim.Adam(agents.parameters())
     agents.net(0).head(torch.ones(1, agents.net(0).state_size)).sum().backward()
@@ -288,7 +289,7 @@ def test_training_can_start_from_another_checkpoint_and_its_concentrations(tmp_p
 
 
 @pytest.mark.slow
-def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path):
+def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path, capsys):
     from maopose import dome as dome_mod
     from maopose.train.imitate import IMITATION_KAPPA, collect, imitate, imitation_loss
     from maopose.train.reinforce import make_env, validate
@@ -298,12 +299,14 @@ def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path):
     torch.manual_seed(0)
     agents = Agents(3, env.feature_shape.as_tuple(), (env.dome.grid_h, env.dome.grid_w), 1.0, shared=True)
     data = collect(agents, env, 1.0, IMITATION_KAPPA, True, np.random.default_rng(1))
-    loss = lambda: float(imitation_loss(agents, env.dome, env.local_bin, data, IMITATION_KAPPA, True).detach())  # noqa: E731
-    before = loss()
+    assert math.isfinite(float(imitation_loss(agents, env.dome, env.local_bin, data, IMITATION_KAPPA, True)))
     saved = []
     best, _ = imitate(agents, env, lambda a: validate(a, env, args, (2.0, 2.0), True), 3, True,
                       lambda best, seconds: saved.append(best))
-    assert loss() < before
+    # it fits the views it is shown: the loss falls from round to round as the states accumulate
+    # (the agents are then left at their best validation, which may be the first round)
+    losses = [float(x) for x in re.findall(r"states, loss ([0-9.]+)", capsys.readouterr().err)]
+    assert len(losses) == 3 and losses[-1] < losses[0]
     # Saved only on improvement, and the agents are left as they were at their best round.
     assert saved == sorted(saved, reverse=True) and saved[-1] == best
     assert validate(agents, env, args, (2.0, 2.0), True)[0] == pytest.approx(best)
