@@ -15,7 +15,7 @@ from ..skeleton import INDEX, J
 from ..world.gait import ANKLE_CM
 from .character import CONTROL_HZ, to_sim
 
-FEET = (INDEX["l_ankle"], INDEX["r_ankle"])
+FEET = [INDEX["l_ankle"], INDEX["r_ankle"]]
 UP = np.array([0.0, 0.0, 1.0])
 
 # IK weights: the torso's joints anchor the root; the face sites are many and small

@@ -8,17 +8,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..skeleton import INDEX
 from .character import CONTROL_HZ, Bones, Character, from_sim
 from .contacts import SOLE_CM, learned_contacts, load_classifier, rule_contacts, scores
 from .ppo import PPOArgs, train_window, run_policy
-from .reference import fill_gaps, make_reference
+from .reference import FEET, fill_gaps, make_reference
 from .tracking import Tracker
 
 WINDOW_S, HOP_S = 1.0, 0.5
 GAP_S = 0.5                 # a joint (or a person) unseen this long is a gap
 CONVERGED_REWARD = 0.6      # a window whose played policy averages less (or falls) did not converge
-FEET = [INDEX["l_ankle"], INDEX["r_ankle"]]
 
 
 @dataclass

@@ -41,7 +41,11 @@ def refine(source=None, scene=None, seed=2000, policy=None, cameras=5, person=No
     n_windows = len(windows_of(int(round((len(clip.raw_cm) - 1) / clip.fps * CONTROL_HZ)) + 1))
     updates = max(1, steps // (args.rollout * args.envs)) * args.rollout * args.envs
     with tqdm(total=n_windows * updates, unit="step", desc=f"refine person {clip.person}", disable=quiet) as bar:
-        refined = refine_clip(clip, args, contact_model, bar.update)
+        try:
+            refined = refine_clip(clip, args, contact_model, bar.update)
+        except ValueError as exc:     # a joint never seen, a clip shorter than a window
+            raise InputError(f"person {clip.person} of {clip.about.get('source')}: {exc}; nothing to refine "
+                             "from") from None
     result = figures(clip, refined)
     result.update({"person": clip.person, "source": clip.about, "steps_per_window": steps,
                    "contact_model": contact_model, "window_report": refined.windows})

@@ -111,8 +111,7 @@ class Tracker:
         e_q = float(dq @ dq + root * root)
         dv = d.qvel[c.hinge_dof] - ref.qvel[t][c.hinge_dof]
         e_ori = float(up_angle(d.site_xpos[c.sites[1]], d.site_xpos[c.sites[2]]) - self.ref_up[t])
-        touching = d.site_xpos[self.effectors][:, 2] < CONTACT_M + REST_HEIGHT_M
-        e_contact = float(np.sum(touching != ref.contacts[t]))
+        e_contact = float(np.sum(self.contacts(i) != ref.contacts[t]))
         tau = d.actuator_force / self.torque_limit
         return {"q": np.exp(-ALPHA["q"] * e_q), "v": np.exp(-ALPHA["v"] * float(dv @ dv)),
                 "ori": np.exp(-ALPHA["ori"] * e_ori ** 2), "contact": np.exp(-ALPHA["contact"] * e_contact),
