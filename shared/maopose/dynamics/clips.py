@@ -14,15 +14,21 @@ from .refine import WINDOW_S, Clip
 SAME_PERSON_CM = 30.0     # an estimate this near a true person, at the median joint, is that person
 
 
+def seconds_span(text, flag, example="0:4"):
+    """(A, B) seconds of an "A:B" flag value; InputError naming `flag` otherwise."""
+    try:
+        lo, hi = (float(v) for v in str(text).split(":"))
+    except ValueError:
+        raise InputError(f"{flag} {text!r}: expected A:B in seconds, e.g. {example}") from None
+    return lo, hi
+
+
 def _span(seconds, fps, frames, where):
     """Frame range [a, b) of a "A:B" seconds string (None: all) within `frames`."""
     if seconds is None:
         a, b = 0, frames
     else:
-        try:
-            lo, hi = (float(v) for v in str(seconds).split(":"))
-        except ValueError:
-            raise InputError(f"--seconds {seconds!r}: expected A:B in seconds, e.g. 0:4") from None
+        lo, hi = seconds_span(seconds, "--seconds")
         a, b = int(round(lo * fps)), int(round(hi * fps))
         if not 0 <= a < b <= frames:
             raise InputError(f"--seconds {seconds}: outside {where}, which holds 0:{frames / fps:g} s")
@@ -105,7 +111,7 @@ def eval_clips(scene, seed, seconds, cameras=5, policy="fixed", fps=10.0):
     from ..evaluate import EvalSettings, make_world, run_episode
     from ..policy.planner import make_planner
 
-    end = float(str(seconds).split(":")[1]) if seconds else 4.0
+    end = seconds_span(seconds, "--seconds")[1] if seconds else 4.0
     frames = int(round(end * fps)) + 1
     settings = EvalSettings(scene=scene, cameras=(cameras,), frames=frames, seeds=1, seed_base=seed, fps=fps)
     world = make_world(settings, seed)

@@ -58,7 +58,6 @@ class Agent(nn.Module):
 @dataclass
 class WindowResult:
     agent: Agent
-    returns: list          # mean episode return per update
     steps: int
     episodes: int
     falls: int
@@ -77,13 +76,12 @@ def train_window(character, reference, start, end, args=PPOArgs(), agent=None, p
     last = max(start, end - 2)
     obs = np.stack([env.reset(i, int(rng.integers(start, last + 1))) for i in range(args.envs)])
     B = args.rollout * args.envs
-    returns, episodes, falls, running = [], 0, 0, np.zeros(args.envs)
+    episodes, falls = 0, 0
     updates = max(1, args.steps // B)
     for _ in range(updates):
         buf_obs = np.zeros((args.rollout, args.envs, n_obs), np.float32)
         buf_act = np.zeros((args.rollout, args.envs, n_act), np.float32)
         buf_logp, buf_val, buf_rew, buf_done = (np.zeros((args.rollout, args.envs), np.float32) for _ in range(4))
-        finished = []
         for k in range(args.rollout):
             with torch.no_grad():
                 action, logp, value = agent.act(torch.from_numpy(obs))
@@ -91,10 +89,8 @@ def train_window(character, reference, start, end, args=PPOArgs(), agent=None, p
             for i in range(args.envs):
                 o, r, done, fell, _ = env.step(i, buf_act[k, i])
                 buf_rew[k, i], buf_done[k, i] = r, done
-                running[i] += r
                 if done:
-                    finished.append(running[i])
-                    running[i], episodes, falls = 0.0, episodes + 1, falls + int(fell)
+                    episodes, falls = episodes + 1, falls + int(fell)
                     o = env.reset(i, int(rng.integers(start, last + 1)))
                 obs[i] = o
         with torch.no_grad():
@@ -126,10 +122,9 @@ def train_window(character, reference, start, end, args=PPOArgs(), agent=None, p
                 loss.backward()
                 nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
                 opt.step()
-        returns.append(float(np.mean(finished)) if finished else float("nan"))
         if progress:
             progress(B)
-    return WindowResult(agent, returns, updates * B, episodes, falls)
+    return WindowResult(agent, updates * B, episodes, falls)
 
 
 def run_policy(env, agent, i, steps):

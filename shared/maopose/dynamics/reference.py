@@ -46,11 +46,15 @@ def fill_gaps(joints_cm):
     return filled.reshape(x.shape), np.isfinite(x).all(-1).any(-1)
 
 
+def control_times(frames, fps, hz=CONTROL_HZ):
+    """The control steps' times (s) over `frames` samples at fps."""
+    return np.arange(0.0, (frames - 1) / fps + 1e-9, 1.0 / hz)
+
+
 def upsample(joints, fps, hz=CONTROL_HZ):
     """(T, ...) samples at fps -> (times_s, samples at hz) through a cubic spline."""
-    t = np.arange(len(joints)) / fps
-    out_t = np.arange(0.0, t[-1] + 1e-9, 1.0 / hz)
-    return out_t, CubicSpline(t, joints, axis=0)(out_t)
+    out_t = control_times(len(joints), fps, hz)
+    return out_t, CubicSpline(np.arange(len(joints)) / fps, joints, axis=0)(out_t)
 
 
 @dataclass

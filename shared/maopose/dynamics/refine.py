@@ -146,6 +146,7 @@ def gaps(fresh, fps, gap_s=GAP_S):
 def figures(clip, refined):
     """The issue's figures, refined ÷ raw where a ratio, against the truth where the clip has it."""
     raw = clip.raw_cm
+    interpolated, _ = fill_gaps(np.where(clip.fresh[..., None], raw, np.nan))
     truth_contacts = clip.contacts if clip.contacts is not None else refined.contacts
     f = {"seconds": refined.seconds, "clip_s": clip.seconds,
          "foot_skate_ratio": _ratio(foot_skate_cm_s(refined.joints_cm, truth_contacts, clip.fps),
@@ -156,8 +157,6 @@ def figures(clip, refined):
          "windows": len(refined.windows), "converged_windows": int(sum(w["converged"] for w in refined.windows)),
          "root_assist_fraction_of_weight": refined.assist_fraction}
     if clip.truth_cm is not None:
-        seen = np.where(clip.fresh[..., None], raw, np.nan)
-        interpolated, _ = fill_gaps(seen)
         in_gap = gaps(clip.fresh, clip.fps)
         known = np.isfinite(raw).all(-1)        # both scored on the joints the raw estimate had
         raw_mm, refined_mm = mpjpe_mm(raw, clip.truth_cm), mpjpe_mm(refined.joints_cm, clip.truth_cm, joints=known)
@@ -168,8 +167,7 @@ def figures(clip, refined):
     if clip.contacts is not None:
         s = scores(refined.contacts, clip.contacts)
         f.update({"contact_f1": s["f1"], "contact_precision": s["precision"], "contact_recall": s["recall"],
-                  "contact_f1_rule": scores(rule_contacts(fill_gaps(np.where(clip.fresh[..., None], raw, np.nan))[0],
-                                                          clip.fps), clip.contacts)["f1"]})
+                  "contact_f1_rule": scores(rule_contacts(interpolated, clip.fps), clip.contacts)["f1"]})
     return f
 
 

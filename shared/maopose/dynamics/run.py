@@ -6,13 +6,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .. import dome as dome_mod
 from ..errors import InputError
-from .character import CONTROL_HZ
-from .clips import eval_clip, eval_clips, session_clip
+from ..stack.options import default_policy
+from .clips import eval_clip, eval_clips, seconds_span, session_clip
 from .contacts import DEFAULT_MODEL, WINDOW, learned_contacts, rule_contacts, save_classifier, scores, train_classifier
 from .output import write_refined
 from .ppo import PPOArgs
-from .reference import fill_gaps
+from .reference import control_times, fill_gaps
 from .refine import figures, refine_clip, windows_of
 
 CONTACT_SCENES = ("mafia", "ultimatum", "walk", "mingle", "haggling")
@@ -28,17 +29,19 @@ def refine(source=None, scene=None, seed=2000, policy=None, cameras=5, person=No
         raise InputError("maopose refine: give a SESSION.mcap or --eval SCENE (one of them)")
     if steps < 0:
         raise InputError(f"--steps {steps}: expected a PPO budget of 0 or more control steps per window")
+    if unseen is not None:
+        seconds_span(unseen, "--unseen", "1.5:2.1")     # checked before the work, used once the clip is in
     if source is not None:
         clip = session_clip(source, person, seconds)
     else:
-        policy = policy or f"maopose={Path(__file__).resolve().parents[3] / 'models' / f'maopose-{cameras}cam.pt'}"
+        policy = policy or default_policy(cameras, dome_mod.from_spec("hd"))
         clip = eval_clip(scene, seed, seconds or "0:4", person or 0, cameras, policy)
     if unseen is not None:
         hide(clip, unseen)
     if contact_model == "learned" and not DEFAULT_MODEL.is_file():
         raise InputError(f"{DEFAULT_MODEL}: no contact classifier; run maopose train-contacts, or --contacts rule")
     args = PPOArgs(steps=steps)
-    n_windows = len(windows_of(int(round((len(clip.raw_cm) - 1) / clip.fps * CONTROL_HZ)) + 1))
+    n_windows = len(windows_of(len(control_times(len(clip.raw_cm), clip.fps))))
     updates = max(1, steps // (args.rollout * args.envs)) * args.rollout * args.envs
     with tqdm(total=n_windows * updates, unit="step", desc=f"refine person {clip.person}", disable=quiet) as bar:
         try:
@@ -53,18 +56,14 @@ def refine(source=None, scene=None, seed=2000, policy=None, cameras=5, person=No
         from ..record.session import session_dome
         meta = {"scene": clip.about.get("scene") or "", "seed": clip.about.get("seed", ""), "fps": clip.fps,
                 "dome": "hd", "world": "dome", "drones": ""}
-        write_refined(out, clip, refined, {k: v for k, v in result.items() if k != "window_report"} |
-                      {"windows": refined.windows}, meta, session_dome(meta))
+        write_refined(out, clip, refined, result, meta, session_dome(meta))
     return result
 
 
 def hide(clip, unseen):
     """The person of `clip` unseen for "A:B" seconds of it: no joint triangulated there, the last
     estimate carried through, as fusion's memory does."""
-    try:
-        a, b = (int(round(float(v) * clip.fps)) for v in str(unseen).split(":"))
-    except ValueError:
-        raise InputError(f"--unseen {unseen!r}: expected A:B in seconds into the clip, e.g. 1.5:2.1") from None
+    a, b = (int(round(v * clip.fps)) for v in seconds_span(unseen, "--unseen", "1.5:2.1"))
     if not 0 < a < b < len(clip.raw_cm):
         raise InputError(f"--unseen {unseen}: expected a span inside the clip's 0:{clip.seconds:g} s, after its "
                          "first frame and before its last")
