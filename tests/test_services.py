@@ -196,6 +196,16 @@ def test_fusion_waits_for_a_ticks_views_until_its_deadline_even_when_the_next_ti
     assert due_ticks(views, capture_ns, 3, everyone, captured_before_ns=401) == [4, 5]
 
 
+def test_fusion_sleeps_until_the_oldest_unfused_ticks_deadline_and_no_longer_than_its_idle_wait():
+    from maopose.fusion.ticks import IDLE_WAIT_S, wait_s
+    ms = 1_000_000
+    assert wait_s({}, 2, 80 * ms, now=0) == IDLE_WAIT_S                            # nothing to wait for
+    assert wait_s({3: 100 * ms, 4: 200 * ms}, 2, 80 * ms, now=150 * ms) == pytest.approx(0.030)
+    assert wait_s({3: 100 * ms, 4: 200 * ms}, 3, 80 * ms, now=150 * ms) == pytest.approx(0.1)  # 4's, capped
+    assert wait_s({3: 100 * ms}, 2, 80 * ms, now=300 * ms) == 0.0                   # overdue: fuse at once
+    assert wait_s({3: 100 * ms}, 3, 80 * ms, now=0) == IDLE_WAIT_S                  # already fused
+
+
 def metric(text, name, **labels):
     from prometheus_client.parser import text_string_to_metric_families
     total = 0.0

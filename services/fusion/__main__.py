@@ -8,7 +8,7 @@ import numpy as np
 
 from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
-from maopose.fusion.ticks import TickViews, due_ticks
+from maopose.fusion.ticks import TickViews, due_ticks, wait_s
 from maopose.fusion.views import fuse_views, known_ids, people_of
 from maopose.metrics import (MISSING_ERROR_MM, match_people, mpjpe_mm, target_mpjpe_mm, visibility_per_person,
                              visibility_reward)
@@ -43,15 +43,16 @@ def main(argv=None):
     bus.subscribe(bus.keys.pose2d(), "pose2d", lambda k, m: pending.add_view(m))
     bus.subscribe(bus.keys.truth, "truth", lambda k, m: pending.add_truth(m))
     bus.announce()
-    last_fused = -1
+    last_fused, sleep_s = -1, 0.0
+    deadline_ns = args.deadline_ms * 1e6
     estimates = {}  # fused ticks waiting for their truth: tick -> (estimate, viewpoints)
     while not stop.is_set():
         with pending.cond:
-            pending.cond.wait(0.005)
+            pending.cond.wait(sleep_s)
             with lock:
                 expected = set(range(args.cameras)) - gone
             due = [(t, pending.views.pop(t)) for t in due_ticks(pending.views, pending.capture_ns, last_fused,
-                                                                  expected, now_ns() - args.deadline_ms * 1e6)]
+                                                                  expected, now_ns() - deadline_ns)]
             for t, _ in due:
                 pending.capture_ns.pop(t, None)
             for old in [t for t in pending.views if t <= last_fused]:  # views that came after their tick was fused
@@ -63,6 +64,8 @@ def main(argv=None):
                 pending.truth.pop(old)
             for old in [t for t in estimates if t < last_fused - 10]:
                 estimates.pop(old)
+            # views that come while a tick is fused (outside the lock) wake nobody: look again at once
+            sleep_s = 0.0 if due else wait_s(pending.capture_ns, last_fused, deadline_ns, now_ns())
         for t, truth, (estimate, viewpoints, identified) in scored:
             if not identified:  # a CNN's people: scored against the truth person they match
                 estimate = match_people(estimate, *truth)

@@ -3,8 +3,10 @@ camera (and, in simulation, the truth), then waits for the next commit and the c
 drones' world the drones fly towards the committed viewpoints, each frame says where its drone was,
 and the virtual dome follows fusion's estimate of the target."""
 
+import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -33,7 +35,11 @@ class Exposures:
         self.table = None
         if bytes_per_view * world.dome.size * world.frames <= PRECOMPUTE_MAX_BYTES:
             everyone = np.arange(world.dome.size)
-            per_frame = [(*world.capture(f, everyone), *world.geometry(f, everyone)) for f in range(world.frames)]
+            # frames side by side on every core: the occlusion test's numpy work lets go of the GIL,
+            # and the first tick waits for this table (3 s of CPU for the default scene)
+            with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+                per_frame = list(pool.map(lambda f: (*world.capture(f, everyone), *world.geometry(f, everyone)),
+                                          range(world.frames)))
             self.table = [np.stack(arrays) for arrays in zip(*per_frame)]
 
     def __call__(self, frame, viewpoints):

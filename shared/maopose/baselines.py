@@ -6,7 +6,6 @@ geodesic distance (as the paper does), which lowers how far cameras move without
 """
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from .errors import InputError
 from .fusion.triangulation import Cameras, _weights, normal_matrices, solve_views, undistort
@@ -20,6 +19,8 @@ def match_identities(dome, previous, chosen):
     """Reorder `chosen` so that camera i takes the chosen viewpoint nearest (jointly) to previous[i]."""
     if previous is None:
         return np.asarray(chosen)
+    from scipy.optimize import linear_sum_assignment  # here: scipy.optimize took 0.3 s of every agent's start
+
     cost = dome.pairwise_geodesic_cm()[np.ix_(previous, chosen)]
     rows, cols = linear_sum_assignment(cost)
     out = np.empty(len(previous), dtype=int)

@@ -42,7 +42,7 @@ def mean_joint_distance(a, b, mask=None):
 def assign(cost, max_cost=np.inf):
     """(rows, cols) of the Hungarian assignment on `cost` (M, P), leaving out the pairs that cost
     more than `max_cost` or are impossible (inf)."""
-    from scipy.optimize import linear_sum_assignment  # here: only people of unknown identity need it
+    from scipy.optimize import linear_sum_assignment  # here: only people of unknown identity need it (0.4 s of a start)
 
     rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e9))
     keep = np.isfinite(cost[rows, cols]) & (cost[rows, cols] <= max_cost)

@@ -6,8 +6,8 @@ people are kept as tracks across ticks, matched by mean joint distance.
 """
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from ..metrics import assign
 from ..skeleton import J
 
 MAX_EPIPOLAR_PX = 25.0
@@ -61,12 +61,10 @@ def associate(cams, people_xy):
                         by_view[u] = epipolar_cost(cams, people_xy[u], xy_v, u, v)
                     parts.append(by_view[u][k])
                 cost[c] = np.mean(parts, axis=0)
-            rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e9))
             taken = set()
-            for r, k in zip(rows, cols):
-                if cost[r, k] <= MAX_EPIPOLAR_PX:
-                    clusters[r][v] = k
-                    taken.add(k)
+            for r, k in zip(*assign(cost, MAX_EPIPOLAR_PX)):
+                clusters[r][v] = k
+                taken.add(k)
             clusters += [{v: k} for k in range(len(xy_v)) if k not in taken]
         else:
             clusters = [{v: k} for k in range(len(xy_v))]
@@ -88,10 +86,8 @@ class Tracker:
             ok = np.isfinite(d)
             cost = np.where(ok, d, 0).sum(-1) / np.maximum(ok.sum(-1), 1)
             cost = np.where(ok.any(-1), cost, np.inf)
-            rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e9))
-            for r, c in zip(rows, cols):
-                if cost[r, c] <= MAX_TRACK_JUMP_CM:
-                    ids[r] = c
+            rows, cols = assign(cost, MAX_TRACK_JUMP_CM)
+            ids[rows] = cols
         n_tracks = len(self.last)
         new = ids < 0
         ids[new] = n_tracks + np.arange(new.sum())

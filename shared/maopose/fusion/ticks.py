@@ -35,3 +35,17 @@ def due_ticks(views, capture_ns, last_fused, expected, captured_before_ns):
             break
         due.append(t)
     return due
+
+
+# the longest fusion's loop sleeps with nothing due: how soon it sees a stop or a backbone that left
+IDLE_WAIT_S = 0.1
+
+
+def wait_s(capture_ns, last_fused, deadline_ns, now):
+    """How long fusion may sleep before a tick's deadline passes: until the oldest unfused tick's
+    capture plus the deadline (a view's arrival wakes it sooner), IDLE_WAIT_S at most. Waking only
+    then, not on a short poll, spared fusion 200 wake-ups a second."""
+    waiting = [c for t, c in capture_ns.items() if t > last_fused]
+    if not waiting:
+        return IDLE_WAIT_S
+    return min(max(0.0, (min(waiting) + deadline_ns - now) / 1e9), IDLE_WAIT_S)

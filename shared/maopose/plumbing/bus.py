@@ -112,6 +112,8 @@ class Bus:
         self._congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
 
     def put(self, key, kind, **fields):
+        # every message is made, even one no subscriber matches yet: zenoh's matching status lags
+        # the subscribers' declarations (a peer's first ticks) and a client never learns them
         self.put_raw(key, schema.encode(kind, **fields))
 
     def decode(self, key, kind, payload):
@@ -195,11 +197,14 @@ class Bus:
 
     def put_raw(self, key, payload):
         """Bytes as they are (a replayed message)."""
+        self._publisher(key).put(payload)
+
+    def _publisher(self, key):
         publisher = self._publishers.get(key)
         if publisher is None:
             publisher = self._publishers[key] = self.session.declare_publisher(  # express: no batching delay
                 key, express=True, congestion_control=self._congestion)
-        publisher.put(payload)
+        return publisher
 
     def queryable(self, key, handler, request_kind="plan_request", reply_kind="plan_reply"):
         """handler(request fields, respond) for every good request (a plan request by default);

@@ -157,52 +157,58 @@ _DTYPES = {np.dtype(d).str: np.dtype(d) for d in ("float64", "float16", "bool", 
 
 
 def _check(kind, name, spec, value, dims):
-    where = f"{kind}.{name}"
+    # the common case first and no string made unless it fails: every message on the bus passes here
+    if isinstance(spec, tuple):
+        return _check_array(kind, name, spec, value, dims)
     if spec == INT:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise BadMessage(f"{where}: expected an integer, got {type(value).__name__}")
-        return value
-    if spec == BOOL:
-        if not isinstance(value, bool):
-            raise BadMessage(f"{where}: expected a boolean, got {type(value).__name__}")
+            raise BadMessage(f"{kind}.{name}: expected an integer, got {type(value).__name__}")
         return value
     if spec == FLOAT:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise BadMessage(f"{where}: expected a finite number, got {value!r:.40}")
+            raise BadMessage(f"{kind}.{name}: expected a finite number, got {value!r:.40}")
         return float(value)
+    if spec == BOOL:
+        if not isinstance(value, bool):
+            raise BadMessage(f"{kind}.{name}: expected a boolean, got {type(value).__name__}")
+        return value
     if spec == STR:
         if not isinstance(value, str) or len(value) > 64:
-            raise BadMessage(f"{where}: expected a short string")
+            raise BadMessage(f"{kind}.{name}: expected a short string")
         return value
     if spec == BYTES:
         if not isinstance(value, bytes) or len(value) > MAX_IMAGE_BYTES:
-            raise BadMessage(f"{where}: expected bytes, at most {MAX_IMAGE_BYTES}")
+            raise BadMessage(f"{kind}.{name}: expected bytes, at most {MAX_IMAGE_BYTES}")
         return value
     if spec == INTS:
-        if not isinstance(value, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in value):
-            raise BadMessage(f"{where}: expected a list of integers")
+        if not isinstance(value, list) or not all(type(x) is int for x in value):
+            raise BadMessage(f"{kind}.{name}: expected a list of integers")
         return value
+    raise ValueError(f"{kind}.{name}: unknown spec {spec!r}")
+
+
+def _check_array(kind, name, spec, value, dims):
     _, dtypes, shape, finite = spec
     if not isinstance(value, dict) or not value.get(ARRAY_TAG):
-        raise BadMessage(f"{where}: expected an array")
+        raise BadMessage(f"{kind}.{name}: expected an array")
     try:
         dtype = _DTYPES.get(value["dtype"]) or np.dtype(value["dtype"])
         got = tuple(int(s) for s in value["shape"])
         array = np.frombuffer(value["data"], dtype=dtype).reshape(got)
     except Exception as exc:
-        raise BadMessage(f"{where}: unreadable array ({exc})") from None
+        raise BadMessage(f"{kind}.{name}: unreadable array ({exc})") from None
     if dtype not in dtypes:
-        raise BadMessage(f"{where}: dtype {dtype}, expected {' or '.join(map(str, dtypes))}")
+        raise BadMessage(f"{kind}.{name}: dtype {dtype}, expected {' or '.join(map(str, dtypes))}")
     if len(got) != len(shape):
-        raise BadMessage(f"{where}: shape {list(got)}, expected {len(shape)} dimensions {list(shape)}")
+        raise BadMessage(f"{kind}.{name}: shape {list(got)}, expected {len(shape)} dimensions {list(shape)}")
     for size, want in zip(got, shape):
         if isinstance(want, str):
             if dims.setdefault(want, size) != size:
-                raise BadMessage(f"{where}: dimension {want}={size} disagrees with {want}={dims[want]}")
+                raise BadMessage(f"{kind}.{name}: dimension {want}={size} disagrees with {want}={dims[want]}")
         elif size != want:
-            raise BadMessage(f"{where}: shape {list(got)}, expected {list(shape)}")
+            raise BadMessage(f"{kind}.{name}: shape {list(got)}, expected {list(shape)}")
     if finite and dtype.kind == "f" and not np.isfinite(array).all():
-        raise BadMessage(f"{where}: non-finite values")
+        raise BadMessage(f"{kind}.{name}: non-finite values")
     return array
 
 

@@ -16,7 +16,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import i0e
 
 from ..errors import InputError
 from .consensus import heard_c1
@@ -142,8 +141,10 @@ class CameraAgent:
         hw, state_size = dome.grid_h * dome.grid_w, self.head[0][0].shape[0]
         self.c1_rows = slice(state_size - 2 * hw - 2, state_size - hw - 2)
         self.elevation_span = weights.elevation_span
-        # log-density of a von Mises at its mode: -log(2 pi I0(kappa)), I0(k) = i0e(k) e^k
-        self.logp_mode = float(sum(-np.log(2 * np.pi) - np.log(i0e(k)) for k in self.kappa))
+        # log-density of a von Mises at its mode: -log(2 pi I0(kappa)) + kappa (numpy's I0, not
+        # scipy's i0e: scipy.special alone took 0.16 s of every agent's start; kappa stays far below
+        # I0's float64 overflow near 700)
+        self.logp_mode = float(sum(-np.log(2 * np.pi) - np.log(np.i0(k)) + k for k in self.kappa))
 
     def ingest(self, tick, feature, n_people, viewpoint, first, z=None):
         """Encode this tick's feature (C, H, W) seen from `viewpoint` (or take its encoding `z`, made

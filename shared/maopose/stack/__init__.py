@@ -184,6 +184,7 @@ def _run(options, policy, dome, learned, status, stop, on_start, notice):
         summary["policy"] = policy
         if cpu_at_first is not None:
             summary["startup_cpu_s"] = round(sum(cpu_at_first.values()), 3)
+            summary["startup_cpu_s_by_service"] = {name: round(s, 3) for name, s in sorted(cpu_at_first.items())}
             summary["first_tick_s"] = round(monitor.first_commit_at - command_started, 3)
             summary["cpu_ms_per_tick"], summary["cpu_ms_per_tick_by_service"] = \
                 cpu_per_tick(cpu_at_first, cpu_at_end, ticks_at_end - ticks_at_first)

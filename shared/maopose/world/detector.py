@@ -146,28 +146,49 @@ def _splitmix(x):
     return x ^ (x >> np.uint64(31))
 
 
-def hashed_uniform(keys, n):
-    """n uniform draws in [0, 1) per element of the broadcast integer `keys`: the same keys, the same
-    draws, in any process."""
-    h = np.uint64(0)
+def _mix(h, keys):
+    """The hash `h` with each of the broadcast integer `keys` mixed in, in turn."""
     with np.errstate(over="ignore"):
         for k in keys:
             h = _splitmix(h ^ np.asarray(k).astype(np.int64).astype(np.uint64))
+    return h
+
+
+def _uniform(h, n):
+    """n uniform draws in [0, 1) per element of the hash `h`."""
+    with np.errstate(over="ignore"):
         out = _splitmix(h[..., None] + np.arange(n, dtype=np.uint64))
     return (out >> np.uint64(11)).astype(np.float64) * 2.0 ** -53
+
+
+def hashed_uniform(keys, n):
+    """n uniform draws in [0, 1) per element of the broadcast integer `keys`: the same keys, the same
+    draws, in any process."""
+    return _uniform(_mix(np.uint64(0), keys), n)
+
+
+@lru_cache(maxsize=64)
+def _joint_hash(seed, stream, viewpoints, P, J):
+    """(V, P, J) hash of (seed, stream, viewpoint, person, joint) and each joint's grid offset
+    (V, P, J, 2): what every tick's held draws start from, the same until the cameras move (made
+    once, not every tick: it was five of a detection's seven rounds of mixing)."""
+    vp = np.asarray(viewpoints).reshape(-1, 1, 1)
+    person, joint = np.arange(P).reshape(1, P, 1), np.arange(J).reshape(1, 1, J)
+    h = np.broadcast_to(_mix(np.uint64(0), [seed, stream, vp, person, joint]), (len(viewpoints), P, J)).copy()
+    offset = _uniform(h, 2)
+    h.flags.writeable = offset.flags.writeable = False
+    return h, offset
 
 
 def _held_draws(seed, tick, viewpoints, uv_1080, hold_px, n, stream=0):
     """n uniform draws (V, P, J, n) keyed by each joint's cell of hold_px in the image, so that they
     last while the view and the pose do (hold_px 0: keyed by the tick instead, fresh each tick)."""
     V, P, J = uv_1080.shape[:3]
-    vp = np.asarray(viewpoints).reshape(V, 1, 1)
-    person, joint = np.arange(P).reshape(1, P, 1), np.arange(J).reshape(1, 1, J)
+    h, offset = _joint_hash(int(seed), int(stream), tuple(int(v) for v in np.ravel(viewpoints)), P, J)
     if hold_px <= 0:
-        return hashed_uniform([seed, stream, vp, person, joint, tick, -1], n)
-    offset = hashed_uniform([seed, stream, vp, person, joint], 2)   # each joint's grid at its own place
+        return _uniform(_mix(h, [tick, -1]), n)
     cell = np.floor(np.nan_to_num(uv_1080) / hold_px + offset).astype(np.int64)
-    return hashed_uniform([seed, stream, vp, person, joint, cell[..., 0], cell[..., 1]], n)
+    return _uniform(_mix(h, [cell[..., 0], cell[..., 1]]), n)
 
 
 def _gauss(u1, u2):
