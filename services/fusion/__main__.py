@@ -1,19 +1,11 @@
 """Fusion: the 2D people of every camera at a tick (those that arrived by the deadline, from the
-backbones alive) -> filtered 3D people, the visibility quality Q and, in simulation, MPJPE."""
+backbones alive) -> filtered 3D people, the visibility quality Q and, in simulation, MPJPE
+(fusion/stream.py)."""
 
-import threading
-import time
-
-import numpy as np
-
-from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
-from maopose.fusion.ticks import TickViews, due_ticks, wait_s
-from maopose.fusion.views import fuse_views, known_ids, people_of
-from maopose.metrics import (MISSING_ERROR_MM, match_people, mpjpe_mm, target_mpjpe_mm, visibility_per_person,
-                             visibility_reward)
+from maopose.fusion.stream import FusionService
+from maopose.plumbing.bus import Bus, run_service, stop_event
 from maopose.plumbing.node import add_fusion_args, dome_of, parser
-from maopose.plumbing.schema import joints_to_wire
 from maopose.plumbing.settings import DEFAULT_FUSION_DEADLINE_MS, env
 from maopose.world.drones import DroneConfig
 
@@ -23,90 +15,14 @@ def main(argv=None):
     p.add_argument("--deadline-ms", type=float, default=env("FUSION_DEADLINE_MS", DEFAULT_FUSION_DEADLINE_MS, float),
                    help="fuse a tick this long after its capture even if some views are missing")
     args = add_fusion_args(p).parse_args(argv)
-    dome = dome_of(args)
     target = DroneConfig.from_overrides(args.drones).target if args.world == "drones" else None
     recon = Reconstructor(FusionConfig(method=args.triangulation), args.fps)
     bus = Bus("fusion", 0, args, tx_queue=6)  # each tick: pose3d, quality, eval (and a late eval)
     stop = stop_event()
-    pending = TickViews()
-    # cameras whose backbone left (its token went): fusion stops waiting for them. Every other
-    # camera is waited for, up to the deadline: a backbone fusion has not heard of yet may be one
-    # whose token is still on its way (waiting only for announced ones fused a first tick short)
-    gone, lock = set(), threading.Lock()
-
-    def on_backbone(ident, present):
-        cams = {int(c) for c in ident.split(",") if c.isdigit()}
-        with lock:
-            (gone.difference_update if present else gone.update)(cams)
-
-    bus.watch_alive("backbone", on_backbone)
-    bus.subscribe(bus.keys.pose2d(), "pose2d", lambda k, m: pending.add_view(m))
-    bus.subscribe(bus.keys.truth, "truth", lambda k, m: pending.add_truth(m))
+    fusion = FusionService(bus, recon, dome_of(args), args.cameras, args.deadline_ms, target)
     bus.announce()
-    last_fused, sleep_s = -1, 0.0
-    deadline_ns = args.deadline_ms * 1e6
-    estimates = {}  # fused ticks waiting for their truth: tick -> (estimate, viewpoints)
-    while not stop.is_set():
-        with pending.cond:
-            pending.cond.wait(sleep_s)
-            with lock:
-                expected = set(range(args.cameras)) - gone
-            due = [(t, pending.views.pop(t)) for t in due_ticks(pending.views, pending.capture_ns, last_fused,
-                                                                  expected, now_ns() - deadline_ns)]
-            for t, _ in due:
-                pending.capture_ns.pop(t, None)
-            for old in [t for t in pending.views if t <= last_fused]:  # views that came after their tick was fused
-                bus.telemetry.late_messages.labels(key=bus.keys.pose2d()).inc(len(pending.views.pop(old)))
-                pending.capture_ns.pop(old, None)
-            # MPJPE for fused ticks whose truth is in (it may come after the views)
-            scored = [(t, pending.truth.pop(t), estimates.pop(t)) for t in list(estimates) if t in pending.truth]
-            for old in [t for t in pending.truth if t < last_fused - 10]:
-                pending.truth.pop(old)
-            for old in [t for t in estimates if t < last_fused - 10]:
-                estimates.pop(old)
-            # views that come while a tick is fused (outside the lock) wake nobody: look again at once
-            sleep_s = 0.0 if due else wait_s(pending.capture_ns, last_fused, deadline_ns, now_ns())
-        for t, truth, (estimate, viewpoints, identified) in scored:
-            if not identified:  # a CNN's people: scored against the truth person they match
-                estimate = match_people(estimate, *truth)
-            error_mm = mpjpe_mm(estimate, *truth) if truth[0].shape == estimate.shape else MISSING_ERROR_MM
-            bus.telemetry.mpjpe_mm.set(error_mm)
-            bus.put(bus.keys.eval, "eval", tick=t, mpjpe_mm=error_mm, viewpoints=[int(v) for v in viewpoints],
-                    target_mpjpe_mm=target_error_mm(target, estimate, *truth))
-        for t, views in due:
-            last_fused = t
-            try:
-                estimates[t] = (*fuse(bus, recon, dome, t, views), known_ids(views))
-            except Exception:  # a tick that cannot be fused is dropped and counted; the next is fused
-                bus.telemetry.bad_message(bus.keys.pose2d(), f"tick {t} could not be fused")
-                bus.log.exception("fusing tick %d failed", t)
+    fusion.run(stop)
     bus.close()
-
-
-def target_error_mm(target, estimate, joints, valid):
-    """The followed person's MPJPE (the drones' world), or None where there is none to give."""
-    if target is None or target >= len(joints) or joints.shape != estimate.shape:
-        return None
-    error = target_mpjpe_mm(estimate, joints, valid, target)
-    return None if np.isnan(error) else error
-
-
-def fuse(bus, recon, dome, tick, views):
-    """Triangulate and filter one tick; publish 3D poses and quality. Returns (estimate, viewpoints)."""
-    start = time.perf_counter()
-    cams, detections, viewpoints, estimate = fuse_views(recon, dome, views)
-    stage_s = time.perf_counter() - start
-    capture_ns = views[cams[0]]["capture_ns"]
-    bus.telemetry.observe_stage("fusion", stage_s)
-    published_ns = now_ns()
-    bus.put(bus.keys.pose3d, "pose3d", tick=tick, capture_ns=capture_ns, people=joints_to_wire(people_of(estimate, recon.fresh)),
-            ids=np.arange(len(estimate), dtype=np.int32), views=cams, stage_s=stage_s, published_ns=published_ns,
-            backbone_s=np.array([views[c]["stage_s"] for c in cams]))
-    bus.telemetry.end_to_end.labels(path="capture_to_pose3d").observe((published_ns - capture_ns) / 1e9)
-    fraction, _ = visibility_per_person(detections)
-    bus.put(bus.keys.quality, "quality", tick=tick, visibility=fraction.astype(float),
-            reward_q=float(visibility_reward(detections)))
-    return estimate, viewpoints
 
 
 if __name__ == "__main__":

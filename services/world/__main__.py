@@ -3,49 +3,14 @@ camera (and, in simulation, the truth), then waits for the next commit and the c
 drones' world the drones fly towards the committed viewpoints, each frame says where its drone was,
 and the virtual dome follows fusion's estimate of the target."""
 
-import os
-import threading
-import time
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 
-from maopose.plumbing.bus import Bus, now_ns, run_service, stop_event
-from maopose.skeleton import J
-from maopose.errors import InputError
-from maopose.plumbing.node import CommitClock, parser, scene_frame, world_of
-from maopose.plumbing.schema import joints_from_wire
+from maopose.plumbing.bus import Bus, run_service, stop_event
+from maopose.plumbing.node import CommitClock, parser, world_of
 from maopose.plumbing.settings import env
 from maopose.world.drones import DroneWorld
+from maopose.world.publish import Exposures, Follower, RenderedImages, capture, image_size
 from maopose.world.video import video_frames
-
-
-PRECOMPUTE_MAX_BYTES = 256 * 2**20
-
-
-class Exposures:
-    """What every viewpoint images in every frame of the scene, computed before the first tick when
-    it fits in PRECOMPUTE_MAX_BYTES (the scene is scripted, as the in-process World computes all
-    viewpoints of a tick at once; the arrays are the same): a tick's capture is then a lookup and
-    the simulation stops costing the free-running rate. Otherwise computed per tick."""
-
-    def __init__(self, world):
-        self.world = world
-        bytes_per_view = world.people.joints_cm[0].size // 3 * (2 * 8 + 8 + 1 + 1 + 16 / J)  # uv, depth, masks, geometry
-        self.table = None
-        if bytes_per_view * world.dome.size * world.frames <= PRECOMPUTE_MAX_BYTES:
-            everyone = np.arange(world.dome.size)
-            # frames side by side on every core: the occlusion test's numpy work lets go of the GIL,
-            # and the first tick waits for this table (3 s of CPU for the default scene)
-            with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
-                per_frame = list(pool.map(lambda f: (*world.capture(f, everyone), *world.geometry(f, everyone)),
-                                          range(world.frames)))
-            self.table = [np.stack(arrays) for arrays in zip(*per_frame)]
-
-    def __call__(self, frame, viewpoints):
-        if self.table is None:
-            return (*self.world.capture(frame, viewpoints), *self.world.geometry(frame, viewpoints))
-        return tuple(a[frame, viewpoints] for a in self.table)
 
 
 def main(argv=None):
@@ -83,111 +48,6 @@ def main(argv=None):
         capture(bus, world, exposures, tick, np.asarray(commit["targets"]), world.frames, images, previous)
         state.update(tick=tick, targets=[int(v) for v in commit["targets"]])
     bus.close()
-
-
-class Follower:
-    """The drones' virtual dome follows fusion's estimate of the target (its `pose3d`, people by
-    identity). Before a capture the world waits, up to `wait_s` and only while a fusion service lives,
-    for the last tick's estimate, as `maopose eval` centres each tick on the tick before; without
-    it the dome stays where the last estimate put it."""
-
-    def __init__(self, bus, world, wait_s):
-        self.world, self.wait_s = world, wait_s
-        self.cond, self.followed, self.fusions = threading.Condition(), -1, set()
-        bus.watch_alive("fusion", self._presence)
-        bus.subscribe(bus.keys.pose3d, "pose3d", lambda key, message: self.follow(message))
-
-    def _presence(self, ident, present):
-        with self.cond:
-            (self.fusions.add if present else self.fusions.discard)(ident)
-            self.cond.notify_all()
-
-    def follow(self, pose3d):
-        P = self.world.people.count
-        estimate = np.full((P, J, 3), np.nan)
-        ids = pose3d["ids"]
-        keep = (ids >= 0) & (ids < P)
-        estimate[ids[keep]] = joints_from_wire(pose3d["people"][keep])[..., :3]
-        self.world.follow(scene_frame(pose3d["tick"], self.world.frames), estimate)
-        with self.cond:
-            self.followed = max(self.followed, pose3d["tick"])
-            self.cond.notify_all()
-
-    def wait_for(self, tick, stop):
-        deadline = time.monotonic() + self.wait_s
-        with self.cond:
-            while self.followed < tick and self.fusions and not stop.is_set():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return
-                self.cond.wait(left)
-
-
-def image_size(text):
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise InputError(f"--image-size {text!r}: expected WxH in pixels, e.g. 456x256") from None
-    if not (16 <= w <= 4096 and 16 <= h <= 4096):
-        raise InputError(f"--image-size {text!r}: expected 16 to 4096 px a side")
-    return w, h
-
-
-class RenderedImages:
-    """Each camera's image drawn by the renderer."""
-
-    def __init__(self, seed, size_px, world):
-        from maopose.world.render import Renderer  # OpenCV: loaded only by a world that renders
-
-        self.renderer, self.world = Renderer(seed, size_px), world
-
-    def __call__(self, frame, vp):
-        from maopose.world.render import Camera
-
-        joints, valid = self.world.truth(frame)
-        return self.renderer.render(joints, valid, Camera.of(self.world.dome, vp, self.renderer.size_px), vp)
-
-
-def capture(bus, world, exposures, tick, viewpoints, frames, images=None, previous=None):
-    """Simulate the exposure (or read the recorded one), then stamp it: capture_ns is when the
-    frames exist, as a camera stamps an image (the capture's own cost, rendering or decoding
-    included, is the `capture` stage). `exposures` None: the drones' world, whose cameras fly
-    from `previous` (the last tick's viewpoints) towards `viewpoints` first."""
-    start = time.perf_counter()
-    frame = scene_frame(tick, frames)
-    poses, flown = [None] * len(viewpoints), None
-    if exposures is None:
-        rig, travel = world.place(frame, viewpoints, previous)
-        flown = dict(positions_cm=rig.positions, travel_cm=travel, collided=world.collided(frame, rig.positions),
-                     target=world.target, centre_cm=world.look_point(frame))
-        uv, depth, in_view, seen = world.capture(frame, viewpoints, rig)
-        elevation, facing = world.geometry(frame, viewpoints, rig)
-        poses = np.concatenate([rig.R, rig.t[..., None]], -1)
-    else:
-        uv, depth, in_view, seen, elevation, facing = exposures(frame, viewpoints)
-    joints, valid = world.truth(frame)
-    pictures = [{}] * len(viewpoints)
-    if images is not None:
-        from maopose.world.render import encode_jpeg
-
-        pictures = []
-        for vp in viewpoints:
-            image = images(frame, vp)
-            pictures.append({} if image is None else {"image": encode_jpeg(image), "image_encoding": "jpeg",
-                                                      "image_size_px": [image.shape[1], image.shape[0]]})
-    stage_s = time.perf_counter() - start
-    capture_ns = now_ns()
-    bus.telemetry.observe_stage("capture", stage_s)
-    header = dict(tick=tick, capture_ns=capture_ns, stage_s=stage_s)
-    for camera, vp in enumerate(viewpoints):  # the frames first: the commit waits for them, not for the truth
-        bus.put(bus.keys.frame(camera), "frame", **header, camera=camera, viewpoint=int(vp), seed=world.seed,
-                resolution_px=[int(x) for x in world.dome.resolution[vp]],
-                uv_px=np.where(in_view[camera, ..., None], uv[camera], 0.0), depth_cm=depth[camera],
-                in_view=in_view[camera], seen=seen[camera], valid=valid, elevation_deg=elevation[camera],
-                facing_cos=facing[camera], camera_pose=poses[camera], **pictures[camera])
-    bus.put(bus.keys.truth, "truth", **header, joints_cm=np.where(valid[..., None], joints, 0.0), valid=valid)
-    if flown is not None:
-        bus.put(bus.keys.drones, "drones", tick=tick, capture_ns=capture_ns, **flown)
 
 
 if __name__ == "__main__":

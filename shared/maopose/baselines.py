@@ -5,6 +5,8 @@ set each frame match camera identities to the previous frame with the Hungarian 
 geodesic distance (as the paper does), which lowers how far cameras move without changing the set.
 """
 
+import importlib
+
 import numpy as np
 
 from .errors import InputError
@@ -47,6 +49,8 @@ class Planner:
 
     def reset(self, world, n_cameras, rng):
         self.world, self.dome, self.n, self.rng = world, world.dome, n_cameras, rng
+        if not self.plans_in_agents:  # match_identities every tick: its scipy loaded now, not in tick 1 (0.3 s)
+            importlib.import_module("scipy.optimize")
 
     def select(self, tick, previous, reconstructor):
         raise NotImplementedError
