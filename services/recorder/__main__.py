@@ -8,18 +8,17 @@ view and the rest of the stack go on.
 """
 
 import os
-import queue
-import time
 
 from maopose.fusion.reconstruct import FusionConfig
 from maopose.plumbing.bus import Bus, run_service, stop_event
 from maopose.plumbing.node import add_fusion_args, dome_of, parser
-from maopose.plumbing.schema import BadMessage, decode
 from maopose.plumbing.settings import env
 from maopose.plumbing.telemetry import RecorderMetrics
 from maopose.record.live import LiveView
-from maopose.record.scene import STATS_SCHEMA, TOPIC_STATS, SceneDrawer, drawings, drawn_topics
+from maopose.record.recorder import Recorder
+from maopose.record.scene import STATS_SCHEMA, TOPIC_STATS, SceneDrawer, drawn_topics
 from maopose.record.session import Recording, session_metadata, session_path
+
 
 def main(argv=None):
     p = add_fusion_args(parser(__doc__))
@@ -47,54 +46,11 @@ def main(argv=None):
                     [(TOPIC_STATS, STATS_SCHEMA)]) if args.live else None
     if live:
         bus.log.info("live Foxglove view on ws://%s:%d", args.live_host, live.port)
-    pending = queue.Queue(maxsize=args.queue_limit)
-
-    drops = 0
-
-    def on_sample(key, payload, received_ns):
-        nonlocal drops
-        try:
-            pending.put_nowait((key, payload, received_ns))
-        except queue.Full:
-            metrics.dropped.inc()
-            drops += 1
-            if drops % 1000 == 1:  # the first drop, then one line per thousand
-                bus.log.error("writing cannot keep up: %d messages dropped so far", drops)
-
-    bus.subscribe_raw(f"{args.prefix}/**", on_sample, capacity=4096)
+    recorder = Recorder(bus, session, drawer, metrics, live, args.queue_limit)
+    bus.subscribe_raw(f"{args.prefix}/**", recorder.on_sample, capacity=4096)
     bus.announce()
     bus.log.info("recording %s to %s", f"{args.prefix}/**", session.writer.path if session.writer else "(no file)")
-
-    def record(key, payload, log_ns):
-        start = time.perf_counter()
-        kind = bus.keys.kind_of(key)
-        session.write(lambda w: w.raw(key, kind, payload, log_ns))
-        try:
-            message = decode(kind, payload) if kind else None
-        except BadMessage as exc:
-            bus.telemetry.bad_message(key, str(exc))  # kept in the file as it came, not drawn
-            message = None
-        if message is not None:
-            metrics.recorded.labels(kind=kind).inc()
-        if message is not None and (session.writer or live):
-            for topic, drawn in drawings(drawer, kind, message):
-                if isinstance(drawn, dict):
-                    session.write(lambda w: w.json(topic, STATS_SCHEMA, drawn, log_ns))
-                    if live:
-                        live.log_json(topic, STATS_SCHEMA, drawn, log_ns)
-                else:
-                    session.write(lambda w: w.drawn(topic, drawn, log_ns))
-                    if live:
-                        live.log(topic, drawn, log_ns)
-        bus.telemetry.observe_stage("record", time.perf_counter() - start)
-
-    while not stop.is_set():
-        try:
-            record(*pending.get(timeout=0.1))
-        except queue.Empty:
-            pass
-    while not pending.empty():  # what came before the stop is still written
-        record(*pending.get_nowait())
+    recorder.run(stop)
     session.close()
     if live:
         live.close()

@@ -1,10 +1,15 @@
 """Consensus across processes, the agents' half: one agent's state between its feature (read on
 the bus's reader thread) and the coordinator's plan query (on zenoh's query thread). A query that
 comes before its tick's feature is answered when the feature is in; once agent i has answered,
-agent i+1 plans ahead for the plans so far (the coordinator's half: policy/consensus_bus.py)."""
+agent i+1 plans ahead for the plans so far (the coordinator's half: policy/consensus_bus.py). An
+agent process (AgentProcess) serves one or several agents, their features encoded together."""
 
 import threading
 import time
+
+import numpy as np
+
+from .camera_agent import Encoder
 
 
 class AgentService:
@@ -109,3 +114,54 @@ class AgentService:
                 if self.pending:
                     self.pending[1](f"agent {self.id}: superseded by the query of tick {tick}")
                 self.pending = (request, respond, time.perf_counter())
+
+
+class AgentProcess:
+    """The agents one process serves, wired for Consensus: each its AgentService, each told when the
+    agent before it answered (directly in this process, by a `planned` message across processes),
+    and a tick's features encoded together for all of them."""
+
+    def __init__(self, bus, agents, feature_shape, dome, cameras):
+        self.agents = agents
+        self.services = {bus.keys.feature(i): AgentService(bus, agent, feature_shape, dome)
+                         for i, agent in agents.items()}
+        by_id = {service.id: service for service in self.services.values()}
+        for service in self.services.values():
+            service.next = by_id.get(service.id + 1)
+            if service.next is None and service.id + 1 < cameras:
+                service.tell_next = lambda tick, plans, i=service.id: bus.put(bus.keys.planned(i), "planned",
+                                                                              tick=tick, earlier=plans)
+            if service.id > 0 and service.id - 1 not in by_id:
+                bus.subscribe(bus.keys.planned(service.id - 1), "planned", service.on_planned)
+        ids = tuple(agents)
+        self.encoders = {ids: Encoder([agents[i].weights for i in ids])}  # by the agents a tick's features are for
+        warm_up(self.encoders[ids], list(agents.values()), feature_shape)
+
+    def on_features(self, items):
+        """A tick's features [(key, fields)], encoded together, then each agent's own work."""
+        fit = [(self.services[key], m) for key, m in items if self.services[key].fits(key, m)]
+        if not fit:
+            return
+        these = tuple(service.id for service, _ in fit)
+        if these not in self.encoders:
+            self.encoders[these] = Encoder([self.agents[i].weights for i in these])
+        start = time.perf_counter()
+        z = self.encoders[these](np.stack([m["feature"] for _, m in fit]))
+        encoded_s = time.perf_counter() - start
+        for (service, m), z_i in zip(fit, z):
+            service.on_feature(m, z_i, encoded_s)
+
+    def serve(self, bus):
+        """Answer each agent's plan queries and say it is there."""
+        for service in self.services.values():
+            bus.queryable(bus.keys.plan(service.id), service.on_plan)
+            bus.announce(ident=service.id)
+
+
+def warm_up(encoder, agents, feature_shape):
+    """First passes are slow (allocation, kernel choice): pay for them before joining."""
+    zeros = np.zeros(feature_shape, np.float16)
+    for _ in range(3):
+        for agent, z in zip(agents, encoder(np.stack([zeros] * len(agents)))):
+            agent.ingest(-1, zeros, 0, 0, first=True, z=z)
+            agent.plan(agent.heard([]))
