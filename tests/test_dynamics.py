@@ -145,6 +145,7 @@ def _refine(*argv):
                           timeout=600)
 
 
+@pytest.mark.slow  # the whole refine: IK, physics and a session written, in a process of its own
 def test_refine_a_session_writes_the_refined_skeleton_beside_the_raw_one(tmp_path):
     _session(tmp_path / "s.mcap")
     out = tmp_path / "refined.mcap"
@@ -166,7 +167,8 @@ def test_refine_a_session_writes_the_refined_skeleton_beside_the_raw_one(tmp_pat
     assert topics["/refined/figures"] == 1
 
 
-def test_refine_bad_input_says_what_in_one_line(tmp_path):
+def test_refine_bad_input_says_what_in_one_line(tmp_path, capsys):
+    from maopose import cli
     _session(tmp_path / "s.mcap")
     empty = tmp_path / "empty.mcap"
     writer = SessionWriter(empty, {"scene": "mafia", "fps": 10.0, "prefix": "maopose"})
@@ -178,11 +180,10 @@ def test_refine_bad_input_says_what_in_one_line(tmp_path):
              ((str(tmp_path / "s.mcap"), "--seconds", "soon"), "expected A:B"),
              ((str(tmp_path / "nothing.mcap"),), "no such file"),
              ((), "give a SESSION.mcap or --eval SCENE")]
-    for argv, said in cases:
-        run = _refine(*argv, "--quiet")
-        assert run.returncode == 2, (argv, run.stderr)
-        lines = run.stderr.strip().splitlines()
-        assert len(lines) == 1 and said in lines[0], (argv, run.stderr)
+    for argv, said in cases:  # in this process: seven interpreters and imports took 20 s
+        assert cli.main(["refine", *argv, "--quiet"]) == 2, argv
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and said in lines[0], (argv, lines)
 
 
 def test_the_shipped_contact_classifier_beats_the_rule_on_a_held_out_run():
