@@ -60,7 +60,7 @@ def test_every_service_killed_is_restarted_the_gap_is_shown_and_counted_and_all_
         # a restarted service is often back within the second after which the status line calls it
         # down: shown from 0.4 s here, so that every gap a restart leaves is seen
         monitor.outages.stale_s = 0.4
-        threading.Thread(target=kill_each, args=(stack, monitor, events, done), daemon=True).start()
+        threading.Thread(target=kill_each, args=(stack, monitor, events, done, {"fusion": 1.5}), daemon=True).start()
 
         def watch():
             while not done.is_set():
@@ -91,15 +91,24 @@ def test_every_service_killed_is_restarted_the_gap_is_shown_and_counted_and_all_
         assert f'maopose_service_restarts_total{{service="{name}"}} 1.0' in page
 
     # the gap was shown while it lasted ...
+    # the gap was shown while it lasted (fusion's, held down 1.5 s; the others are back within about
+    # the 0.4 s after which one is called down) ...
     assert any("fusion down" in line and "MPJPE stale" in line for line in lines), lines
-    assert any("agent 2 down" in line for line in lines)
-    # ... and counted after, each as its own producer's outage only (not fusion's as the cameras')
+    # ... and counted after, each as its own producer's outage only: not fusion's as the cameras',
+    # nor the world's or the coordinator's as the agents'
     outages = summary["outages"]
-    assert {"fusion", "agent 2"} <= set(outages) and not any(o["open"] for o in outages.values())
-    assert outages["fusion"]["count"] == 1 and not {"backbone 0", "backbone 2"} & set(outages), outages
+    assert outages["fusion"]["count"] == 1 and not any(o["open"] for o in outages.values()), outages
+    bystanders = {f"{kind} {i}" for kind in ("agent", "backbone") for i in (0, 3, 4)}
+    assert not bystanders & set(outages), outages
     line = summary_line(summary)
     assert "fusion down 1x" in line and "fusion restarted 1x" in line and "recorder restarted 1x" in line
     assert f"over {summary['mpjpe_ticks']} of {summary['ticks']} ticks" in line
+
+    # a burst of bad messages on every key: each counted, no tick lost, no deadline missed
+    garbage = events["garbage"]
+    during = sorted(t for t, c in monitor.commits.items() if garbage["started_at"] <= c["received_at"] <= garbage["ended_at"])
+    assert len(during) >= 40 and summary["bad_messages"] >= garbage["sent"] > 3000, (during, garbage)
+    assert cost_of("garbage", during, monitor, set())[::2] == (0, 0)
 
     # the rest of the stack lost no tick to any of them
     for name in VICTIMS:
@@ -113,6 +122,23 @@ def test_every_service_killed_is_restarted_the_gap_is_shown_and_counted_and_all_
     assert len(Session(first).read_all()[0]) > 100
     messages, error = Session(second).read_all()
     assert error is None and len(messages) > 100
+
+
+def test_a_quiet_span_that_an_upstream_producer_caused_is_that_ones_outage():
+    from maopose.monitor import UPSTREAM, Outages, down_text
+    outages = Outages(stale_s=0.5)
+    for t in (0.0, 0.1):  # everyone producing
+        outages.seen("world", t, UPSTREAM["world"])
+        outages.seen("agent 0", t, UPSTREAM["agent"])
+    assert down_text(outages.down(2.9)) == "world down 2.8 s"   # the agent is quiet because of it
+    outages.seen("world", 3.0, UPSTREAM["world"])      # the world was down 2.9 s ...
+    assert outages.down(3.05) == {}                    # the agent, not yet planned again, catches up
+    outages.seen("agent 0", 3.1, UPSTREAM["agent"])    # ... so the agent had nothing to plan for
+    for t in (3.4, 3.8, 4.2, 4.6, 5.0):
+        outages.seen("world", t, UPSTREAM["world"])
+    outages.seen("agent 0", 5.0, UPSTREAM["agent"])    # but this quiet span, the world up, is its own
+    assert set(outages.summary(5.0)) == {"world", "agent 0"}
+    assert outages.summary(5.0)["agent 0"]["count"] == 1 and outages.summary(5.0)["world"]["count"] == 1
 
 
 def test_a_service_that_dies_at_every_start_stops_the_run_in_one_line_naming_it():

@@ -22,10 +22,13 @@ def main(argv=None):
     p.add_argument("--follow-wait-ms", type=float, default=env("FOLLOW_WAIT_MS", 50.0, float),
                    help="the drones' world: how long a capture may wait for the last tick's estimate of the target "
                         "(env MAOPOSE_FOLLOW_WAIT_MS)")
+    p.add_argument("--exposures-cache", default=None, metavar="FILE",
+                   help="keep the table of exposures in FILE and read it from there at a restart (the same run's "
+                        "world only: maopose up passes one in its log folder)")
     args = p.parse_args(argv)
     world = world_of(args)
     drones = isinstance(world, DroneWorld)
-    exposures = None if drones else Exposures(world)   # the drones' cameras are wherever they flew
+    exposures = None if drones else Exposures(world, args.exposures_cache)   # the drones' cameras are wherever they flew
     # recorded cameras: each frame's image is its camera's video frame; else rendered, if asked for
     images = video_frames(args.scene, world.dome, args.fps)
     if images is None and args.images != "none":

@@ -1,6 +1,7 @@
 """Benchmarks (`maopose bench ...`): fusion against OpenCV, the training environment, the policy and
 Consensus in process, the bare zenoh round trips under a Consensus round, and the whole distributed
-pipeline on loopback zenoh."""
+pipeline on loopback zenoh. Each benchmark imports what it runs inside its function: PyTorch,
+MuJoCo or the stack are loaded only by the benchmarks that use them."""
 
 import os
 import platform

@@ -1,10 +1,15 @@
-"""The `maopose` command."""
+"""The `maopose` command.
+
+Each command imports what it runs inside its own function: `maopose --help` and `maopose up` would
+otherwise load PyTorch, scipy, OpenCV and MuJoCo (several seconds of CPU) for commands they do not
+run."""
 
 import argparse
 import contextlib
 import json
 import os
 import sys
+from dataclasses import MISSING, fields
 from pathlib import Path
 
 from .errors import InputError, ServiceFailed, check_writable
@@ -68,8 +73,6 @@ def _cmd_eval(args):
 
 
 def _cmd_train(args):
-    from dataclasses import fields
-
     from .train import actor, reinforce
     from .train.args import Args, command_line
 
@@ -88,8 +91,6 @@ def _cmd_train(args):
 def _add_dataclass_args(p, cls, out_help=None):
     """A flag per field of an arguments dataclass, its docstring the help (as `train` and
     `train-backbone` take them)."""
-    from dataclasses import fields
-
     from .train.args import field_help
 
     helps = field_help(cls)
@@ -104,8 +105,6 @@ def _add_dataclass_args(p, cls, out_help=None):
 
 
 def _cmd_train_backbone(args):
-    from dataclasses import fields
-
     from .train import backbone
     from .train.args import BackboneArgs, command_line
 
@@ -214,8 +213,6 @@ def _cmd_report(args):
 
 def stack_options(args):
     """The StackOptions of `maopose up`'s (and `maopose bench`'s) flags."""
-    from dataclasses import fields
-
     from .stack import StackOptions
     from .world.detector import DetectorConfig
 
@@ -318,8 +315,6 @@ def _cmd_up(args):
 def _add_stack_args(p):
     """`maopose up`'s and `maopose bench`'s flags: the scene's, then one per StackOptions field, its
     docstring the help."""
-    from dataclasses import MISSING, fields
-
     from .stack import CHOICES, StackOptions
     from .train.args import field_help
 

@@ -28,21 +28,30 @@ class Outages:
         self.last = {}    # name -> monotonic time of its last output
         self.spans = {}   # name -> lengths (s) of its closed outages
         self.recovered_at = {}  # name -> when its last outage ended
+        self.upstream = {}      # name -> the producers its output waits for
 
-    def seen(self, name, now, upstream=None):
-        """`name` produced something at `now`. `upstream`: the producer whose output `name` is seen
-        through (a camera's backbone in fusion's 3D poses); a quiet span of `name` that began before
-        upstream came back from one of its own is upstream's outage, not name's."""
+    def seen(self, name, now, upstream=()):
+        """`name` produced something at `now`. `upstream`: the producers whose output `name` waits
+        for or is seen through (a camera's backbone in fusion's 3D poses); a quiet span of `name`
+        that began before one of them came back from one of its own is that one's outage, not name's."""
         last = self.last.get(name)
+        self.upstream[name] = upstream
         if last is not None and now - last > self.stale_s:
-            if upstream is None or last >= self.recovered_at.get(upstream, float("-inf")):
+            if not self._because_of_upstream(name, last, quiet=()):
                 self.spans.setdefault(name, []).append(now - last)
             self.recovered_at[name] = now
         self.last[name] = now
 
+    def _because_of_upstream(self, name, last, quiet):
+        """Whether name, quiet since `last`, is so because an upstream producer is quiet too (in
+        `quiet`) or came back after `last` (name is catching up)."""
+        return any(u in quiet or last < self.recovered_at.get(u, float("-inf")) for u in self.upstream.get(name, ()))
+
     def down(self, now):
-        """{name: seconds since its last output} for every producer quiet longer than stale_s."""
-        return {name: now - last for name, last in self.last.items() if now - last > self.stale_s}
+        """{name: seconds since its last output} for every producer quiet longer than stale_s on its
+        own account: not one quiet because of an upstream one."""
+        quiet = {name: now - last for name, last in self.last.items() if now - last > self.stale_s}
+        return {name: s for name, s in quiet.items() if not self._because_of_upstream(name, self.last[name], quiet)}
 
     def summary(self, now):
         """{name: {"count", "total_s", "longest_s", "open"}} for every producer that went quiet (an
@@ -60,18 +69,13 @@ class Outages:
 
 # what each producer's output waits for: the world captures on a commit, fusion fuses the world's
 # frames, a camera's backbone is seen in fusion's 3D poses and an agent in the commits
-UPSTREAM = {"world": "coordinator", "fusion": "world", "backbone": "fusion", "agent": "coordinator"}
+UPSTREAM = {"world": ("coordinator",), "fusion": ("world",), "backbone": ("fusion",),
+            "agent": ("coordinator", "world")}   # an agent plans when asked, for the frames the world captured
 
 
 def down_text(down):
-    """'fusion down 3.2 s, backbone 1 down 1.4 s' from Outages.down(), leaving out a producer whose
-    upstream is down too (it is quiet because of that one)."""
-    parts = []
-    for name, seconds in sorted(down.items(), key=lambda item: -item[1]):
-        if UPSTREAM.get(name.split(" ")[0]) in down:
-            continue
-        parts.append(f"{name} down {seconds:.1f} s")
-    return ", ".join(parts)
+    """'fusion down 3.2 s, backbone 1 down 1.4 s' from Outages.down(), the longest first."""
+    return ", ".join(f"{name} down {seconds:.1f} s" for name, seconds in sorted(down.items(), key=lambda item: -item[1]))
 
 
 class Monitor:
@@ -216,7 +220,7 @@ class Monitor:
             target = [self.target_evals[t] for t in sorted(self.target_evals)[-50:]]
             fallbacks = sum(len(c["fallbacks"]) for c in self.commits.values())
             misses = sum(bool(c["deadline_missed"]) for c in self.commits.values())
-            up = len(self.joined)
+            up = sum(service != "recorder" for service, _ in self.joined)  # the recorder is not waited for
         if not commits:  # the start takes seconds on few cores (13 processes importing their libraries)
             ready = f": {up} of {self.expected_tokens} ready (world, fusion, each camera's backbone and agent)" \
                 if self.expected_tokens else ""

@@ -5,6 +5,10 @@ world, backbones and agents (for a learned policy; one process per camera unless
 --cameras-per-backbone / --agents-per-process say more), coordinator and fusion run as
 `python -m services.<name>` children, connected to it as peers (or clients). Each serves its
 Prometheus metrics on its own port.
+
+Every `maopose` command's parser imports this package (`up`'s and `bench`'s flags come from
+StackOptions), so what a run needs (zenoh, the planners, the in-process evaluation) is imported
+inside the functions that run it.
 """
 
 import json

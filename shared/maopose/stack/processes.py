@@ -155,8 +155,9 @@ class Stack:
                            + (["--backbone", o.backend, "--tta", o.tta] + threads if o.onboard_backbone else []))
         # the drones' world waits for fusion's estimate of the last tick as long as fusion may take
         follow = ["--follow-wait-ms", str(o.fusion_deadline_ms + 20)] if o.world == "drones" and not o.rate else []
+        # a restarted world reads its table of exposures from the run's folder, not computing it again
         self.spawn("world", "world", scene + (["--images", "jpeg"] if o.images or needs_images(o.backend) else [])
-                   + follow)
+                   + follow + ["--exposures-cache", str(self.log_dir / "exposures.npz")])
         ticks = ["--ticks", str(o.frames)] if o.frames else []
         self.spawn("coordinator", "coordinator", scene + ticks + [
             "--policy", self.policy, "--rate", str(o.rate), "--ready-deadline-ms", str(o.ready_deadline_ms),

@@ -23,13 +23,17 @@ class Exposures:
     """What every viewpoint images in every frame of the scene, computed before the first tick when
     it fits in PRECOMPUTE_MAX_BYTES (the scene is scripted, as the in-process World computes all
     viewpoints of a tick at once; the arrays are the same): a tick's capture is then a lookup and
-    the simulation stops costing the free-running rate. Otherwise computed per tick."""
+    the simulation stops costing the free-running rate. Otherwise computed per tick. `cache`: a file
+    the table is written to, and read from by a restarted world of the same run (seconds sooner)."""
 
-    def __init__(self, world):
+    def __init__(self, world, cache=None):
         self.world = world
         bytes_per_view = world.people.joints_cm[0].size // 3 * (2 * 8 + 8 + 1 + 1 + 16 / J)  # uv, depth, masks, geometry
         self.table = None
-        if bytes_per_view * world.dome.size * world.frames <= PRECOMPUTE_MAX_BYTES:
+        if bytes_per_view * world.dome.size * world.frames > PRECOMPUTE_MAX_BYTES:
+            return
+        self.table = self._read(cache)
+        if self.table is None:
             everyone = np.arange(world.dome.size)
             # frames side by side on every core: the occlusion test's numpy work lets go of the GIL,
             # and the first tick waits for this table (3 s of CPU for the default scene)
@@ -37,6 +41,19 @@ class Exposures:
                 per_frame = list(pool.map(lambda f: (*world.capture(f, everyone), *world.geometry(f, everyone)),
                                           range(world.frames)))
             self.table = [np.stack(arrays) for arrays in zip(*per_frame)]
+            if cache:
+                partial = f"{cache}.{os.getpid()}.npz"
+                np.savez(partial, *self.table)
+                os.replace(partial, cache)   # a world killed while writing leaves no half table
+
+    def _read(self, cache):
+        """The table in `cache` if it is this world's (its frames, viewpoints and people), else None."""
+        if not cache or not os.path.isfile(cache):
+            return None
+        with np.load(cache) as saved:
+            table = [saved[name] for name in saved.files]
+        people = self.world.people.joints_cm.shape[1]
+        return table if table[0].shape[:3] == (self.world.frames, self.world.dome.size, people) else None
 
     def __call__(self, frame, viewpoints):
         if self.table is None:
