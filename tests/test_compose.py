@@ -172,12 +172,36 @@ def stop_all(procs):
     return killed
 
 
+# compose's router as a process of its own (zenoh-python, as the eclipse/zenoh image runs zenohd):
+# its config file, listening on the endpoint given
+ROUTER_PROCESS = """
+import signal, sys, zenoh
+config = zenoh.Config.from_file(sys.argv[1])
+config.insert_json5("listen/endpoints", '["' + sys.argv[2] + '"]')
+session = zenoh.open(config)
+signal.sigwait({signal.SIGTERM})
+"""
+
+
+def start_router(endpoint, logs):
+    with open(logs / "router.log", "ab") as log:
+        return subprocess.Popen([sys.executable, "-c", ROUTER_PROCESS, str(ROOT / "deploy/zenoh/router.json5"),
+                                 endpoint], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+
 @contextmanager
-def local_stack(compose, names, logs, ticks=40):
-    """The services `names` of `compose` as local processes on one loopback router. Yields once
+def local_stack(compose, names, logs, ticks=40, router_process=False):
+    """The services `names` of `compose` as local processes on one loopback router (in this process,
+    or with `router_process` one of its own, "router_proc", that a test may kill). Yields once
     `ticks` commits came."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = zenoh.open(zenoh_config("router", listen=endpoint))
+    if router_process:
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # the router's sigwait inherits it
+        router_proc = start_router(endpoint, logs)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+        router = zenoh.open(zenoh_config("peer", connect=endpoint))   # a peer, as the services are
+    else:
+        router_proc, router = None, zenoh.open(zenoh_config("router", listen=endpoint))
     commits = []
     sub = router.declare_subscriber("maopose/commit", lambda s: commits.append(time.monotonic()))
     ports, procs = {}, {}
@@ -186,13 +210,17 @@ def local_stack(compose, names, logs, ticks=40):
         live = {"MAOPOSE_LIVE_HOST": "127.0.0.1", "MAOPOSE_LIVE_PORT": str(free_port(taken=set(ports.values())))}
         procs[name] = start_service(compose, name, {"MAOPOSE_ROUTER": endpoint}, logs,
                                     MAOPOSE_METRICS_PORT=str(ports[name]), **(live if name == "recorder" else {}))
+    stack = {"ports": ports, "procs": procs, "commits": commits, "logs": logs, "router": router,
+             "endpoint": endpoint, "router_proc": router_proc}
     try:
         wait_for(commits, ticks, procs, logs)
-        yield {"ports": ports, "procs": procs, "commits": commits, "logs": logs, "router": router}
+        yield stack
     finally:
         killed = stop_all(procs)
         sub.undeclare()
         router.close()
+        if stack["router_proc"]:
+            stop_all({"router": stack["router_proc"]})
     assert not killed, f"{killed} did not end within 15 s of SIGTERM (logs in {logs})"
 
 
@@ -546,6 +574,42 @@ def test_the_tls_configs_carry_the_bus_between_two_hosts_routers_and_keep_strang
     finally:
         for session in (on_a, on_b, router_b, router_a):
             session.close()
+
+
+def test_a_router_killed_and_restarted_is_rejoined_by_every_service_by_itself(tmp_path):
+    """compose's router SIGKILLed mid-run and started again 1 s later (its restart policy): the
+    ticks go on, every service's link to it comes back without a restart, and the new router sees
+    every service's liveliness token. The time to that is printed (with -s)."""
+    with local_stack(COMPOSE, active_services(COMPOSE, ["recording"]), tmp_path, router_process=True) as stack:
+        tokens = {str(r.ok.key_expr) for r in stack["router"].liveliness().get("maopose/alive/**", timeout=5)
+                  if r.ok is not None}
+        assert len(tokens) >= 12, tokens   # world, fusion, the recorder, every camera's backbone and agent
+        stack["router_proc"].kill()
+        stack["router_proc"].wait()
+        killed_at = time.monotonic()
+        time.sleep(1.0)
+        stack["router_proc"] = start_router(stack["endpoint"], tmp_path)
+        restarted_at = time.monotonic()
+        # a client of the new router only sees the tokens of the sessions linked to it
+        seen, back_at = set(), None
+        while time.monotonic() - restarted_at < 30:
+            try:
+                with zenoh.open(zenoh_config("client", connect=stack["endpoint"])) as client:
+                    seen = {str(r.ok.key_expr) for r in client.liveliness().get("maopose/alive/**", timeout=1)
+                            if r.ok is not None}
+            except zenoh.ZError:  # the router not listening yet
+                seen = set()
+            if tokens <= seen:
+                back_at = time.monotonic()
+                break
+            time.sleep(0.1)
+        assert back_at is not None, f"not back on the new router: {sorted(tokens - seen)} (logs in {tmp_path})"
+        count = len(stack["commits"])
+        wait_for(stack["commits"], count + 20, stack["procs"], tmp_path)   # and the run goes on
+        assert all(p.poll() is None for p in stack["procs"].values())   # nothing restarted by hand
+        during = [t for t in stack["commits"] if killed_at < t < restarted_at]
+        print(f"router down {restarted_at - killed_at:.2f} s: {len(during)} commits seen meanwhile; every service "
+              f"back on the new router {back_at - restarted_at:.2f} s after its start")
 
 
 @pytest.fixture(scope="module")

@@ -3,6 +3,7 @@ stage has gone quiet (a service that produced nothing for longer than a tick or 
 
 import threading
 import time
+from array import array
 
 import numpy as np
 
@@ -11,6 +12,8 @@ from .timing import commit_timing, percentiles_ms
 
 # the stages timed as messages come; the Consensus round is read from the commits (commit_timing)
 STAGES = ("capture", "backbone", "agent_encode", "agent_plan", "fusion")
+# what is kept of each commit for the run's summary (a run of hours keeps one a tick)
+COMMIT_KEPT = ("tick", "targets", "fallbacks", "deadline_missed", "capture_ns", "commit_ns", "consensus_s")
 
 
 def stale_after_s(rate_hz):
@@ -90,7 +93,7 @@ class Monitor:
         self.commits, self.evals, self.pose3d = {}, {}, {}
         self.target_evals, self.flown = {}, {}   # the drones' world: the target's MPJPE, each tick's flight
         self.views = {}      # tick -> the cameras its 3D pose was fused from
-        self.stage_s = {s: [] for s in STAGES}
+        self.stage_s = {s: array("d") for s in STAGES}   # 8 bytes a figure, not a Python float's 32
         self.first_tick_at = None   # when the first frame's truth came
         self.first_commit_at = None  # when the first tick's commit came
         self.joined = {}     # (service, id) -> monotonic times its liveliness token appeared
@@ -132,9 +135,9 @@ class Monitor:
             self.outages.seen("world", now, upstream=UPSTREAM["world"])
 
     def _on_commit(self, key, m):
-        now = m["received_at"] = time.monotonic()
+        now = time.monotonic()
         with self.lock:
-            self.commits[m["tick"]] = m
+            self.commits[m["tick"]] = {**{k: m[k] for k in COMMIT_KEPT}, "received_at": now}
             if m["tick"] >= 0 and self.first_commit_at is None:
                 self.first_commit_at = now
             if m["tick"] >= 0:

@@ -72,6 +72,10 @@ def zenoh_config(mode="peer", connect="", listen="", path=None, tx_queue=None, s
         config.insert_json5("listen/endpoints", json.dumps(listen))
     if connect or listen:  # explicit endpoints: multicast scouting would only find strangers
         config.insert_json5("scouting/multicast/enabled", "false")
+    if connect and not path:
+        # a lost router is redialled after a quarter second, then at least every second (zenoh's
+        # default backs off to 4 s): a restarted router has every service back within about a second
+        config.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000}))
     # small payloads: shared memory gave worse tails here
     config.insert_json5("transport/shared_memory/enabled", "false")
     if tx_queue:

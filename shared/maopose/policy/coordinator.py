@@ -93,7 +93,8 @@ class Coordinator:
                                timing.plan_deadline_ms)
             targets, plan_s, encode_s, fallbacks = result.targets, result.plan_s, result.encode_s, result.fallbacks
             start += result.waited_s  # the round's own time: not the agents' waits for their features
-            return targets, result.capture_ns or self.captured.capture_time(tick), plan_s, encode_s, fallbacks, start
+            captured_ns = self.captured.capture_time(tick)  # asked every tick: it forgets the older ones
+            return targets, result.capture_ns or captured_ns, plan_s, encode_s, fallbacks, start
         _, capture_ns = self.captured.wait(tick, lambda: self.live("backbone") & set(range(N)),
                                            time.monotonic() + (features_due_ns - now_ns()) / 1e9, stop)
         start = time.perf_counter()
