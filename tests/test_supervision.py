@@ -5,6 +5,7 @@ and nothing of the stack listens outside loopback."""
 import ipaddress
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -139,6 +140,39 @@ def test_a_quiet_span_that_an_upstream_producer_caused_is_that_ones_outage():
     outages.seen("agent 0", 5.0, UPSTREAM["agent"])    # but this quiet span, the world up, is its own
     assert set(outages.summary(5.0)) == {"world", "agent 0"}
     assert outages.summary(5.0)["agent 0"]["count"] == 1 and outages.summary(5.0)["world"]["count"] == 1
+
+
+def children(pid):
+    """The processes whose parent is `pid`, from /proc."""
+    found = []
+    for entry in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                # the field after the command's closing parenthesis: state, then the parent's pid
+                if entry.isdigit() and int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                    found.append(int(entry))
+        except (OSError, IndexError, ValueError):
+            continue
+    return found
+
+
+def test_a_maopose_up_killed_with_sigkill_leaves_no_service_running():
+    up = subprocess.Popen([sys.executable, "-m", "maopose.cli", "up", "--seconds", "60", "--quiet"], cwd=ROOT,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while len(children(up.pid)) < 4 and time.monotonic() < deadline:   # world, coordinator, fusion, agents
+        time.sleep(0.2)
+    services = children(up.pid)
+    assert len(services) >= 4, services
+    up.kill()
+    up.wait()
+    deadline = time.monotonic() + 30
+    while any(os.path.exists(f"/proc/{pid}") for pid in services) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [pid for pid in services if os.path.exists(f"/proc/{pid}")]
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"{len(left)} services ran on after maopose up was killed"
 
 
 def test_a_service_that_dies_at_every_start_stops_the_run_in_one_line_naming_it():

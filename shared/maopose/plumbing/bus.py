@@ -285,11 +285,23 @@ class StopEvent(threading.Event):
 
 
 def stop_event():
-    """A StopEvent: a service's main loop runs until SIGINT or SIGTERM sets it."""
+    """A StopEvent: a service's main loop runs until SIGINT or SIGTERM sets it, or, started by
+    `maopose up` (MAOPOSE_PARENT_PID), until that process is gone."""
     stop = StopEvent()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    parent = env("PARENT_PID", None, int)
+    if parent:
+        threading.Thread(target=_stop_when_orphaned, args=(parent, stop), daemon=True).start()
     return stop
+
+
+def _stop_when_orphaned(parent_pid, stop):
+    # a `maopose up` killed with SIGKILL cannot stop its services: each sees itself handed to
+    # another parent and stops as at SIGTERM, rather than run on alone
+    while not stop.wait(0.5):
+        if os.getppid() != parent_pid:
+            stop.set()
 
 
 def run_service(main):

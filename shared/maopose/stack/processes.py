@@ -114,7 +114,7 @@ class Stack:
 
     def start(self, name):
         log = open(self.log_dir / f"{name}.log", "ab")
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "MAOPOSE_PARENT_PID": str(os.getpid())}  # ends with us
         self.held.discard(name)
         self.started_at[name] = time.monotonic()
         self.procs[name] = subprocess.Popen(self.commands[name], stdout=log, stderr=subprocess.STDOUT, env=env,
