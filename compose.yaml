@@ -4,6 +4,7 @@
 #   docker compose --profile monitoring up                     + Prometheus :9090 and Grafana :3000
 #   docker compose -f compose.yaml -f deploy/compose.onboard.yaml up   each backbone on board its agent
 #   docker compose -f compose.yaml -f deploy/compose.tls.yaml up       the bus over TLS, with passwords
+#   docker compose -f compose.yaml -f deploy/compose.secure.yaml up    a certificate per container, access control
 #   docker compose -f compose.yaml -f deploy/compose.realtime.yaml up  SCHED_FIFO on the tick's path (docs/DEPLOY.md)
 # Configuration by environment (or a .env file beside this one): MAOPOSE_SCENE, MAOPOSE_SEED,
 # MAOPOSE_PEOPLE, MAOPOSE_DETECTOR, MAOPOSE_WORLD and MAOPOSE_DRONES (drones: MAOPOSE_WORLD=drones

@@ -26,6 +26,7 @@ import zenoh
 from prometheus_client.parser import text_string_to_metric_families
 
 from maopose.plumbing.bus import zenoh_config
+from maopose.plumbing.security import write_certs, write_router_config
 from maopose.stack import free_port
 
 pytestmark = pytest.mark.slow  # real services, a real bus: make test-fast leaves these out
@@ -35,6 +36,7 @@ COMPOSE = yaml.safe_load((ROOT / "compose.yaml").read_text())
 ONBOARD = yaml.safe_load((ROOT / "deploy/compose.onboard.yaml").read_text())
 REALTIME = yaml.safe_load((ROOT / "deploy/compose.realtime.yaml").read_text())
 ONE_PROCESS = yaml.safe_load((ROOT / "deploy/compose.one-process.yaml").read_text())
+SECURE = yaml.safe_load((ROOT / "deploy/compose.secure.yaml").read_text())
 DASHBOARD = json.loads((ROOT / "deploy/grafana/dashboards/maopose.json").read_text())
 PROMETHEUS_YML = yaml.safe_load((ROOT / "deploy/prometheus.yml").read_text())
 OURS = [name for name, s in COMPOSE["services"].items() if s.get("image", "").startswith("${MAOPOSE_IMAGE")]
@@ -190,12 +192,17 @@ def start_router(endpoint, logs):
 
 
 @contextmanager
-def local_stack(compose, names, logs, ticks=40, router_process=False):
+def local_stack(compose, names, logs, ticks=40, router_process=False, router_config=None, **changes):
     """The services `names` of `compose` as local processes on one loopback router (in this process,
-    or with `router_process` one of its own, "router_proc", that a test may kill). Yields once
-    `ticks` commits came."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    if router_process:
+    or with `router_process` one of its own, "router_proc", that a test may kill; `router_config`:
+    this process's router from that file, on TLS), each with the variables in `changes` changed.
+    Yields once `ticks` commits came."""
+    endpoint = f"{'tls/localhost' if router_config else 'tcp/127.0.0.1'}:{free_port()}"
+    if router_config:
+        config = zenoh.Config.from_file(str(router_config))
+        config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+        router_proc, router = None, zenoh.open(config)
+    elif router_process:
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # the router's sigwait inherits it
         router_proc = start_router(endpoint, logs)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
@@ -209,7 +216,8 @@ def local_stack(compose, names, logs, ticks=40, router_process=False):
         ports[name] = free_port(taken=set(ports.values()))
         live = {"MAOPOSE_LIVE_HOST": "127.0.0.1", "MAOPOSE_LIVE_PORT": str(free_port(taken=set(ports.values())))}
         procs[name] = start_service(compose, name, {"MAOPOSE_ROUTER": endpoint}, logs,
-                                    MAOPOSE_METRICS_PORT=str(ports[name]), **(live if name == "recorder" else {}))
+                                    MAOPOSE_METRICS_PORT=str(ports[name]), **(live if name == "recorder" else {}),
+                                    **changes)
     stack = {"ports": ports, "procs": procs, "commits": commits, "logs": logs, "router": router,
              "endpoint": endpoint, "router_proc": router_proc}
     try:
@@ -574,6 +582,41 @@ def test_the_tls_configs_carry_the_bus_between_two_hosts_routers_and_keep_strang
     finally:
         for session in (on_a, on_b, router_b, router_a):
             session.close()
+
+
+def test_the_secure_override_gives_each_container_its_identity_and_the_rig_ticks_on_the_locked_bus(tmp_path):
+    compose = merge(COMPOSE, SECURE)
+    jsonschema.validate(SECURE, compose_spec())
+    jsonschema.validate(compose, compose_spec())
+    names = active_services(compose, ["recording"])
+    for name in names:  # every one of our containers: a client over TLS with its own certificate
+        env = compose["services"][name]["environment"]
+        assert (env["MAOPOSE_IDENTITY"], env["MAOPOSE_SECURE"], env["MAOPOSE_ZENOH_MODE"]) == (name, "/certs", "client")
+        assert env["MAOPOSE_ZENOH_CONNECT"] == "${MAOPOSE_ROUTER:-tls/router:7447}"
+        assert "${MAOPOSE_CERTS:-./certs}:/certs:ro" in compose["services"][name]["volumes"]
+    assert "${MAOPOSE_CERTS:-./certs}/router-secure.json5:/etc/zenoh/router.json5:ro" in \
+        compose["services"]["router"]["volumes"]
+    certs = tmp_path / "certs"
+    write_certs(certs, 5)
+    assert json.loads(write_router_config(certs, 5).read_text())["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    # here the folder is where it lies, not mounted at /certs
+    config = write_router_config(certs, 5, mounted_at=certs)
+    with local_stack(compose, names, tmp_path, router_config=config, MAOPOSE_SECURE=str(certs)) as stack:
+        ticks_at_10_hz(stack)
+        forged = []
+        stack["router"].declare_subscriber("maopose/commit", lambda s: forged.append(s) if
+                                           s.payload.to_bytes() == b"forged" else None)
+        with pytest.raises(zenoh.ZError):   # no certificate: refused
+            zenoh.open(zenoh_config("client", connect=stack["endpoint"])).close()
+        # the dashboard's certificate: it reads the commits, and its own are dropped at the router
+        seen = []
+        with zenoh.open(zenoh_config("client", connect=stack["endpoint"], secure=str(certs),
+                                     identity="dashboard")) as dashboard:
+            dashboard.declare_subscriber("maopose/commit", lambda s: seen.append(s))
+            for _ in range(5):
+                dashboard.put("maopose/commit", b"forged")
+            time.sleep(1.0)
+        assert seen and not forged, (len(seen), len(forged))
 
 
 def test_a_router_killed_and_restarted_is_rejoined_by_every_service_by_itself(tmp_path):

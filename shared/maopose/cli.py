@@ -125,7 +125,7 @@ def _cmd_export_backbone(args):
 
 
 def _cmd_certs(args):
-    from .plumbing.security import write_certs
+    from .plumbing.security import write_certs, write_router_config
 
     out = Path(args.dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -134,8 +134,9 @@ def _cmd_certs(args):
         raise InputError(f"--cameras {args.cameras}: expected at least 1")
     check_writable("DIR", str(out / "ca.pem") if out.exists() else str(out))
     names = write_certs(out, args.cameras, hosts=["localhost", "127.0.0.1", *args.host])
-    print(f"wrote a CA and {len(names)} certificates to {out} ({', '.join(names)}); keep ca.key off the rig's "
-          f"machines; run maopose up --secure {out}")
+    write_router_config(out, args.cameras)
+    print(f"wrote a CA and {len(names)} certificates to {out} ({', '.join(names)}) and compose's router config "
+          f"router-secure.json5; keep ca.key off the rig's machines; run maopose up --secure {out}")
     return 0
 
 

@@ -171,6 +171,21 @@ def acl(names, keys=Keys(), onboard_backbones=False):
             "policies": policies}
 
 
+def write_router_config(directory, cameras, mounted_at="/certs"):
+    """`directory`/router-secure.json5: a zenoh router's config (zenohd, compose's `router`) for this
+    folder mounted at `mounted_at`: TLS on 7447 with client certificates, and the access control of
+    acl() for every identity of `cameras`. deploy/compose.secure.yaml mounts it."""
+    config = {"mode": "router", "listen": {"endpoints": ["tls/0.0.0.0:7447"]},
+              "scouting": {"multicast": {"enabled": False}},
+              # as deploy/zenoh/router.json5: room for a tick's burst on each link, a 3 s lease
+              "transport": {"link": {"tx": {"queue": {"size": {"data": 16}}, "lease": 3000},
+                                     "tls": tls_settings(mounted_at, ROUTER, listening=True)}},
+              "access_control": acl(identities(cameras))}
+    path = Path(directory) / "router-secure.json5"
+    path.write_text(json.dumps(config, indent=2) + "\n")   # JSON is JSON5
+    return path
+
+
 def insert(config, directory, identity, listening, access=None):
     """Put the TLS settings (and, on the router, the `access_control` of acl()) into a zenoh.Config."""
     config.insert_json5("transport/link/tls", json.dumps(tls_settings(directory, identity, listening)))
