@@ -12,8 +12,11 @@ import threading
 import time
 from pathlib import Path
 
+import zenoh
+
 from .fuzz import good_fields
 from .plumbing import schema
+from .plumbing.bus import zenoh_config
 from .plumbing.keys import Keys
 from .record.session import Session
 from .stack import run
@@ -102,9 +105,6 @@ def garbage_burst(stack, seconds=GARBAGE_S, seed=0):
     """Bad messages on every key the services read, and bad plan and state requests to their
     queryables, GARBAGE_ROUNDS_HZ rounds a second for `seconds`, from a zenoh client of the router
     (a stranger on the rig's network): {"sent", "started_at", "ended_at"}."""
-    import zenoh
-
-    from .plumbing.bus import zenoh_config
     keys, cameras, rng = Keys(stack.o.prefix), range(stack.o.cameras), random.Random(seed)
     topics = [keys.truth, keys.commit, keys.pose3d, keys.quality, keys.eval, keys.drones] + [
         key(i) for i in cameras for key in (keys.frame, keys.pose2d, keys.feature, keys.ready, keys.planned)]
