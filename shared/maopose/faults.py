@@ -91,14 +91,18 @@ def kill_each(stack, monitor, events, done, held_s=None):
         done.set()
 
 
-def bad_payloads(kind, rng):
-    """Bad payloads for a key that carries `kind`: random bytes, a good message of `kind` cut short,
-    a good message of another kind, a good one of a wrong schema version."""
+def fixed_bad_payloads(kind):
+    """Bad payloads for a key that carries `kind`, made once: a good message of another kind and a
+    good one of a wrong schema version; and the good one, for bad_payload() to cut short."""
     good = schema.encode(kind, **good_fields(kind))
     other = next(k for k in schema.SPECS if k != kind)
     wrong_version = good.replace(b"\xa1v\x01", b"\xa1v\x7f", 1)   # msgpack's "v": 1 made 127
-    return [rng.randbytes(rng.randrange(0, 512)), good[:rng.randrange(0, len(good))],
-            schema.encode(other, **good_fields(other)), wrong_version]
+    return good, [schema.encode(other, **good_fields(other)), wrong_version]
+
+
+def bad_payload(good, fixed, rng):
+    """One of: random bytes, `good` cut short, one of `fixed`."""
+    return rng.choice([rng.randbytes(rng.randrange(0, 512)), good[:rng.randrange(0, len(good))], *fixed])
 
 
 def garbage_burst(stack, seconds=GARBAGE_S, seed=0):
@@ -109,6 +113,7 @@ def garbage_burst(stack, seconds=GARBAGE_S, seed=0):
     topics = [keys.truth, keys.commit, keys.pose3d, keys.quality, keys.eval, keys.drones] + [
         key(i) for i in cameras for key in (keys.frame, keys.pose2d, keys.feature, keys.ready, keys.planned)]
     queries = [keys.plan(i) for i in cameras] + [keys.world_state]
+    made = {key: fixed_bad_payloads(keys.kind_of(key)) for key in topics}
     session = zenoh.open(zenoh_config("client", connect=stack.endpoint))
     block = zenoh.CongestionControl.BLOCK   # none dropped on the way: each one reaches its readers
     sent, started_at = 0, time.monotonic()
@@ -116,7 +121,7 @@ def garbage_burst(stack, seconds=GARBAGE_S, seed=0):
         while time.monotonic() - started_at < seconds:
             round_at = time.monotonic()
             for key in topics:
-                session.put(key, rng.choice(bad_payloads(keys.kind_of(key), rng)), congestion_control=block)
+                session.put(key, bad_payload(*made[key], rng), congestion_control=block)
             for key in queries:  # the replies (errors) are not waited for
                 session.get(key, payload=rng.randbytes(rng.randrange(1, 64)), timeout=0.05)
             sent += len(topics) + len(queries)
