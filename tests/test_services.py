@@ -130,6 +130,11 @@ def test_real_panoptic_frames_run_on_the_stack_past_their_end_with_parity_over_t
     assert parity["frames"] == 7 and parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
 
 
+def collect(replies):
+    """A plan query's respond(), keeping the replies."""
+    return lambda result, key=None, last=True: replies.append(result)
+
+
 def two_agents_with_tick_3_encoded(hd_dome):
     """Agents 0 and 1 of the shipped policy as the agent service runs them (no bus), each with its
     feature of tick 3 in."""
@@ -156,13 +161,39 @@ def test_an_agent_process_plans_its_next_agent_ahead_and_uses_it_only_for_the_sa
     first, second = two_agents_with_tick_3_encoded(hd_dome)
     first.next = second
     replies = []
-    first.on_plan(dict(tick=3, earlier=[], deadline_ns=0), replies.append)
+    first.on_plan(dict(tick=3, earlier=[], deadline_ns=0), collect(replies))
     mine = replies[0]["viewpoint"]
     assert second.speculated[:2] == (3, (mine,))
     for earlier in ([mine], [(mine + 1) % hd_dome.size]):
-        second.on_plan(dict(tick=3, earlier=earlier, deadline_ns=0), replies.append)
+        second.on_plan(dict(tick=3, earlier=earlier, deadline_ns=0), collect(replies))
         assert replies[-1]["viewpoint"] == second.agent.plan(second.agent.heard(earlier)).viewpoint
     assert replies[1]["compute_s"] == 0.0 < replies[2]["compute_s"]  # made ahead, then made on asking
+
+
+def test_one_query_through_a_later_agent_is_answered_by_each_agent_of_the_process_in_turn(hd_dome):
+    first, second = two_agents_with_tick_3_encoded(hd_dome)
+    first.next = second
+    said = []
+    respond = lambda result, key=None, last=True: said.append((result, key, last))  # noqa: E731
+    first.on_plan(dict(tick=3, earlier=[], deadline_ns=0, through=1), respond)
+    (mine, key0, more0), (theirs, key1, last1) = said
+    assert (key0, more0, key1, last1) == ("maopose/agent/0/plan", False, "maopose/agent/1/plan", True)
+    assert theirs["agent"] == 1 and theirs["viewpoint"] == second.agent.plan(
+        second.agent.heard([mine["viewpoint"]])).viewpoint
+    # the next agent's feature not in yet: it answers when its feature comes
+    second.encoded["tick"] = 2
+    said.clear()
+    first.on_plan(dict(tick=3, earlier=[], deadline_ns=0, through=1), respond)
+    assert [last for _, _, last in said] == [False] and second.pending is not None
+    feature = np.zeros(second.feature_shape, np.float16)
+    second.on_feature(dict(tick=3, capture_ns=1, feature=feature, n_people=0, viewpoint=11),
+                      second.agent.encode(feature[None])[0], 0.0)
+    assert [(r["agent"], last) for r, _, last in said] == [(0, False), (1, True)]
+    # the next agent past the tick: the query ends without its reply
+    second.encoded["tick"] = 4
+    said.clear()
+    first.on_plan(dict(tick=3, earlier=[], deadline_ns=0, through=1), respond)
+    assert [(r and r["agent"], last) for r, _, last in said] == [(0, False), (None, True)]
 
 
 def test_an_agent_told_the_previous_answer_by_another_process_plans_ahead(hd_dome):
@@ -170,13 +201,13 @@ def test_an_agent_told_the_previous_answer_by_another_process_plans_ahead(hd_dom
     told = []
     first.tell_next = lambda tick, plans: told.append((tick, plans))
     replies = []
-    first.on_plan(dict(tick=3, earlier=[], deadline_ns=0), replies.append)
+    first.on_plan(dict(tick=3, earlier=[], deadline_ns=0), collect(replies))
     assert told == [(3, [replies[0]["viewpoint"]])]
     second.on_planned("maopose/agent/0/planned", dict(tick=3, earlier=[0, 1]))  # not one plan: dropped, counted
     assert second.speculated is None
     assert second.bus.telemetry.bad_messages.labels(key="maopose/agent/0/planned")._value.get() == 1
     second.on_planned("maopose/agent/0/planned", dict(tick=3, earlier=told[0][1]))
-    second.on_plan(dict(tick=3, earlier=told[0][1], deadline_ns=0), replies.append)
+    second.on_plan(dict(tick=3, earlier=told[0][1], deadline_ns=0), collect(replies))
     assert replies[1]["compute_s"] == 0.0
     assert replies[1]["viewpoint"] == second.agent.plan(second.agent.heard(told[0][1])).viewpoint
     second.speculated = None

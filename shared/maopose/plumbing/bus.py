@@ -212,8 +212,9 @@ class Bus:
 
     def queryable(self, key, handler, request_kind="plan_request", reply_kind="plan_reply"):
         """handler(request fields, respond) for every good request (a plan request by default);
-        respond(reply fields or an error string) may be called at once or later, from another thread
-        (the query stays open until then)."""
+        respond(reply fields, an error string, or None for no reply) may be called at once or later,
+        from another thread (the query stays open until then). respond(..., key=K, last=False): a
+        reply on another key K (a query asked with replies()) and more to come."""
         def on_query(query):
             k = str(query.key_expr)
             request = self.decode(k, request_kind, query.payload.to_bytes() if query.payload else b"")
@@ -222,18 +223,26 @@ class Bus:
                 query.drop()
                 return
 
-            def respond(result):
+            def respond(result, key=key, last=True):
                 if isinstance(result, str):
                     query.reply_err(result)
-                else:
+                elif result is not None:
                     query.reply(key, schema.encode(reply_kind, **result), express=True)
-                query.drop()  # the query's end: the asker stops waiting
+                if last:
+                    query.drop()  # the query's end: the asker stops waiting
             handler(request, respond)
         self._keep.append(self.session.declare_queryable(key, on_query))
 
     def ask(self, key, request, timeout_s):
         """The first reply (ok or error) to a query on `key`, or None by the timeout."""
         return first_reply(self.session, key, request, timeout_s)
+
+    def replies(self, key, request, timeout_s):
+        """Every reply to a query on `key` as it comes, until the answering end or the timeout.
+        Replies on any key are let through (a process answers for each of its agents on that
+        agent's key, which a secure bus's access control checks): the asker checks each key."""
+        return self.session.get(key, payload=request, timeout=timeout_s, express=True,
+                                consolidation=zenoh.ConsolidationMode.NONE, accept_replies=zenoh.ReplyKeyExpr.ANY)
 
     def announce(self, service=None, ident=None):
         """A liveliness token: present while this process lives."""

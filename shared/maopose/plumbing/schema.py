@@ -61,7 +61,9 @@ SPECS = {
     "feature": {**HEADER, "camera": INT, "viewpoint": INT, "feature": _array(("float16",), ("C", "H", "W")),
                 "n_people": INT, "stage_s": FLOAT},
     "ready": {**HEADER, "agent": INT, "viewpoint": INT, "stage_s": FLOAT},
-    "plan_request": {"tick": INT, "earlier": INTS, "deadline_ns": INT},
+    # through: the last agent the query asks for; the process of the asked agent answers for those
+    # of its agents up to it in turn, each reply on its agent's key (None: the asked agent alone)
+    "plan_request": {"tick": INT, "earlier": INTS, "deadline_ns": INT, "through": optional(INT)},
     # agent i's answer and the plans before it, told to agent i + 1 in another process: a hint to
     # plan ahead, used only if the coordinator's query then carries the same plans
     "planned": {"tick": INT, "earlier": INTS},

@@ -1,8 +1,11 @@
 """Consensus across processes, the agents' half: one agent's state between its feature (read on
 the bus's reader thread) and the coordinator's plan query (on zenoh's query thread). A query that
-comes before its tick's feature is answered when the feature is in; once agent i has answered,
-agent i+1 plans ahead for the plans so far (the coordinator's half: policy/consensus_bus.py). An
-agent process (AgentProcess) serves one or several agents, their features encoded together."""
+comes before its tick's feature is answered when the feature is in. A query may ask `through` a
+later agent: the agents this process serves after the asked one answer it in turn, each on its own
+key, so that one query plans all of a process's agents. Where the next agent lives in another
+process, it is told the plans so far and plans ahead (the coordinator's half:
+policy/consensus_bus.py). An agent process (AgentProcess) serves one or several agents, their
+features encoded together."""
 
 import threading
 import time
@@ -59,17 +62,30 @@ class AgentService:
         self.speculate(m["tick"], m["earlier"])
 
     def answer(self, request, respond, arrived):
+        """Reply with this tick's plan; if the query asks `through` a later agent and this process
+        serves the next one, it answers the same query in turn (one query for a process's agents)."""
         start = time.perf_counter()
-        plan, compute_s = self.plan(request["tick"], request["earlier"])
-        self.answered = request["tick"]
-        respond(dict(tick=request["tick"], capture_ns=self.encoded["capture_ns"], agent=self.id,
-                     viewpoint=plan.viewpoint, azimuth=plan.azimuth, elevation=plan.elevation, logp=plan.logp,
-                     compute_s=compute_s, encode_s=self.encoded["encode_s"], waited_s=start - arrived))
+        tick = request["tick"]
+        plan, compute_s = self.plan(tick, request["earlier"])
+        self.answered = tick
         plans = list(request["earlier"]) + [plan.viewpoint]
-        if self.next is not None:
-            self.next.speculate(request["tick"], plans)
+        chained = self.next if self.next is not None and (request.get("through") or 0) > self.id else None
+        respond(dict(tick=tick, capture_ns=self.encoded["capture_ns"], agent=self.id,
+                     viewpoint=plan.viewpoint, azimuth=plan.azimuth, elevation=plan.elevation, logp=plan.logp,
+                     compute_s=compute_s, encode_s=self.encoded["encode_s"], waited_s=start - arrived),
+                key=self.bus.keys.plan(self.id), last=chained is None)
+        if chained is not None:
+            chained.answer_in_turn(dict(request, earlier=plans), respond)
+        elif self.next is not None:
+            self.next.speculate(tick, plans)
         elif self.tell_next is not None:
-            self.tell_next(request["tick"], plans)
+            self.tell_next(tick, plans)
+
+    def answer_in_turn(self, request, respond):
+        """The previous agent's query, answered for this agent after it (now, or when this tick's
+        feature comes); a query for a tick this agent is past ends without this agent's reply."""
+        with self.state:
+            self.take(request, respond, time.perf_counter(), past=lambda why: respond(None))
 
     def fits(self, key, m):
         """Whether a feature message fits the policy (else it is counted and dropped)."""
@@ -100,20 +116,25 @@ class AgentService:
                      viewpoint=m["viewpoint"], stage_s=stage_s)
 
     def on_plan(self, request, respond):
-        tick, earlier = request["tick"], request["earlier"]
-        problem = self.earlier_problem(earlier)
+        problem = self.earlier_problem(request["earlier"])
         if problem:
             respond(problem)
             return
         with self.state:
-            if self.encoded["tick"] == tick:
-                self.answer(request, respond, time.perf_counter())
-            elif self.encoded["tick"] is not None and self.encoded["tick"] > tick:
-                respond(f"agent {self.id} is past tick {tick} (at {self.encoded['tick']})")
-            else:  # answered when the feature comes; a newer query replaces an older one
-                if self.pending:
-                    self.pending[1](f"agent {self.id}: superseded by the query of tick {tick}")
-                self.pending = (request, respond, time.perf_counter())
+            self.take(request, respond, time.perf_counter(), past=respond)
+
+    def take(self, request, respond, arrived, past):
+        """Answer now if this tick's feature is in, later if it is to come (a newer query replaces
+        an older one), or say past(why) if this agent is past the tick. Under self.state."""
+        tick = request["tick"]
+        if self.encoded["tick"] == tick:
+            self.answer(request, respond, arrived)
+        elif self.encoded["tick"] is not None and self.encoded["tick"] > tick:
+            past(f"agent {self.id} is past tick {tick} (at {self.encoded['tick']})")
+        else:
+            if self.pending:
+                self.pending[1](f"agent {self.id}: superseded by the query of tick {tick}")
+            self.pending = (request, respond, arrived)
 
 
 class AgentProcess:

@@ -1,6 +1,7 @@
 """Consensus across processes, the coordinator's half: who reported for which tick (Readiness), and
-one round of plan queries in ID order (ask_round), each carrying the earlier agents' plans; the
-agents' half, answering, is policy/answer.py's AgentService."""
+one round of plan queries in ID order (ask_round), each carrying the earlier agents' plans and
+answered by every agent of the asked one's process in turn; the agents' half, answering, is
+policy/answer.py's AgentService."""
 
 import threading
 import time
@@ -74,38 +75,49 @@ class Round:
 
 
 def ask_round(bus, tick, current, live_agents, dome_size, features_due_ns, plan_deadline_ms):
-    """Algorithm 1 over the bus: agent i is asked with the plans of agents 0..i-1. An agent may wait
-    for its feature until `features_due_ns`, then has `plan_deadline_ms`."""
+    """Algorithm 1 over the bus: agent i is asked with the plans of agents 0..i-1, through the last
+    agent: the agents its process serves after it answer the same query in turn (one query per
+    process, not per agent). An agent may wait for its feature until `features_due_ns`, then has
+    `plan_deadline_ms`; an agent a query did not reach is asked on its own."""
     N = len(current)
     targets, capture_ns, waited_s = [], None, 0.0
     plan_s, encode_s, fallbacks = np.zeros(N), np.zeros(N), []
-    for i in range(len(current)):
-        viewpoint, why = None, "dead (no liveliness token)"
-        if i in live_agents:
-            why = "no reply by the deadline"
-            deadline_ns = max(features_due_ns, now_ns()) + int(plan_deadline_ms * 1e6)
-            request = schema.encode("plan_request", tick=tick, earlier=targets, deadline_ns=deadline_ns)
-            asked_ns = now_ns()
-            # a coordinator descheduled past the deadline still gives the agent a millisecond
-            timeout_s = max((deadline_ns - now_ns()) / 1e9, MIN_QUERY_TIMEOUT_S)
-            reply = bus.ask(bus.keys.plan(i), request, timeout_s)
-            if reply is not None and reply.ok is None:
-                why = (f"error reply: {reply.err.payload.to_string() if reply.err else '?'} after "
-                       f"{(now_ns() - asked_ns) / 1e6:.1f} ms")
-            elif reply is not None:
-                key = str(reply.ok.key_expr)
-                answer = bus.decode(key, "plan_reply", reply.ok.payload.to_bytes())
-                if answer is not None and answer["tick"] == tick and 0 <= answer["viewpoint"] < dome_size:
-                    waited_s += answer["waited_s"]
-                    viewpoint, capture_ns = answer["viewpoint"], answer["capture_ns"]
-                    plan_s[i], encode_s[i] = answer["compute_s"], answer["encode_s"]
-                else:
-                    why = "a bad plan reply"
-                    if answer is not None:
-                        bus.telemetry.bad_message(key, f"plan {answer} does not fit tick {tick}")
-        if viewpoint is None:  # late, dead, not ready or garbage: hold the position
-            viewpoint = int(current[i])
-            fallbacks.append(i)
-            log_fallback(bus.log, tick, i, why)
-        targets.append(int(viewpoint))
+
+    def hold(why):  # late, dead, not ready or garbage: the next agent holds its position
+        i = len(targets)
+        targets.append(int(current[i]))
+        fallbacks.append(i)
+        log_fallback(bus.log, tick, i, why)
+
+    while len(targets) < N:
+        i = len(targets)
+        if i not in live_agents:
+            hold("dead (no liveliness token)")
+            continue
+        deadline_ns = max(features_due_ns, now_ns()) + int(plan_deadline_ms * 1e6)
+        request = schema.encode("plan_request", tick=tick, earlier=targets, deadline_ns=deadline_ns, through=N - 1)
+        asked_ns = now_ns()
+        # a coordinator descheduled past the deadline still gives the agent a millisecond
+        timeout_s = max((deadline_ns - now_ns()) / 1e9, MIN_QUERY_TIMEOUT_S)
+        for reply in bus.replies(bus.keys.plan(i), request, timeout_s):
+            if reply.ok is None:
+                hold(f"error reply: {reply.err.payload.to_string() if reply.err else '?'} after "
+                     f"{(now_ns() - asked_ns) / 1e6:.1f} ms")
+                break
+            key, j = str(reply.ok.key_expr), len(targets)
+            answer = bus.decode(key, "plan_reply", reply.ok.payload.to_bytes())
+            if (answer is None or key != bus.keys.plan(j) or answer["agent"] != j or answer["tick"] != tick
+                    or not 0 <= answer["viewpoint"] < dome_size):
+                if answer is not None:
+                    bus.telemetry.bad_message(key, f"plan {answer} does not fit agent {j} at tick {tick}")
+                hold("a bad plan reply")
+                break
+            waited_s += answer["waited_s"]
+            targets.append(int(answer["viewpoint"]))
+            capture_ns = answer["capture_ns"]
+            plan_s[j], encode_s[j] = answer["compute_s"], answer["encode_s"]
+            if len(targets) == N:
+                break
+        if len(targets) == i:
+            hold("no reply by the deadline")
     return Round(np.array(targets), capture_ns, waited_s, plan_s, encode_s, fallbacks)
