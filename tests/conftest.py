@@ -1,8 +1,15 @@
+import os
+import tempfile
+
 import numpy as np
 import pytest
 
 from maopose import dome as dome_mod
 from maopose.world.people import DEFAULT_POSES
+
+
+# the worlds the tests start keep their tables of exposures in a folder of the test run, not the user's
+os.environ.setdefault("MAOPOSE_CACHE_DIR", tempfile.mkdtemp(prefix="maopose-test-cache-"))
 
 
 @pytest.fixture(scope="session")

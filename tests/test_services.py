@@ -544,3 +544,20 @@ def test_bench_consensus_times_the_torch_agents_and_the_camera_agents_the_servic
     for forward, round_ms in [(result["policy_forward_ms"], result["round_ms"]),
                               (camera_agent["forward_ms"], camera_agent["round_ms"])]:
         assert 0 < forward["p50"] <= forward["p99"] and forward["p50"] < round_ms["p50"] <= round_ms["p99"]
+
+
+def test_the_table_of_exposures_is_read_back_by_a_later_world_of_the_same_scene_and_only_by_it(tmp_path):
+    from maopose.plumbing.node import parser, world_of
+    from maopose.world.publish import Exposures
+
+    args = parser("test").parse_args(["--frames", "6"])
+    world = world_of(args)
+    first = Exposures(world, tmp_path)
+    again = Exposures(world_of(args), tmp_path)
+    assert first.read_from is None and again.read_from is not None
+    assert all(np.array_equal(a, b) for a, b in zip(first.table, again.table))
+    other = Exposures(world_of(parser("test").parse_args(["--frames", "6", "--seed", "3"])), tmp_path)
+    assert other.read_from is None   # other people: another table
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    again.read_from.write_bytes(b"not a table")   # a damaged file is computed again, and replaced
+    assert Exposures(world_of(args), tmp_path).read_from is None and Exposures(world, tmp_path).read_from

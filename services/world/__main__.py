@@ -8,6 +8,7 @@ import numpy as np
 from maopose.plumbing.bus import Bus, run_service, stop_event
 from maopose.plumbing.node import CommitClock, parser, world_of
 from maopose.plumbing.settings import env
+from maopose.world import exposures_cache
 from maopose.world.drones import DroneWorld
 from maopose.world.publish import Exposures, Follower, RenderedImages, capture, image_size
 from maopose.world.video import video_frames
@@ -22,13 +23,15 @@ def main(argv=None):
     p.add_argument("--follow-wait-ms", type=float, default=env("FOLLOW_WAIT_MS", 50.0, float),
                    help="the drones' world: how long a capture may wait for the last tick's estimate of the target "
                         "(env MAOPOSE_FOLLOW_WAIT_MS)")
-    p.add_argument("--exposures-cache", default=None, metavar="FILE",
-                   help="keep the table of exposures in FILE and read it from there at a restart (the same run's "
-                        "world only: maopose up passes one in its log folder)")
+    p.add_argument("--exposures-cache", default=env("EXPOSURES_CACHE", str(exposures_cache.default_folder())),
+                   metavar="DIR", help="keep the table of exposures of the scene in DIR and read it from there in a later "
+                                       "run or at a restart; 'none': compute it every time (env MAOPOSE_EXPOSURES_CACHE; "
+                                       "default: %(default)s)")
     args = p.parse_args(argv)
+    cache = None if args.exposures_cache.lower() == "none" else args.exposures_cache
     world = world_of(args)
     drones = isinstance(world, DroneWorld)
-    exposures = None if drones else Exposures(world, args.exposures_cache)   # the drones' cameras are wherever they flew
+    exposures = None if drones else Exposures(world, cache)   # the drones' cameras are wherever they flew
     # recorded cameras: each frame's image is its camera's video frame; else rendered, if asked for
     images = video_frames(args.scene, world.dome, args.fps)
     if images is None and args.images != "none":
@@ -39,6 +42,9 @@ def main(argv=None):
     bus.announce()
     bus.log.info("scene %s seed %d: %d people, %d frames; waiting for commits", args.scene, args.seed,
                  world.people.joints_cm.shape[1], world.frames)
+    if exposures is not None and exposures.table is not None:
+        bus.log.info("table of exposures %s", f"read from {exposures.read_from}" if exposures.read_from else
+                     "computed" + (f", kept in {cache}" if cache else ""))
     # a coordinator that (re)starts asks where the run is, and resumes from there
     state = {"tick": -1, "targets": []}
     bus.queryable(bus.keys.world_state, lambda request, respond: respond(dict(state)),

@@ -60,7 +60,8 @@ SPECS = {
                "camera_pose": optional(_array(F64, (3, 4)))},   # the frame's, passed on
     "feature": {**HEADER, "camera": INT, "viewpoint": INT, "feature": _array(("float16",), ("C", "H", "W")),
                 "n_people": INT, "stage_s": FLOAT},
-    "ready": {**HEADER, "agent": INT, "viewpoint": INT, "stage_s": FLOAT},
+    # agents: every agent ready with `agent` (a process's, their features encoded together)
+    "ready": {**HEADER, "agent": INT, "viewpoint": INT, "stage_s": FLOAT, "agents": optional(INTS)},
     # through: the last agent the query asks for; the process of the asked agent answers for those
     # of its agents up to it in turn, each reply on its agent's key (None: the asked agent alone)
     "plan_request": {"tick": INT, "earlier": INTS, "deadline_ns": INT, "through": optional(INT)},

@@ -98,7 +98,7 @@ class AgentService:
 
     def on_feature(self, m, z, encoded_s):
         """This tick's feature in, already encoded as `z` (in `encoded_s`, with the other agents' of
-        this process)."""
+        this process); the seconds this agent's state took, encoding included."""
         start = time.perf_counter()
         with self.state:
             self.agent.ingest(m["tick"], m["feature"], m["n_people"], m["viewpoint"], first=m["tick"] == 0, z=z)
@@ -112,8 +112,7 @@ class AgentService:
             elif waiting:
                 waiting[1](f"agent {self.id}: the feature of tick {waiting[0]['tick']} never came")
         self.bus.telemetry.observe_stage("agent_encode", stage_s)
-        self.bus.put(self.bus.keys.ready(self.id), "ready", tick=m["tick"], capture_ns=m["capture_ns"], agent=self.id,
-                     viewpoint=m["viewpoint"], stage_s=stage_s)
+        return stage_s
 
     def on_plan(self, request, respond):
         problem = self.earlier_problem(request["earlier"])
@@ -140,10 +139,10 @@ class AgentService:
 class AgentProcess:
     """The agents one process serves, wired for Consensus: each its AgentService, each told when the
     agent before it answered (directly in this process, by a `planned` message across processes),
-    and a tick's features encoded together for all of them."""
+    and a tick's features encoded together for all of them, who then say they are ready at once."""
 
     def __init__(self, bus, agents, feature_shape, dome, cameras):
-        self.agents = agents
+        self.bus, self.agents = bus, agents
         self.services = {bus.keys.feature(i): AgentService(bus, agent, feature_shape, dome)
                          for i, agent in agents.items()}
         by_id = {service.id: service for service in self.services.values()}
@@ -169,8 +168,11 @@ class AgentProcess:
         start = time.perf_counter()
         z = self.encoders[these](np.stack([m["feature"] for _, m in fit]))
         encoded_s = time.perf_counter() - start
-        for (service, m), z_i in zip(fit, z):
-            service.on_feature(m, z_i, encoded_s)
+        stage_s = max(service.on_feature(m, z_i, encoded_s) for (service, m), z_i in zip(fit, z))
+        # one `ready` for the agents of this tick's features, on the first one's key
+        first, m = fit[0]
+        self.bus.put(self.bus.keys.ready(first.id), "ready", tick=m["tick"], capture_ns=m["capture_ns"], agent=first.id,
+                     viewpoint=m["viewpoint"], stage_s=stage_s, agents=list(these))
 
     def serve(self, bus):
         """Answer each agent's plan queries and say it is there."""

@@ -51,8 +51,11 @@ class Coordinator:
                                                                                    m["capture_ns"]))
         self.agents_ready = Readiness()  # whose feature is encoded for which tick (round start "ready")
         if self.learned and timing.round_start == "ready":
-            bus.subscribe(bus.keys.ready(), "ready", lambda k, m: self.agents_ready.mark(m["tick"], m["agent"],
-                                                                                         m["capture_ns"]))
+            bus.subscribe(bus.keys.ready(), "ready", self._on_ready)
+
+    def _on_ready(self, key, m):
+        for agent in m["agents"] or [m["agent"]]:
+            self.agents_ready.mark(m["tick"], agent, m["capture_ns"])
 
     def _watcher(self, service):
         def on_change(ident, present):

@@ -57,7 +57,6 @@ class Stack:
         self.o, self.policy = options, policy
         self.log_dir = Path(options.log_dir or tempfile.mkdtemp(prefix="maopose-up-"))
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        self.exposures_cache = self.log_dir / "exposures.npz"   # the world's table, for its restart; not a log
         self.router_port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.router_port}"
         if options.secure:  # TLS: the name a client checks the router's certificate against
@@ -156,9 +155,10 @@ class Stack:
                            + (["--backbone", o.backend, "--tta", o.tta] + threads if o.onboard_backbone else []))
         # the drones' world waits for fusion's estimate of the last tick as long as fusion may take
         follow = ["--follow-wait-ms", str(o.fusion_deadline_ms + 20)] if o.world == "drones" and not o.rate else []
-        # a restarted world reads its table of exposures from the run's folder, not computing it again
+        # the world keeps its table of exposures in the user's cache folder: a later run of the scene
+        # and a restarted world read it there instead of computing it again
         self.spawn("world", "world", scene + (["--images", "jpeg"] if o.images or needs_images(o.backend) else [])
-                   + follow + ["--exposures-cache", str(self.exposures_cache)])
+                   + follow)
         ticks = ["--ticks", str(o.frames)] if o.frames else []
         self.spawn("coordinator", "coordinator", scene + ticks + [
             "--policy", self.policy, "--rate", str(o.rate), "--ready-deadline-ms", str(o.ready_deadline_ms),
@@ -215,7 +215,6 @@ class Stack:
                     self.killed.append(name)
                     sys.stderr.write(f"maopose: warning: service {name} did not stop within 10 s of SIGTERM and "
                                      f"was killed (log in {self.log_dir})\n")
-        self.exposures_cache.unlink(missing_ok=True)   # 22 MB for the default scene: the logs stay, it goes
 
 
 def process_cpu_s(pid):

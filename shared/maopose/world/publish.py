@@ -2,10 +2,12 @@
 one capture put as a frame per camera and the truth (capture), the drones' virtual dome following
 fusion's estimate (Follower), and each camera's rendered image (RenderedImages)."""
 
+import logging
 import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
@@ -14,6 +16,7 @@ from ..plumbing.bus import now_ns
 from ..plumbing.node import scene_frame
 from ..plumbing.schema import joints_from_wire
 from ..skeleton import J
+from . import exposures_cache
 
 
 PRECOMPUTE_MAX_BYTES = 256 * 2**20
@@ -23,37 +26,41 @@ class Exposures:
     """What every viewpoint images in every frame of the scene, computed before the first tick when
     it fits in PRECOMPUTE_MAX_BYTES (the scene is scripted, as the in-process World computes all
     viewpoints of a tick at once; the arrays are the same): a tick's capture is then a lookup and
-    the simulation stops costing the free-running rate. Otherwise computed per tick. `cache`: a file
-    the table is written to, and read from by a restarted world of the same run (seconds sooner)."""
+    the simulation stops costing the free-running rate. Otherwise computed per tick. `cache`: a
+    folder the table is kept in between runs and read from by a later world of the same scene and
+    cameras, or by a restarted one (seconds sooner: world/exposures_cache.py); None: none."""
 
     def __init__(self, world, cache=None):
         self.world = world
         bytes_per_view = world.people.joints_cm[0].size // 3 * (2 * 8 + 8 + 1 + 1 + 16 / J)  # uv, depth, masks, geometry
-        self.table = None
+        self.table, self.read_from = None, None
         if bytes_per_view * world.dome.size * world.frames > PRECOMPUTE_MAX_BYTES:
             return
-        self.table = self._read(cache)
-        if self.table is None:
-            everyone = np.arange(world.dome.size)
-            # frames side by side on every core: the occlusion test's numpy work lets go of the GIL,
-            # and the first tick waits for this table (3 s of CPU for the default scene)
-            with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
-                per_frame = list(pool.map(lambda f: (*world.capture(f, everyone), *world.geometry(f, everyone)),
-                                          range(world.frames)))
-            self.table = [np.stack(arrays) for arrays in zip(*per_frame)]
-            if cache:
-                partial = f"{cache}.{os.getpid()}.npz"
-                np.savez(partial, *self.table)
-                os.replace(partial, cache)   # a world killed while writing leaves no half table
+        path = Path(cache) / f"{exposures_cache.key_of(world)}.npz" if cache else None
+        self.table = self._fits(exposures_cache.read(path)) if path and path.is_file() else None
+        if self.table is not None:
+            self.read_from = path
+            return
+        everyone = np.arange(world.dome.size)
+        # frames side by side on every core: the occlusion test's numpy work lets go of the GIL,
+        # and the first tick waits for this table (3 s of CPU for the default scene)
+        with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+            per_frame = list(pool.map(lambda f: (*world.capture(f, everyone), *world.geometry(f, everyone)),
+                                      range(world.frames)))
+        self.table = [np.stack(arrays) for arrays in zip(*per_frame)]
+        if path:
+            try:
+                exposures_cache.write(path, self.table)
+            except OSError as exc:  # a read-only home: the run goes on, computing it next time too
+                logging.getLogger("maopose.world").warning("cannot keep the table of exposures in %s: %s",
+                                                           cache, exc)
 
-    def _read(self, cache):
-        """The table in `cache` if it is this world's (its frames, viewpoints and people), else None."""
-        if not cache or not os.path.isfile(cache):
-            return None
-        with np.load(cache) as saved:
-            table = [saved[name] for name in saved.files]
+    def _fits(self, table):
+        """`table` if it has this world's frames, viewpoints and people, else None."""
         people = self.world.people.joints_cm.shape[1]
-        return table if table[0].shape[:3] == (self.world.frames, self.world.dome.size, people) else None
+        if table and table[0].shape[:3] == (self.world.frames, self.world.dome.size, people):
+            return table
+        return None
 
     def __call__(self, frame, viewpoints):
         if self.table is None:
