@@ -22,7 +22,7 @@ class FusionService:
     def __init__(self, bus, recon, dome, cameras, deadline_ms, target=None):
         self.bus, self.recon, self.dome, self.cameras, self.target = bus, recon, dome, cameras, target
         self.deadline_ns = deadline_ms * 1e6
-        self.pending = TickViews()
+        self.pending = TickViews(expected=range(cameras))
         # cameras whose backbone left (its token went): fusion stops waiting for them. Every other
         # camera is waited for, up to the deadline: a backbone fusion has not heard of yet may be one
         # whose token is still on its way (waiting only for announced ones fused a first tick short)
@@ -35,6 +35,10 @@ class FusionService:
         cams = {int(c) for c in ident.split(",") if c.isdigit()}
         with self.lock:
             (self.gone.difference_update if present else self.gone.update)(cams)
+            expected = set(range(self.cameras)) - self.gone
+        with self.pending.cond:  # a tick that now has every view it waits for is fused at once
+            self.pending.expected = expected
+            self.pending.cond.notify_all()
 
     def run(self, stop):
         bus, pending = self.bus, self.pending

@@ -5,17 +5,23 @@ import threading
 
 
 class TickViews:
-    """2D poses by tick and camera, and the truth by tick, as they arrive."""
+    """2D poses by tick and camera, and the truth by tick, as they arrive. A view wakes the waiter
+    only when it is its tick's first (the tick's deadline starts) or completes the `expected`
+    cameras (set by the waiter): the views between change nothing it would do, and each wake-up of a
+    process costs more than its work."""
 
-    def __init__(self):
+    def __init__(self, expected=()):
         self.cond = threading.Condition()
         self.views, self.truth, self.capture_ns = {}, {}, {}
+        self.expected = set(expected)
 
     def add_view(self, m):
         with self.cond:
-            self.views.setdefault(m["tick"], {})[m["camera"]] = m
+            views = self.views.setdefault(m["tick"], {})
+            views[m["camera"]] = m
             self.capture_ns.setdefault(m["tick"], m["capture_ns"])
-            self.cond.notify_all()
+            if len(views) == 1 or self.expected <= views.keys():
+                self.cond.notify_all()
 
     def add_truth(self, m):
         with self.cond:
