@@ -546,8 +546,10 @@ def test_bench_consensus_times_the_torch_agents_and_the_camera_agents_the_servic
         assert 0 < forward["p50"] <= forward["p99"] and forward["p50"] < round_ms["p50"] <= round_ms["p99"]
 
 
-def test_the_table_of_exposures_is_read_back_by_a_later_world_of_the_same_scene_and_only_by_it(tmp_path):
+def test_the_table_of_exposures_is_read_back_by_a_later_world_of_the_same_scene_and_only_by_it(tmp_path,
+                                                                                                 monkeypatch):
     from maopose.plumbing.node import parser, world_of
+    from maopose.world import exposures_cache
     from maopose.world.publish import Exposures
 
     args = parser("test").parse_args(["--frames", "6"])
@@ -561,3 +563,6 @@ def test_the_table_of_exposures_is_read_back_by_a_later_world_of_the_same_scene_
     assert len(list(tmp_path.glob("*.npz"))) == 2
     again.read_from.write_bytes(b"not a table")   # a damaged file is computed again, and replaced
     assert Exposures(world_of(args), tmp_path).read_from is None and Exposures(world, tmp_path).read_from
+    monkeypatch.setattr(exposures_cache, "KEEP", 1)   # only the most recently used are kept
+    Exposures(world_of(parser("test").parse_args(["--frames", "5"])), tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 1

@@ -7,6 +7,7 @@ of them is a new file, never a stale table. The folder keeps the KEEP most recen
 
 import hashlib
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -57,5 +58,6 @@ def write(path, table):
     np.savez(partial, *table)
     os.replace(partial, path)
     tables = sorted(path.parent.glob("*.npz"), key=lambda p: p.stat().st_mtime, reverse=True)
-    for old in [p for p in tables if not p.name.endswith(".partial.npz")][KEEP:]:
-        old.unlink(missing_ok=True)
+    partial_left = [p for p in tables if p.name.endswith(".partial.npz") and time.time() - p.stat().st_mtime > 3600]
+    for old in [p for p in tables if not p.name.endswith(".partial.npz")][KEEP:] + partial_left:
+        old.unlink(missing_ok=True)   # and a writer's that was killed an hour ago or more
