@@ -2,7 +2,6 @@
 backbones alive) fused into 3D people, published as `pose3d` and `quality`, and scored against the
 truth (`eval`) once that is in too."""
 
-import threading
 import time
 
 import numpy as np
@@ -26,18 +25,16 @@ class FusionService:
         # cameras whose backbone left (its token went): fusion stops waiting for them. Every other
         # camera is waited for, up to the deadline: a backbone fusion has not heard of yet may be one
         # whose token is still on its way (waiting only for announced ones fused a first tick short)
-        self.gone, self.lock = set(), threading.Lock()
+        self.gone = set()   # under self.pending.cond, as the `expected` cameras made from it
         bus.watch_alive("backbone", self._on_backbone)
         bus.subscribe(bus.keys.pose2d(), "pose2d", lambda k, m: self.pending.add_view(m))
         bus.subscribe(bus.keys.truth, "truth", lambda k, m: self.pending.add_truth(m))
 
     def _on_backbone(self, ident, present):
         cams = {int(c) for c in ident.split(",") if c.isdigit()}
-        with self.lock:
-            (self.gone.difference_update if present else self.gone.update)(cams)
-            expected = set(range(self.cameras)) - self.gone
         with self.pending.cond:  # a tick that now has every view it waits for is fused at once
-            self.pending.expected = expected
+            (self.gone.difference_update if present else self.gone.update)(cams)
+            self.pending.expected = set(range(self.cameras)) - self.gone
             self.pending.cond.notify_all()
 
     def run(self, stop):
@@ -47,10 +44,8 @@ class FusionService:
         while not stop.is_set():
             with pending.cond:
                 pending.cond.wait(sleep_s)
-                with self.lock:
-                    expected = set(range(self.cameras)) - self.gone
                 due = [(t, pending.views.pop(t)) for t in due_ticks(pending.views, pending.capture_ns, last_fused,
-                                                                      expected, now_ns() - self.deadline_ns)]
+                                                                      pending.expected, now_ns() - self.deadline_ns)]
                 for t, _ in due:
                     pending.capture_ns.pop(t, None)
                 for old in [t for t in pending.views if t <= last_fused]:  # views that came after their tick was fused

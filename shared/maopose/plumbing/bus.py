@@ -241,8 +241,7 @@ class Bus:
         """Every reply to a query on `key` as it comes, until the answering end or the timeout.
         Replies on any key are let through (a process answers for each of its agents on that
         agent's key, which a secure bus's access control checks): the asker checks each key."""
-        return self.session.get(key, payload=request, timeout=timeout_s, express=True,
-                                consolidation=zenoh.ConsolidationMode.NONE, accept_replies=zenoh.ReplyKeyExpr.ANY)
+        return replies(self.session, key, request, timeout_s, any_key=True)
 
     def announce(self, service=None, ident=None):
         """A liveliness token: present while this process lives."""
@@ -345,10 +344,15 @@ def first_reply(session, key, payload, timeout_s):
     """The first reply to a query (a zenoh Reply), or None by the timeout. Without consolidation:
     zenoh's default holds every reply back until the queryable's end of replies comes; our
     queryables answer once, so the first reply is the answer, ~0.1 ms sooner a query here."""
-    for reply in session.get(key, payload=payload, timeout=timeout_s, express=True,
-                             consolidation=zenoh.ConsolidationMode.NONE):
+    for reply in replies(session, key, payload, timeout_s):
         return reply
     return None
+
+
+def replies(session, key, payload, timeout_s, any_key=False):
+    """The replies to a query as they come, unconsolidated; `any_key`: on keys other than the query's too."""
+    return session.get(key, payload=payload, timeout=timeout_s, express=True, consolidation=zenoh.ConsolidationMode.NONE,
+                       accept_replies=zenoh.ReplyKeyExpr.ANY if any_key else zenoh.ReplyKeyExpr.MATCHING_QUERY)
 
 
 def now_ns():

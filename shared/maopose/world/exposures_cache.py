@@ -45,7 +45,10 @@ def read(path):
             table = [saved[name] for name in saved.files]
     except (OSError, ValueError, EOFError):
         return None
-    os.utime(path)   # most recently used
+    try:
+        os.utime(path)   # most recently used
+    except OSError:      # a folder this user may read but not write: it is kept by age of writing alone
+        pass
     return table
 
 
