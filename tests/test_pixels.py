@@ -88,6 +88,21 @@ def test_targets_decode_back_into_the_people(scene, hd_dome):
         assert errors.min() < 1.5  # px: sub-cell refinement of stride-8 maps
 
 
+def test_a_detection_that_is_nobody_counts_as_a_false_person_and_the_truth_scores_no_error(hd_dome):
+    from maopose.backbones.scoring import score
+    from maopose.backbones.views import dome_views
+
+    view = next(iter(dome_views(hd_dome, "mafia", 0, ticks=(0,))))[2]
+    truth = np.concatenate([view.uv_px, np.where(view.in_image, 1.0, 0.0)[..., None]], -1)
+    truth[~view.in_image] = np.nan
+    junk = np.full((1,) + truth.shape[1:], np.nan)
+    junk[0, :3] = [[5.0, 5.0, 0.9], [6.0, 9.0, 0.9], [8.0, 12.0, 0.9]]   # three keypoints in a corner
+    result = score([view], [np.concatenate([truth, junk])])
+    assert result["people_found"] == 1.0 and result["visible_joint_error_px"] == 0.0
+    to_find = int((view.in_image.sum(1) >= 4).sum())
+    assert result["false_people_per_view"] == len(truth) + 1 - to_find
+
+
 @pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped backbone")
 def test_onnx_gives_the_torch_detections(tmp_path, scene, hd_dome):
     from maopose.backbones import make_backend

@@ -1,7 +1,9 @@
 """The world: captures each tick at the committed camera positions and publishes one frame per
-camera (and, in simulation, the truth), then waits for the next commit and the clock's slot. In the
-drones' world the drones fly towards the committed viewpoints, each frame says where its drone was,
-and the virtual dome follows fusion's estimate of the target."""
+camera (and, in simulation, the truth), then waits for the next commit and the clock's slot. The
+dome's exposure (its images rendered, where asked for) is simulated as soon as the commit is in and
+sent at the slot, as real cameras would have their images then. In the drones' world the drones
+fly towards the committed viewpoints, each frame says where its drone was, and the virtual dome
+follows fusion's estimate of the target, so its exposure waits for the slot and that estimate."""
 
 import numpy as np
 
@@ -10,7 +12,7 @@ from maopose.plumbing.node import CommitClock, parser, world_of
 from maopose.plumbing.settings import env
 from maopose.world import exposures_cache
 from maopose.world.drones import DroneWorld
-from maopose.world.publish import Exposures, Follower, RenderedImages, capture, image_size
+from maopose.world.publish import Exposures, Follower, RenderedImages, expose, image_size, publish
 from maopose.world.video import video_frames
 
 
@@ -50,11 +52,17 @@ def main(argv=None):
     bus.queryable(bus.keys.world_state, lambda request, respond: respond(dict(state)),
                   request_kind="state_request", reply_kind="world_state")
     follower = Follower(bus, world, args.follow_wait_ms / 1e3) if drones else None
-    for tick, commit in clock.ticks(stop):
+    for tick, commit in clock.commits(stop):
         previous = state["targets"] or None   # where the cameras were (None: the run's first capture)
-        if follower and previous:
-            follower.wait_for(tick - 1, stop)
-        capture(bus, world, exposures, tick, np.asarray(commit["targets"]), world.frames, images, previous)
+        targets = np.asarray(commit["targets"])
+        exposure = None if drones else expose(world, exposures, tick, targets, world.frames, images)
+        if clock.wait_for_slot(commit, stop):
+            break
+        if drones:
+            if previous:
+                follower.wait_for(tick - 1, stop)
+            exposure = expose(world, None, tick, targets, world.frames, images, previous)
+        publish(bus, exposure)
         state.update(tick=tick, targets=[int(v) for v in commit["targets"]])
     bus.close()
 

@@ -34,6 +34,10 @@ class Backend:
         backend that batches (a network's forward pass over several images) overrides it."""
         return [self.infer(frame) for frame in frames]
 
+    def warm_up(self, images):
+        """Pay for the first passes (allocation, kernel choice) before the first tick: `images`
+        a tick brings at once. A backend whose first pass is as fast as the rest does nothing."""
+
 
 def backend_options(args):
     """A backend's options from a service's flags: the sim backend's --detector overrides."""

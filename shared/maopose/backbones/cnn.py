@@ -18,7 +18,7 @@ from ..skeleton import INDEX
 from ..world import features
 from ..world.render import decode_jpeg
 from . import Backend, Inference
-from .keypoints import HIPS, K18, TO_COCO, from_coco, group
+from .keypoints import HIPS, K18, TO_COCO, from_coco, group, network_input
 
 SHIPPED = Path(__file__).resolve().parents[3] / "models" / "backbone-small.pt"
 
@@ -75,6 +75,8 @@ class OnnxNet:
         options = onnxruntime.SessionOptions()
         if threads:
             options.intra_op_num_threads = threads
+        # idle pool threads sleep rather than spin: spinning took CPU the rest of the tick needs
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         except Exception as exc:
@@ -86,9 +88,7 @@ class OnnxNet:
         self.meta = dict(meta)
 
     def __call__(self, images_uint8):
-        # the graph takes BGR-normalised NCHW float32, as openpose.normalise makes it
-        x = (images_uint8[..., ::-1].transpose(0, 3, 1, 2).astype(np.float32) - 128.0) / 256.0
-        heat, paf = self.session.run(["heatmaps", "pafs"], {"images": x})
+        heat, paf = self.session.run(["heatmaps", "pafs"], {"images": network_input(images_uint8)})
         return heat, paf
 
 
@@ -104,8 +104,11 @@ def agent_feature(heat, paf, shape):
     unsure = np.where((top > 0.1) & (top < 0.5), top, 0.0)
     maps = np.concatenate([joint_maps, strength[None], unsure[None]]).clip(0, 1).astype(np.float32)
     C, H, W = shape
-    # one resize per channel: OpenCV resizes at most 4 channels at once
-    return np.stack([cv2.resize(m, (W, H), interpolation=cv2.INTER_AREA) for m in maps]).astype(features.WIRE_DTYPE)
+    # OpenCV's area resize takes at most 4 channels at once: the maps go 4 by 4, (h, w, 4) each
+    hwc = maps.transpose(1, 2, 0)
+    resized = [cv2.resize(np.ascontiguousarray(hwc[..., k:k + 4]), (W, H), interpolation=cv2.INTER_AREA)
+               for k in range(0, len(maps), 4)]
+    return np.concatenate([r.reshape(H, W, -1) for r in resized], -1).transpose(2, 0, 1).astype(features.WIRE_DTYPE)
 
 
 class CnnBackend(Backend):
@@ -146,6 +149,13 @@ class CnnBackend(Backend):
             feature = agent_feature(h, p, self.feature_shape(frame["resolution_px"]))
             out.append(Inference(people, np.full(len(people), -1, np.int32), 0, feature, len(people)))
         return out
+
+    def warm_up(self, images):
+        w, h = self.net.config.input_size_px
+        for _ in range(3):  # a network's first two passes of a shape took 2-3 times its later ones here
+            self.net(np.zeros((images, h, w, 3), np.uint8))
+            if self.tta == "rotate":
+                self.net(np.zeros((1, w, h, 3), np.uint8))
 
     def _rotations(self, image, upright, previous, size):
         """The people of `image` from its four turns: for each person, the turn that scores best."""

@@ -1,6 +1,7 @@
 """The COCO-18 keypoints of OpenPose and their part affinity fields: the layout the published
 Lightweight OpenPose checkpoint predicts, its mapping onto the project's (Panoptic coco19) skeleton,
-the training targets, and the decoding of heat maps and PAFs into people.
+the network's input, the training targets, and the decoding of heat maps and PAFs into people.
+Numpy only: onnxruntime's backend decodes with it and never imports PyTorch.
 
 Targets and peak finding are whole-array numpy; the grouping loops over the 19 limb types (never
 over pixels), pairing every candidate of one end with every candidate of the other at once.
@@ -9,7 +10,6 @@ over pixels), pairing every candidate of one end with every candidate of the oth
 import numpy as np
 
 from ..skeleton import INDEX, J
-from .openpose import STRIDE
 
 COCO18 = ("nose", "neck", "r_shoulder", "r_elbow", "r_wrist", "l_shoulder", "l_elbow", "l_wrist", "r_hip",
           "r_knee", "r_ankle", "l_hip", "l_knee", "l_ankle", "r_eye", "l_eye", "r_ear", "l_ear")
@@ -23,12 +23,14 @@ LIMB_PAF = np.array([[12, 13], [20, 21], [14, 15], [16, 17], [22, 23], [24, 25],
 TO_COCO = np.array([COCO18.index(name) if name in COCO18 else -1 for name in sorted(INDEX, key=INDEX.get)])
 HIPS = (COCO18.index("l_hip"), COCO18.index("r_hip"))
 
+STRIDE = 8              # of the network's maps, in input pixels
 SIGMA_PX = 7.0          # heat-map Gaussians, in input pixels (the paper's 7 at 368 px)
 PAF_WIDTH_PX = 8.0      # half-width of a limb's field, in input pixels
 PEAK_MIN = 0.1          # heat-map peaks below this are not keypoints
 PAF_SAMPLES = 10        # points read along a candidate limb
 PAF_MIN = 0.05          # a sample's agreement with the limb's direction that counts
 PAF_FRACTION = 0.8      # of the samples that must agree
+MIN_KEYPOINTS = 2       # a person of fewer keypoints is not one
 
 
 _FROM_COCO = np.array([int(np.flatnonzero(TO_COCO == c)[0]) for c in range(K18)])  # COCO c is joint _FROM_COCO[c]
@@ -49,6 +51,17 @@ def from_coco(keypoints):
     both = (hips[..., 2] > 0).all(-1)
     out[..., INDEX["body_center"], :2] = np.where(both[..., None], hips[..., :2].mean(-2), np.nan)
     out[..., INDEX["body_center"], 2] = np.where(both, hips[..., 2].min(-1), 0.0)
+    return out
+
+
+def network_input(images_uint8):
+    """(B, H, W, 3) RGB uint8 -> (B, 3, H, W) float32 as the published network reads BGR images:
+    (pixel - 128) / 256, channels in BGR order; in one pass into the output (a chain of numpy
+    operations on the batch cost 4 ms a tick's five images here, this 0.6)."""
+    images = np.asarray(images_uint8)
+    out = np.empty((images.shape[0], 3) + images.shape[1:3], np.float32)
+    np.subtract(images[..., ::-1].transpose(0, 3, 1, 2), np.float32(128.0), out=out, dtype=np.float32)
+    out *= np.float32(1 / 256.0)
     return out
 
 
@@ -114,40 +127,52 @@ def peaks(heatmaps):
     return [found[c == k] for k in range(K18)]
 
 
-def _limb_scores(pafs, a, b, channels):
-    """(n, m) PAF scores of every candidate limb from a (n, 3) to b (m, 3), and whether enough of its
-    samples agree."""
+def _limb_scores(pafs, candidates):
+    """Every candidate limb of every limb type at once (the types' pairs concatenated: one gather
+    from the PAFs for the whole image, not one per type). Returns, per limb type, the (n, m) scores
+    of each candidate of one end with each of the other, and whether enough of its samples agree."""
     H, W = pafs.shape[1:]
-    vec = b[None, :, :2] - a[:, None, :2]                                                # (n, m, 2)
+    counts = np.array([len(c) for c in candidates])
+    n, m = counts[LIMBS[:, 0]], counts[LIMBS[:, 1]]                               # (L,) candidates of each end
+    ends = np.concatenate([[0], np.cumsum(n * m)])
+    limb = np.repeat(np.arange(len(LIMBS)), n * m)                                 # (N,) each pair's limb type
+    local = np.arange(ends[-1]) - ends[limb]
+    i, j = local // np.maximum(m[limb], 1), local % np.maximum(m[limb], 1)         # its candidates of each end
+    xy = np.concatenate([c[:, :2] for c in candidates])
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])                          # keypoint -> its first row
+    a, b = xy[first[LIMBS[limb, 0]] + i], xy[first[LIMBS[limb, 1]] + j]           # (N, 2)
+    vec = b - a
     length = np.linalg.norm(vec, axis=-1)
-    unit = vec / np.maximum(length, 1e-6)[..., None]
+    unit = vec / np.maximum(length, 1e-6)[:, None]
     t = np.linspace(0.0, 1.0, PAF_SAMPLES)
-    pts = a[:, None, None, :2] + vec[:, :, None] * t[:, None]                             # (n, m, S, 2)
-    cx = np.clip(np.rint((pts[..., 0] - (STRIDE - 1) / 2.0) / STRIDE).astype(int), 0, W - 1)
-    cy = np.clip(np.rint((pts[..., 1] - (STRIDE - 1) / 2.0) / STRIDE).astype(int), 0, H - 1)
-    field = np.stack([pafs[channels[0], cy, cx], pafs[channels[1], cy, cx]], -1)        # (n, m, S, 2)
-    agree = (field * unit[:, :, None]).sum(-1)                                           # (n, m, S)
+    # the samples' cells, x and y apart: (N, S) arrays, not an (N, S, 2) one and its slices
+    cx, cy = (np.clip(np.rint((a[:, c, None] + vec[:, c, None] * t - (STRIDE - 1) / 2.0) / STRIDE), 0, size - 1)
+              .astype(np.intp) for c, size in ((0, W), (1, H)))
+    cell = cy * W + cx                                                             # (N, S) flat, one channel
+    x_channel, y_channel = (LIMB_PAF[limb, c, None] * (H * W) for c in (0, 1))
+    flat = pafs.reshape(-1)
+    agree = flat[x_channel + cell] * unit[:, :1] + flat[y_channel + cell] * unit[:, 1:]  # (N, S)
     score = agree.mean(-1)
     good = ((agree > PAF_MIN).mean(-1) >= PAF_FRACTION) & (length > 0)
-    return score, good
+    return [(score[s:e].reshape(rows, cols), good[s:e].reshape(rows, cols))
+            for s, e, rows, cols in zip(ends[:-1], ends[1:], n, m)]
 
 
 def group(heatmaps, pafs, max_people=32):
     """People (n, 18, 3) x_px, y_px, score (NaN, 0 where missing) from one image's heat maps and
     PAFs: each limb type paired greedily by PAF score (one candidate of each end per limb), the
-    limbs joined into people where they share a keypoint."""
+    limbs joined into people where they share a keypoint. The pairing walks Python lists: a few
+    hundred small steps an image, each cheaper on a list than on a numpy scalar."""
     candidates = peaks(heatmaps)
-    owner = [np.full(len(c), -1) for c in candidates]    # candidate -> person
-    people = []                                          # per person: (18,) candidate index or -1
-    for (ka, kb), channels in zip(LIMBS, LIMB_PAF):
-        a, b = candidates[ka], candidates[kb]
-        if len(a) == 0 or len(b) == 0:
+    owner = [[-1] * len(c) for c in candidates]          # candidate -> person
+    people = []                                          # per person: [18] candidate index or -1
+    for (ka, kb), (score, good) in zip(LIMBS, _limb_scores(pafs, candidates)):
+        if not good.any():
             continue
-        score, good = _limb_scores(pafs, a, b, channels)
-        order = np.argsort(-np.where(good, score, -np.inf), axis=None)
+        cols = score.shape[1]
+        order = np.argsort(-np.where(good, score, -np.inf), axis=None)[:int(good.sum())]
         used_a, used_b = set(), set()
-        for flat in order[:int(good.sum())]:
-            i, j = divmod(int(flat), len(b))
+        for i, j in zip((order // cols).tolist(), (order % cols).tolist()):
             if i in used_a or j in used_b:
                 continue
             used_a.add(i), used_b.add(j)
@@ -155,27 +180,24 @@ def group(heatmaps, pafs, max_people=32):
             if pa < 0 and pb < 0:
                 if len(people) >= max_people:
                     continue
-                people.append(np.full(K18, -1))
+                people.append([-1] * K18)
                 pa = pb = len(people) - 1
             elif pa < 0:
                 pa = pb
             elif pb < 0:
                 pb = pa
             elif pa != pb:  # two partial people joined by this limb: merge where they do not clash
-                if ((people[pa] >= 0) & (people[pb] >= 0)).any():
+                if any(x >= 0 and y >= 0 for x, y in zip(people[pa], people[pb])):
                     continue
-                people[pa] = np.maximum(people[pa], people[pb])
-                owner = [np.where(o == pb, pa, o) for o in owner]
-                people[pb][:] = -1
+                people[pa] = [max(x, y) for x, y in zip(people[pa], people[pb])]
+                owner = [[pa if o == pb else o for o in row] for row in owner]
+                people[pb] = [-1] * K18
             people[pa][ka], people[pa][kb] = i, j
             owner[ka][i] = owner[kb][j] = pa
-    out = []
-    for person in people:
-        if (person >= 0).sum() < 2:
-            continue
-        kp = np.full((K18, 3), np.nan)
-        kp[:, 2] = 0.0
-        for k in np.flatnonzero(person >= 0):
-            kp[k] = candidates[k][person[k]]
-        out.append(kp)
-    return np.array(out).reshape(-1, K18, 3)
+    kept = np.array([p for p in people if sum(k >= 0 for k in p) >= MIN_KEYPOINTS], dtype=int).reshape(-1, K18)
+    out = np.full(kept.shape + (3,), np.nan)
+    out[..., 2] = 0.0
+    for k in range(K18):  # each keypoint's candidates, into the people that have one
+        has = kept[:, k] >= 0
+        out[has, k] = candidates[k][kept[has, k]]
+    return out

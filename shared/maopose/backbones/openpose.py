@@ -13,8 +13,9 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from .keypoints import network_input
+
 HEATMAPS, PAFS = 19, 38
-STRIDE = 8
 # the trunk's depthwise-separable blocks: (output channels at width 1, stride, dilation)
 TRUNK = ((64, 1, 1), (128, 2, 1), (128, 1, 1), (256, 2, 1), (256, 1, 1), (512, 1, 1), (512, 1, 2),
          (512, 1, 1), (512, 1, 1), (512, 1, 1), (512, 1, 1))
@@ -133,10 +134,8 @@ class LightweightOpenPose(nn.Module):
 
 
 def normalise(images_uint8):
-    """(B, H, W, 3) RGB uint8 -> (B, 3, H, W) float32 as the published network reads BGR images:
-    (pixel - 128) / 256, channels in BGR order."""
-    x = torch.as_tensor(images_uint8).flip(-1).permute(0, 3, 1, 2).float()
-    return (x - 128.0) / 256.0
+    """(B, H, W, 3) RGB uint8 -> the network's input tensor (keypoints.network_input)."""
+    return torch.from_numpy(network_input(images_uint8))
 
 
 def load_published(path):

@@ -24,10 +24,14 @@ def match(view, people):
 
 def score(views, detections):
     """`views` (backbones.views.View) and each one's detected people (n, J, 3) at the view's size ->
-    {"visible_joint_error_px", "hidden_joint_error_px", "people_found", "by_elevation", "by_height_px"}."""
+    {"visible_joint_error_px", "hidden_joint_error_px", "people_found", "false_people_per_view",
+    "by_elevation", "by_height_px"}; false_people_per_view: detections that are nobody (fragments of a
+    person the grouping split, or nothing), a view's mean."""
     rows = []   # (elevation, height, found, visible errors, hidden errors) per person to be found
+    false_people = []
     for view, people in zip(views, detections):
         found = dict(match(view, people))
+        false_people.append(len(people) - len(found))
         for p in np.flatnonzero(view.in_image.sum(1) >= MIN_JOINTS):
             errors = np.full(view.uv_px.shape[1], np.nan)
             if p in found:
@@ -47,5 +51,6 @@ def score(views, detections):
         return [{name: [edges[i], edges[i + 1]], **summary([r for r in rows if edges[i] <= r[key] < edges[i + 1]])}
                 for i in range(len(edges) - 1)]
 
-    return {**summary(rows), "by_elevation": binned(0, ELEVATION_BINS_DEG, "elevation_deg"),
+    return {**summary(rows), "false_people_per_view": float(np.mean(false_people)) if false_people else None,
+            "by_elevation": binned(0, ELEVATION_BINS_DEG, "elevation_deg"),
             "by_height_px": binned(1, HEIGHT_BINS_PX, "height_px")}

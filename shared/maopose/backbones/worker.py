@@ -17,6 +17,7 @@ class BackboneWorker:
         their pose2d are out and before the features are put (the agents on board encode them
         first: the commit waits for that, not for the bus copy)."""
         self.bus, self.backend, self.cameras, self.on_features = bus, backend, list(cameras), on_features
+        backend.warm_up(len(self.cameras))
         bus.subscribe_raw([bus.keys.frame(cam) for cam in self.cameras], self.on_frames, batch_wait_s=BATCH_WAIT_S)
         for cam in self.cameras:  # fusion waits only for the cameras whose backbone lives
             bus.announce("backbone", cam)

@@ -86,8 +86,9 @@ class CommitClock:
         bus.subscribe(bus.keys.commit, "commit", lambda key, commit: self._commits.put(commit))
         self.captured = -1   # the last tick captured
 
-    def ticks(self, stop):
-        """(tick, commit) of every tick due, once its slot has come; ends on a stop."""
+    def commits(self, stop):
+        """(tick, commit) of every tick to capture, as soon as its commit is in (the slot may be
+        ahead: `wait_for_slot`); ends on a stop."""
         while not stop.is_set():
             try:
                 commit = self._commits.get(timeout=0.1)
@@ -96,8 +97,18 @@ class CommitClock:
             tick = commit["tick"] + 1
             if commit["last"] or tick <= self.captured:  # the end, or a commit repeated for a tick already taken
                 continue
-            wait_s = (commit["next_capture_ns"] - now_ns()) / 1e9
-            if wait_s > 0 and stop.wait(wait_s):
-                return
             yield tick, commit
             self.captured = tick
+
+    @staticmethod
+    def wait_for_slot(commit, stop):
+        """Sleep until the slot `commit` names; True if stopped meanwhile."""
+        wait_s = (commit["next_capture_ns"] - now_ns()) / 1e9
+        return wait_s > 0 and stop.wait(wait_s)
+
+    def ticks(self, stop):
+        """(tick, commit) of every tick due, once its slot has come; ends on a stop."""
+        for tick, commit in self.commits(stop):
+            if self.wait_for_slot(commit, stop):
+                return
+            yield tick, commit

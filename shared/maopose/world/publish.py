@@ -1,12 +1,14 @@
 """The world's side of a tick on the bus: what every viewpoint images in every frame (Exposures),
-one capture put as a frame per camera and the truth (capture), the drones' virtual dome following
-fusion's estimate (Follower), and each camera's rendered image (RenderedImages)."""
+one tick's exposure simulated (expose) and put as a frame per camera and the truth (publish), the
+drones' virtual dome following fusion's estimate (Follower), and each camera's rendered image
+(RenderedImages)."""
 
 import logging
 import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -131,11 +133,11 @@ class RenderedImages:
         return self.renderer.render(joints, valid, Camera.of(self.world.dome, vp, self.renderer.size_px), vp)
 
 
-def capture(bus, world, exposures, tick, viewpoints, frames, images=None, previous=None):
-    """Simulate the exposure (or read the recorded one), then stamp it: capture_ns is when the
-    frames exist, as a camera stamps an image (the capture's own cost, rendering or decoding
-    included, is the `capture` stage). `exposures` None: the drones' world, whose cameras fly
-    from `previous` (the last tick's viewpoints) towards `viewpoints` first."""
+def expose(world, exposures, tick, viewpoints, frames, images=None, previous=None):
+    """Simulate the exposure of `tick` at `viewpoints` (or read the recorded one): its frames'
+    fields but the time stamp, and the seconds it took (the `capture` stage, rendering or decoding
+    included). `exposures` None: the drones' world, whose cameras fly from `previous` (the last
+    tick's viewpoints) towards `viewpoints` first."""
     start = time.perf_counter()
     frame = scene_frame(tick, frames)
     poses, flown = [None] * len(viewpoints), None
@@ -158,16 +160,35 @@ def capture(bus, world, exposures, tick, viewpoints, frames, images=None, previo
             image = images(frame, vp)
             pictures.append({} if image is None else {"image": encode_jpeg(image), "image_encoding": "jpeg",
                                                       "image_size_px": [image.shape[1], image.shape[0]]})
-    stage_s = time.perf_counter() - start
+    cameras = [dict(camera=camera, viewpoint=int(vp), seed=world.seed,
+                    resolution_px=[int(x) for x in world.dome.resolution[vp]],
+                    uv_px=np.where(in_view[camera, ..., None], uv[camera], 0.0), depth_cm=depth[camera],
+                    in_view=in_view[camera], seen=seen[camera], valid=valid, elevation_deg=elevation[camera],
+                    facing_cos=facing[camera], camera_pose=poses[camera], **pictures[camera])
+               for camera, vp in enumerate(viewpoints)]
+    return Exposure(tick, cameras, np.where(valid[..., None], joints, 0.0), valid, flown,
+                    time.perf_counter() - start)
+
+
+@dataclass
+class Exposure:
+    """One tick's frames as the cameras took them, not yet stamped and sent."""
+    tick: int
+    cameras: list           # per camera: its frame's fields
+    joints_cm: np.ndarray   # the truth
+    valid: np.ndarray
+    flown: dict             # the drones' flight (None in the dome)
+    stage_s: float          # what simulating the exposure took
+
+
+def publish(bus, exposure):
+    """Stamp an exposure and put its frames and truth: capture_ns is when the frames go out, as a
+    camera stamps an image when it has one."""
     capture_ns = now_ns()
-    bus.telemetry.observe_stage("capture", stage_s)
-    header = dict(tick=tick, capture_ns=capture_ns, stage_s=stage_s)
-    for camera, vp in enumerate(viewpoints):  # the frames first: the commit waits for them, not for the truth
-        bus.put(bus.keys.frame(camera), "frame", **header, camera=camera, viewpoint=int(vp), seed=world.seed,
-                resolution_px=[int(x) for x in world.dome.resolution[vp]],
-                uv_px=np.where(in_view[camera, ..., None], uv[camera], 0.0), depth_cm=depth[camera],
-                in_view=in_view[camera], seen=seen[camera], valid=valid, elevation_deg=elevation[camera],
-                facing_cos=facing[camera], camera_pose=poses[camera], **pictures[camera])
-    bus.put(bus.keys.truth, "truth", **header, joints_cm=np.where(valid[..., None], joints, 0.0), valid=valid)
-    if flown is not None:
-        bus.put(bus.keys.drones, "drones", tick=tick, capture_ns=capture_ns, **flown)
+    bus.telemetry.observe_stage("capture", exposure.stage_s)
+    header = dict(tick=exposure.tick, capture_ns=capture_ns, stage_s=exposure.stage_s)
+    for fields in exposure.cameras:  # the frames first: the commit waits for them, not for the truth
+        bus.put(bus.keys.frame(fields["camera"]), "frame", **header, **fields)
+    bus.put(bus.keys.truth, "truth", **header, joints_cm=exposure.joints_cm, valid=exposure.valid)
+    if exposure.flown is not None:
+        bus.put(bus.keys.drones, "drones", tick=exposure.tick, capture_ns=capture_ns, **exposure.flown)
