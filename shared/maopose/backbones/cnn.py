@@ -16,7 +16,7 @@ from ..errors import InputError
 from ..metrics import mean_joint_distance
 from ..skeleton import INDEX
 from ..world import features
-from ..world.render import decode_jpeg
+from ..world.render import decode_jpeg, encode_jpeg
 from . import Backend, Inference
 from .keypoints import HIPS, K18, TO_COCO, from_coco, group, network_input
 
@@ -29,7 +29,7 @@ class TorchNet:
     def __init__(self, path=None, threads=None):
         import torch
 
-        from .openpose import LightweightOpenPose, NetConfig, check_state, load_published
+        from .openpose import LightweightOpenPose, NetConfig, check_state, for_inference, load_published
 
         path = Path(path or SHIPPED)
         if not path.is_file():
@@ -51,6 +51,7 @@ class TorchNet:
             self.meta = {"name": "published"}
         self.net.eval()
         self.config = self.net.config
+        self.net = for_inference(self.net)
         self.torch = torch
         if threads:
             torch.set_num_threads(threads)
@@ -59,9 +60,9 @@ class TorchNet:
         from .openpose import normalise
 
         with self.torch.inference_mode():
-            features, stages = self.net(normalise(images_uint8))
+            features, stages = self.net(normalise(images_uint8).contiguous(memory_format=self.torch.channels_last))
         heat, paf = stages[-1]
-        return heat.numpy(), paf.numpy()
+        return heat.contiguous().numpy(), paf.contiguous().numpy()
 
 
 class OnnxNet:
@@ -151,11 +152,14 @@ class CnnBackend(Backend):
         return out
 
     def warm_up(self, images):
+        """A tick's batch of grey frames three times, decoding and grouping included: a network's
+        first two passes of a shape took 2-3 times its later ones here."""
         w, h = self.net.config.input_size_px
-        for _ in range(3):  # a network's first two passes of a shape took 2-3 times its later ones here
-            self.net(np.zeros((images, h, w, 3), np.uint8))
-            if self.tta == "rotate":
-                self.net(np.zeros((1, w, h, 3), np.uint8))
+        grey = encode_jpeg(np.full((h, w, 3), 128, np.uint8))
+        frames = [dict(image=grey, image_encoding="jpeg", camera=i, resolution_px=[w, h]) for i in range(images)]
+        for _ in range(3):
+            self.infer_batch(frames)
+        self.previous.clear()
 
     def _rotations(self, image, upright, previous, size):
         """The people of `image` from its four turns: for each person, the turn that scores best."""
