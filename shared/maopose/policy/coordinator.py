@@ -118,7 +118,9 @@ class Coordinator:
         resumed = resume_point(bus, N)  # a run in progress (this coordinator restarted): its tick and cameras
         tick, repeated = resumed[0] if resumed else 0, False
         current = np.asarray(resumed[1] if resumed else self.planner.select(0, None, self.recon))
-        slot0 = now_ns() + 20_000_000 - int(tick * period_s * 1e9)
+        # the first slot a period ahead (20 ms at least): the world has that long to expose its first
+        # frames, as it has for every later tick (rendered images took 50-70 ms the first time)
+        slot0 = now_ns() + int(max(0.02, period_s) * 1e9) - int(tick * period_s * 1e9)
         last_commit = dict(tick=tick - 1, capture_ns=slot0, targets=[int(v) for v in current], fallbacks=[],
                            next_capture_ns=slot0, commit_ns=now_ns(), consensus_s=0.0, plan_s=np.zeros(N),
                            encode_s=np.zeros(N), deadline_missed=False, last=False)
