@@ -30,7 +30,9 @@ PEAK_MIN = 0.1          # heat-map peaks below this are not keypoints
 PAF_SAMPLES = 10        # points read along a candidate limb
 PAF_MIN = 0.05          # a sample's agreement with the limb's direction that counts
 PAF_FRACTION = 0.8      # of the samples that must agree
-MIN_KEYPOINTS = 2       # a person of fewer keypoints is not one
+# a person of fewer keypoints is not one, as in the published decoder: most two-keypoint people are
+# a split-off limb (7.0 a view of them where 2 were kept, 2.2 at 3), and fusion paired them
+MIN_KEYPOINTS = 3
 
 
 _FROM_COCO = np.array([int(np.flatnonzero(TO_COCO == c)[0]) for c in range(K18)])  # COCO c is joint _FROM_COCO[c]
