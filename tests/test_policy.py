@@ -299,7 +299,7 @@ def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path, caps
     torch.manual_seed(0)
     agents = Agents(3, env.feature_shape.as_tuple(), (env.dome.grid_h, env.dome.grid_w), 1.0, shared=True)
     data = collect(agents, env, 1.0, IMITATION_KAPPA, True, np.random.default_rng(1))
-    assert math.isfinite(float(imitation_loss(agents, env.dome, env.local_bin, data, IMITATION_KAPPA, True)))
+    assert math.isfinite(float(imitation_loss(agents, env.dome, env.local_bin, data, IMITATION_KAPPA, True).detach()))
     saved = []
     best, _ = imitate(agents, env, lambda a: validate(a, env, args, (2.0, 2.0), True), 3, True,
                       lambda best, seconds: saved.append(best))
