@@ -5,6 +5,7 @@ from maopose.fusion.filters import OneEuroFilter
 from maopose.fusion.reconstruct import FusionConfig, Reconstructor
 from maopose.fusion.triangulation import Cameras, solve_views, triangulate, triangulate_pairwise_median, undistort
 from maopose.metrics import mpjpe_mm
+from maopose.world.detector import project
 from maopose.world.scenes import make_people
 from maopose.world.simulation import World
 
@@ -141,6 +142,36 @@ def test_geometric_association_recovers_people_without_ids(hd_dome, scene):
     est2 = recon.update(cams, [clean[v][rng.permutation(clean.shape[1])] for v in range(len(VIEWS))])
     order = np.argmin(d, axis=1)
     np.testing.assert_allclose(est2, people.joints_cm[1][order], atol=1e-6)
+
+
+def test_a_person_seen_once_goes_at_once_one_seen_again_is_carried_for_a_second_and_ids_hold(hd_dome, scene):
+    people, world = scene
+    cams = Cameras.from_dome(hd_dome, VIEWS)
+    P = len(people.joints_cm[0])
+
+    def views(tick, ghost=False, gone=()):
+        tick = min(tick, len(people.joints_cm) - 1)   # the scene's last frame, held
+        obs = world.observe(tick, VIEWS)
+        clean = np.concatenate([obs.uv_px, np.ones(obs.uv_px.shape[:3] + (1,))], -1)
+        if ghost:  # someone seen once, a metre to the side of person 0 in every view
+            d = hd_dome
+            moved, _, _ = project(people.joints_cm[tick][0] + [100.0, 0.0, 0.0], d.K[VIEWS], d.dist[VIEWS],
+                                  d.R[VIEWS], d.t[VIEWS])
+            clean = np.concatenate([clean, np.concatenate([moved, np.ones(moved.shape[:-1] + (1,))], -1)[:, None]], 1)
+        keep = [p for p in range(clean.shape[1]) if p not in gone]
+        return [clean[v][keep] for v in range(len(VIEWS))]
+
+    recon = Reconstructor(FusionConfig(known_ids=False, filter=False), rate_hz=10.0)
+    assert len(recon.update(cams, views(0, ghost=True))) == P + 1
+    ids = recon.ids[:P].copy()
+    assert len(recon.update(cams, views(1))) == P + 1      # carried the tick after
+    assert len(recon.update(cams, views(2))) == P          # and gone
+    np.testing.assert_array_equal(recon.ids, ids)
+    for tick in range(3, 15):  # person 0 unseen from tick 3: carried for 1 s at 10 Hz, then gone
+        est = recon.update(cams, views(tick, gone=(0,)))
+        assert len(est) == (P if tick < 13 else P - 1), tick
+    np.testing.assert_array_equal(recon.ids, ids[1:])
+    np.testing.assert_allclose(est, people.joints_cm[-1][1:], atol=1e-6)
 
 
 def test_two_cameras_on_one_viewpoint_count_as_one_view(hd_dome, scene):

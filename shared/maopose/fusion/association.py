@@ -72,28 +72,48 @@ def associate(cams, people_xy):
 
 
 class Tracker:
-    """Keeps identities of reconstructed people across ticks (Hungarian on mean joint distance)."""
+    """Keeps identities of reconstructed people across ticks (Hungarian on mean joint distance). A
+    track matched on two ticks or more is retired when no one matched it for `kept_ticks` ticks (a
+    person who left); one matched once, when the next tick does not match it (most are clusters of
+    a backbone's fragments that no later tick repeats: kept for ever, a CNN's made 285 tracks of 7
+    people in 30 s)."""
 
-    def __init__(self):
-        self.last = np.zeros((0, J, 3))  # (tracks, J, 3) last known joints of every track
+    def __init__(self, kept_ticks=10):
+        self.kept_ticks = kept_ticks
+        self.last = np.zeros((0, J, 3))            # (tracks, J, 3) last known joints of every track
+        self.ids = np.zeros(0, dtype=np.int64)     # (tracks,) each track's identity, never reused
+        self.missed = np.zeros(0, dtype=np.int64)  # (tracks,) ticks since it was last matched
+        self.hits = np.zeros(0, dtype=np.int64)    # (tracks,) ticks it was matched on
+        self.next_id = 0
 
     def assign(self, people_cm):
-        """Track index for each person (M, J, 3); new tracks get new indices."""
+        """Rows of the tracks for each person (M, J, 3), new tracks for those no track matches, and
+        the rows of the earlier tracks that are kept, in order (the rest retired): the caller keeps
+        its per-track state to the same rows."""
+        kept = np.flatnonzero(self.missed < np.where(self.hits >= 2, self.kept_ticks, 1))
+        self.last, self.ids, self.hits = self.last[kept], self.ids[kept], self.hits[kept]
+        self.missed = self.missed[kept] + 1
         M = len(people_cm)
-        ids = np.full(M, -1)
+        rows = np.full(M, -1)
         if len(self.last) and M:
             d = np.linalg.norm(people_cm[:, None] - self.last[None], axis=-1)       # (M, T, J)
             ok = np.isfinite(d)
             cost = np.where(ok, d, 0).sum(-1) / np.maximum(ok.sum(-1), 1)
             cost = np.where(ok.any(-1), cost, np.inf)
-            rows, cols = assign(cost, MAX_TRACK_JUMP_CM)
-            ids[rows] = cols
+            matched, cols = assign(cost, MAX_TRACK_JUMP_CM)
+            rows[matched] = cols
         n_tracks = len(self.last)
-        new = ids < 0
-        ids[new] = n_tracks + np.arange(new.sum())
+        new = rows < 0
+        rows[new] = n_tracks + np.arange(new.sum())
         last = np.full((n_tracks + new.sum(), J, 3), np.nan)
         last[:n_tracks] = self.last
         fresh = np.isfinite(people_cm)
-        last[ids] = np.where(fresh, people_cm, last[ids])
+        last[rows] = np.where(fresh, people_cm, last[rows])
         self.last = last
-        return ids
+        self.ids = np.concatenate([self.ids, self.next_id + np.arange(new.sum())])
+        self.next_id += int(new.sum())
+        self.missed = np.concatenate([self.missed, np.zeros(new.sum(), dtype=np.int64)])
+        self.hits = np.concatenate([self.hits, np.zeros(new.sum(), dtype=np.int64)])
+        self.missed[rows] = 0
+        self.hits[rows] += 1
+        return rows, kept

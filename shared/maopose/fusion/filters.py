@@ -18,6 +18,11 @@ class OneEuroFilter:
         self.x = None
         self.dx = None
 
+    def keep(self, rows):
+        """Keep the state of these entries along the first axis (tracks that stay), in this order."""
+        if self.x is not None:
+            self.x, self.dx = self.x[rows], self.dx[rows]
+
     def __call__(self, x, dt):
         """Filter x (any shape); NaN entries neither update nor disturb the state, and come back NaN.
         An entry seen for the first time (or again after NaN) starts from its value."""

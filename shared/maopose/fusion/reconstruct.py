@@ -56,13 +56,18 @@ def duplicate_views(P):
     return np.tril(same, -1).any(-1)
 
 
+# without known identities, how long a person no view found is still carried before it is dropped
+TRACK_KEPT_S = 1.0
+
+
 class Reconstructor:
     def __init__(self, config=FusionConfig(), rate_hz=10.0):
         self.config, self.dt = config, 1.0 / rate_hz
         self.filter = OneEuroFilter(config.min_cutoff_hz, config.beta)
         self.memory = None      # (P, J, 3) last estimate of every joint, filled from earlier ticks
-        self.tracker = Tracker()
+        self.tracker = Tracker(kept_ticks=max(1, round(TRACK_KEPT_S * rate_hz)))
         self.fresh = None       # (P, J) the joints the last tick triangulated (the rest carried)
+        self.ids = None         # (P,) each estimated person's identity: the tracks', without known ids
 
     def update(self, cams, detections, known_ids=None):
         """detections (V, P, J, 3), person index = identity (NaN rows for people a view missed), or,
@@ -70,12 +75,17 @@ class Reconstructor:
         (V, C, J, 3) of group_views. Returns (P, J, 3) cm, NaN where never seen."""
         if self.config.known_ids if known_ids is None else known_ids:
             fresh = self.triangulate_people(cams, np.asarray(detections))
+            self.ids = np.arange(len(fresh))
         else:
             grouped = detections if isinstance(detections, np.ndarray) else self.group_views(cams, detections)
             X = self.triangulate_people(cams, grouped) if grouped.shape[1] else np.zeros((0, J, 3))
-            ids = self.tracker.assign(X)
+            rows, kept = self.tracker.assign(X)
+            if self.memory is not None:  # the retired tracks' state goes with them
+                self.memory = self.memory[kept]
+                self.filter.keep(kept)
             fresh = np.full((len(self.tracker.last), J, 3), np.nan)
-            fresh[ids] = X
+            fresh[rows] = X
+            self.ids = self.tracker.ids.copy()
         return self.integrate(fresh)
 
     def integrate(self, fresh):

@@ -79,7 +79,7 @@ class FusionService:
         bus.telemetry.observe_stage("fusion", stage_s)
         published_ns = now_ns()
         bus.put(bus.keys.pose3d, "pose3d", tick=tick, capture_ns=capture_ns,
-                people=joints_to_wire(people_of(estimate, recon.fresh)), ids=np.arange(len(estimate), dtype=np.int32),
+                people=joints_to_wire(people_of(estimate, recon.fresh)), ids=recon.ids.astype(np.int32),
                 views=cams, stage_s=stage_s, published_ns=published_ns,
                 backbone_s=np.array([views[c]["stage_s"] for c in cams]))
         bus.telemetry.end_to_end.labels(path="capture_to_pose3d").observe((published_ns - capture_ns) / 1e9)
