@@ -144,7 +144,7 @@ def test_geometric_association_recovers_people_without_ids(hd_dome, scene):
     np.testing.assert_allclose(est2, people.joints_cm[1][order], atol=1e-6)
 
 
-def test_a_person_seen_once_goes_at_once_one_seen_again_is_carried_for_a_second_and_ids_hold(hd_dome, scene):
+def test_a_person_seen_once_goes_at_once_one_seen_again_is_carried_for_3_s_and_ids_hold(hd_dome, scene):
     people, world = scene
     cams = Cameras.from_dome(hd_dome, VIEWS)
     P = len(people.joints_cm[0])
@@ -167,9 +167,9 @@ def test_a_person_seen_once_goes_at_once_one_seen_again_is_carried_for_a_second_
     assert len(recon.update(cams, views(1))) == P + 1      # carried the tick after
     assert len(recon.update(cams, views(2))) == P          # and gone
     np.testing.assert_array_equal(recon.ids, ids)
-    for tick in range(3, 15):  # person 0 unseen from tick 3: carried for 1 s at 10 Hz, then gone
+    for tick in range(3, 35):  # person 0 unseen from tick 3: carried for 3 s at 10 Hz, then gone
         est = recon.update(cams, views(tick, gone=(0,)))
-        assert len(est) == (P if tick < 13 else P - 1), tick
+        assert len(est) == (P if tick < 33 else P - 1), tick
     np.testing.assert_array_equal(recon.ids, ids[1:])
     np.testing.assert_allclose(est, people.joints_cm[-1][1:], atol=1e-6)
 

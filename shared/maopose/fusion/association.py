@@ -78,7 +78,7 @@ class Tracker:
     a backbone's fragments that no later tick repeats: kept for ever, a CNN's made 285 tracks of 7
     people in 30 s)."""
 
-    def __init__(self, kept_ticks=10):
+    def __init__(self, kept_ticks=30):
         self.kept_ticks = kept_ticks
         self.last = np.zeros((0, J, 3))            # (tracks, J, 3) last known joints of every track
         self.ids = np.zeros(0, dtype=np.int64)     # (tracks,) each track's identity, never reused

@@ -56,8 +56,14 @@ def duplicate_views(P):
     return np.tril(same, -1).any(-1)
 
 
-# without known identities, how long a person no view found is still carried before it is dropped
-TRACK_KEPT_S = 1.0
+# Without known identities: how long a person no view found is still carried before it is dropped,
+# and the joints a cluster of views must triangulate to be a person (of a CNN's clusters on rendered
+# mafia views, those of 3-4 joints were 49 cm from anyone on average, those of 5-7 9 cm). Fusing a
+# recorded CNN session again (docs/BENCHMARKS.md, "Tracks that end"): 3 s and 5 joints kept 14 people
+# a tick for its 7, MPJPE 135.6 mm; 1 s and any cluster 22.8 people, 139.1 mm; every track for ever
+# 206 people, 133.7 mm (the Hungarian match of the score finds someone near in a crowd of ghosts)
+TRACK_KEPT_S = 3.0
+MIN_TRACKED_JOINTS = 5
 
 
 class Reconstructor:
@@ -79,6 +85,7 @@ class Reconstructor:
         else:
             grouped = detections if isinstance(detections, np.ndarray) else self.group_views(cams, detections)
             X = self.triangulate_people(cams, grouped) if grouped.shape[1] else np.zeros((0, J, 3))
+            X = X[np.isfinite(X).all(-1).sum(-1) >= MIN_TRACKED_JOINTS]
             rows, kept = self.tracker.assign(X)
             if self.memory is not None:  # the retired tracks' state goes with them
                 self.memory = self.memory[kept]
