@@ -49,7 +49,6 @@ class TorchNet:
         else:
             self.net = load_published(path)
             self.meta = {"name": "published"}
-        self.net.eval()
         self.config = self.net.config
         self.net = for_inference(self.net)
         self.torch = torch

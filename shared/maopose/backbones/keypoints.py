@@ -3,8 +3,8 @@ Lightweight OpenPose checkpoint predicts, its mapping onto the project's (Panopt
 the network's input, the training targets, and the decoding of heat maps and PAFs into people.
 Numpy only: onnxruntime's backend decodes with it and never imports PyTorch.
 
-Targets and peak finding are whole-array numpy; the grouping loops over the 19 limb types (never
-over pixels), pairing every candidate of one end with every candidate of the other at once.
+Targets and peak finding are whole-array numpy; the grouping scores every candidate limb of every
+type in one gather from the PAFs, then pairs them type by type (never a loop over pixels).
 """
 
 import numpy as np
