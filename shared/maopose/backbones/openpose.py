@@ -135,8 +135,8 @@ class LightweightOpenPose(nn.Module):
 
 def for_inference(net):
     """The network in eval mode, each BatchNorm folded into the convolution before it and the maps
-    kept channels-last: a tick's five images at 304x176 took 44 -> 32 ms on one thread here, 54 ->
-    19 ms on two, the same maps to 1e-5. Its state dict is no longer the checkpoint's."""
+    kept channels-last: a tick's five images at 304x176 took 44 -> 32-39 ms on one thread here, 54 ->
+    19-24 ms on two, the same maps to 1e-5. Its state dict is no longer the checkpoint's."""
     from torch.nn.utils.fusion import fuse_conv_bn_eval
 
     net = net.eval()

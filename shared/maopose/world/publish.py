@@ -39,7 +39,7 @@ class Exposures:
         if bytes_per_view * world.dome.size * world.frames > PRECOMPUTE_MAX_BYTES:
             return
         path = Path(cache) / f"{exposures_cache.key_of(world)}.npz" if cache else None
-        self.table = self._fits(exposures_cache.read(path)) if path and path.is_file() else None
+        self.table = self._fits(exposures_cache.read(path)) if path else None   # None where there is none
         if self.table is not None:
             self.read_from = path
             return
