@@ -69,6 +69,21 @@ def test_the_character_has_the_persons_bones_and_anthropometric_masses():
     assert np.allclose(from_sim(to_sim(joints)), joints)
 
 
+def test_bones_of_a_noisy_estimate_keep_the_persons_size():
+    """Noise and misplaced ankles lengthen bones measured one by one; the character's do not."""
+    people = make_people("ultimatum", 40, 10.0, seed=5)
+    truth = people.joints_cm[:, 2]
+    rng = np.random.default_rng(0)
+    noisy = truth + rng.normal(0.0, 3.0, truth.shape)
+    wrong = rng.random(len(noisy)) < 0.6                         # most frames: an ankle 30 cm off
+    noisy[wrong, INDEX["r_ankle"]] += rng.normal(0.0, 30.0, (wrong.sum(), 3))
+    true_bones, bones = Bones.measure(truth), Bones.measure(noisy)
+    shin = np.linalg.norm(noisy[:, INDEX["r_knee"]] - noisy[:, INDEX["r_ankle"]], axis=-1)
+    assert np.median(shin) / 100 > 1.15 * true_bones.shin          # one bone alone: over 15 % long
+    for name in ("thigh", "shin", "torso", "upper_arm", "forearm", "hip_half"):
+        assert abs(getattr(bones, name) / getattr(true_bones, name) - 1) < 0.04, name
+
+
 def test_inverse_kinematics_reaches_the_estimate_and_fills_gaps_linearly():
     people = make_people("ultimatum", 21, 10.0, seed=2)
     joints = people.joints_cm[:, 1].copy()

@@ -15,11 +15,13 @@ import numpy as np
 
 from ..skeleton import INDEX, J
 from ..world.gait import ANKLE_CM
+from ..world.people import body_sizes_cm
 
 # Segment mass fractions of body mass, limbs per side (de Leva 1996, adjusting Zatsiorsky-Seluyanov; men).
 MASS_FRACTION = {"head": 0.0694, "trunk": 0.4346, "upper_arm": 0.0271, "forearm": 0.0162, "hand": 0.0061,
                  "thigh": 0.1416, "shank": 0.0433, "foot": 0.0137}
 BMI = 23.0                      # body mass from height, kg/m²
+BONE_QUANTILE = 0.4
 CONTROL_HZ = 30.0
 SUBSTEPS = 16                   # physics steps per control step (2.1 ms each)
 FOOT_LENGTH_M, FOOT_WIDTH_M, SOLE_M = 0.24, 0.09, 0.03
@@ -65,19 +67,31 @@ class Bones:
 
     @classmethod
     def measure(cls, joints_cm):
-        """Bones of a (T, J, 3) sequence in cm (NaN where unseen)."""
+        """Bones of a (T, J, 3) sequence in cm (NaN where unseen): the proportions of the real people
+        in data/ (adults' segment ratios vary by a few percent), scaled by one factor read from every
+        bone at once. A bone measured on its own is as long as its ends' errors make it: noise
+        lengthens a bone more often than it shortens it, and an estimate whose ankles wander put the
+        shins of one person 40 % long, a leg that no reference can be tracked with. The factor is the
+        median over bones of each one's 40th percentile over the frames (the median of lengths runs
+        5-13 % long on the system's own estimates, the 40th percentile within 2 %)."""
         x = to_sim(joints_cm)
+        template = body_sizes_cm()
 
-        def length(a, b):
+        def lengths(a, b):
             d = np.linalg.norm(x[:, INDEX[a]] - x[:, INDEX[b]], axis=-1)
             d = d[np.isfinite(d)]
             if not len(d):
                 raise ValueError(f"no frame with both {a} and {b}")
-            return float(np.median(d))
+            return d
 
-        def mean(a, b):
-            return 0.5 * (length("l_" + a, "l_" + b) + length("r_" + a, "r_" + b))
+        def both(a, b):
+            return np.concatenate([lengths("l_" + a, "l_" + b), lengths("r_" + a, "r_" + b)])
 
+        measured = {"hip_half": 0.5 * lengths("l_hip", "r_hip"), "thigh": both("hip", "knee"),
+                    "shin": both("knee", "ankle"), "torso": lengths("neck", "body_center"),
+                    "shoulder_half": 0.5 * lengths("l_shoulder", "r_shoulder"),
+                    "upper_arm": both("shoulder", "elbow"), "forearm": both("elbow", "wrist")}
+        scale = float(np.median([np.quantile(d, BONE_QUANTILE) / (template[k] / 100.0) for k, d in measured.items()]))
         pelvis, neck = x[:, INDEX["body_center"]], x[:, INDEX["neck"]]
         shoulders = 0.5 * (x[:, INDEX["l_shoulder"]] + x[:, INDEX["r_shoulder"]])
         drop = np.linalg.norm(shoulders - neck, axis=-1)
@@ -85,11 +99,8 @@ class Bones:
         # the face in a frame at the neck: up along the neck->nose line's vertical, forward horizontal
         for name in ("nose", "l_eye", "r_eye", "l_ear", "r_ear"):
             head[name] = np.nanmedian(_in_body_frame(x, x[:, INDEX[name]] - neck), axis=0)
-        return cls(hip_half=0.5 * length("l_hip", "r_hip"), thigh=mean("hip", "knee"), shin=mean("knee", "ankle"),
-                   torso=float(np.nanmedian(np.linalg.norm(neck - pelvis, axis=-1))),
-                   shoulder_half=0.5 * length("l_shoulder", "r_shoulder"),
-                   shoulder_drop=float(np.nanmedian(drop)), upper_arm=mean("shoulder", "elbow"),
-                   forearm=mean("elbow", "wrist"), head=head)
+        return cls(**{k: scale * template[k] / 100.0 for k in measured}, shoulder_drop=float(np.nanmedian(drop)),
+                   head=head)
 
 
 def _in_body_frame(x, v):

@@ -135,6 +135,9 @@ class BackboneArgs:
     """optimiser steps"""
     learning_rate: float = 1e-3
     """Adam learning rate"""
+    final_learning_rate: float = 0.0
+    """if set, the rate falls along a cosine to this by the end of the steps or of max_minutes, whichever
+    comes first (0: constant)"""
     threads: int = 0
     """torch threads (0: torch's default)"""
     seed: int = 0
@@ -147,3 +150,6 @@ class BackboneArgs:
     """checkpoint path (default: models/backbone-<name>.pt); the last state goes to <out>.last"""
     resume: bool = False
     """continue from <out>.last"""
+    init: str = ""
+    """start from this train-backbone checkpoint's weights (fine-tuning; a fresh optimiser, the step count
+    and commands carried on)"""

@@ -63,6 +63,25 @@ def detect(net, images):
     return [from_coco(group(h, p)) for h, p in zip(heat, paf)]
 
 
+def cosine(start, end, spent):
+    """The learning rate when `spent` (0..1) of the budget is gone: a half cosine from start to end."""
+    return end + (start - end) * 0.5 * (1.0 + np.cos(np.pi * min(max(spent, 0.0), 1.0)))
+
+
+def initialise(net, config, path):
+    """Load a train-backbone checkpoint's weights into `net` (fine-tuning): its step and commands."""
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=False)
+        saved_config = saved["config"]
+    except (OSError, RuntimeError, KeyError, TypeError) as exc:
+        raise InputError(f"--init {path}: not a train-backbone checkpoint ({exc})") from None
+    if saved_config != config.as_dict():
+        raise InputError(f"--init {path}: a network of {saved_config}, not the one asked ({config.as_dict()})")
+    net.load_state_dict(saved["state_dict"])
+    meta = saved.get("meta", {})
+    return int(meta.get("step", 0)), list(meta.get("commands", []))
+
+
 def commit():
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
@@ -94,6 +113,9 @@ def train(args: BackboneArgs, command=""):
     net = LightweightOpenPose(config)
     optimizer = torch.optim.Adam(net.parameters(), lr=args.learning_rate)
     start_step, best, commands = 0, float("inf"), [command]
+    if args.init:
+        start_step, commands = initialise(net, config, args.init)
+        commands = commands + [command]
     if args.resume:
         if not last.is_file():
             raise InputError(f"--resume: {last} not found")
@@ -111,8 +133,15 @@ def train(args: BackboneArgs, command=""):
     window_start, window_images = time.monotonic(), 0
     meta = {"name": args.name, "trained_on": {"scenes": scenes, "seeds": [TRAIN_SEED_BASE,
             TRAIN_SEED_BASE + args.train_seeds - 1], "view_mix": asdict(mix)}, "args": asdict(args)}
+    first_step = start_step
     for step in tqdm(range(start_step, args.steps), desc="backbone", file=sys.stderr, initial=start_step,
                      total=args.steps):
+        if args.final_learning_rate:
+            spent = (step - first_step) / max(args.steps - first_step, 1)
+            if args.max_minutes:
+                spent = max(spent, (time.monotonic() - started) / (60 * args.max_minutes))
+            for param_group in optimizer.param_groups:
+                param_group["lr"] = cosine(args.learning_rate, args.final_learning_rate, spent)
         # 1. collect a batch of rendered photographs and their targets
         images, heat_t, paf_t = batch_of(training, rng, args.batch, size)
         # 2. forward every stage, L2 on heat maps and PAFs
