@@ -338,3 +338,28 @@ def test_bench_render_and_bench_backbone_report_what_they_measured(capsys):
     assert 0 < result["visible_joint_error_px"] < result["hidden_joint_error_px"]  # the detector model's
     assert [b["elevation_deg"] for b in result["by_elevation"]][0] == [-90, 15] and result["by_height_px"]
     assert result["batch5_ms"]["p50"] > 0 and result["full_size_batch5_ms"]["p50"] > 0
+
+
+def test_train_backbone_logs_validates_and_fine_tunes_from_its_checkpoint(tmp_path, capsys):
+    from maopose.cli import main
+
+    out = tmp_path / "backbone-tiny.pt"
+    tiny = ["--name", "tiny", "--channels", "8", "--input-width", "96", "--input-height", "64", "--scenes", "mafia",
+            "--train-seeds", "1", "--val-views", "2", "--batch", "1", "--validate-every", "2", "--threads", "1",
+            "--out", str(out)]
+    assert main(["train-backbone", *tiny, "--steps", "2"]) == 0
+    assert out.is_file() and out.with_suffix(".md").is_file()
+    tuned = tmp_path / "backbone-tuned.pt"
+    rest = tiny[:-1] + [str(tuned)]
+    assert main(["train-backbone", *rest, "--steps", "4", "--init", str(out), "--learning-rate", "1e-4",
+                 "--final-learning-rate", "1e-5"]) == 0
+    steps = [line.split(",")[0] for line in tuned.with_suffix(".csv").read_text().splitlines()[1:]]
+    assert steps == ["4"]                                        # the step count goes on from the checkpoint's
+    card = tuned.with_suffix(".md").read_text()
+    commands = next(line for line in card.splitlines() if line.startswith("Commands:"))
+    assert commands.count("; ") == 1                             # both runs' commands
+    capsys.readouterr()
+    wider = [a if a != "8" else "16" for a in rest]
+    assert main(["train-backbone", *wider, "--steps", "4", "--init", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--init" in err[0] and "not the one asked" in err[0]
