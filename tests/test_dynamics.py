@@ -213,3 +213,12 @@ def test_the_shipped_contact_classifier_beats_the_rule_on_a_held_out_run():
         truth.append(clip.contacts)
     learned, rule, truth = (np.concatenate(x) for x in (learned, rule, truth))
     assert scores(learned, truth)["f1"] > max(0.85, scores(rule, truth)["f1"] + 0.1)
+
+
+def test_a_contact_classifier_of_other_inputs_is_refused_in_one_line(tmp_path):
+    import torch
+    from maopose.dynamics.contacts import load_classifier
+    old = tmp_path / "contacts.pt"
+    torch.save({"state_dict": {"net.0.weight": torch.zeros(64, 43)}, "window": 6}, old)
+    with pytest.raises(ValueError, match="run maopose train-contacts"):
+        load_classifier(old)

@@ -92,7 +92,7 @@ class Bones:
                     "shoulder_half": 0.5 * lengths("l_shoulder", "r_shoulder"),
                     "upper_arm": both("shoulder", "elbow"), "forearm": both("elbow", "wrist")}
         scale = float(np.median([np.quantile(d, BONE_QUANTILE) / (template[k] / 100.0) for k, d in measured.items()]))
-        pelvis, neck = x[:, INDEX["body_center"]], x[:, INDEX["neck"]]
+        neck = x[:, INDEX["neck"]]
         shoulders = 0.5 * (x[:, INDEX["l_shoulder"]] + x[:, INDEX["r_shoulder"]])
         drop = np.linalg.norm(shoulders - neck, axis=-1)
         head = {}

@@ -10,7 +10,8 @@ from .. import dome as dome_mod
 from ..errors import InputError
 from ..stack.options import default_policy
 from .clips import eval_clip, eval_clips, seconds_span, session_clip
-from .contacts import DEFAULT_MODEL, WINDOW, learned_contacts, rule_contacts, save_classifier, scores, train_classifier
+from .contacts import (DEFAULT_MODEL, WINDOW, learned_contacts, load_classifier, rule_contacts, save_classifier, scores,
+                       train_classifier)
 from .output import write_refined
 from .ppo import PPOArgs
 from .reference import control_times, fill_gaps
@@ -40,6 +41,11 @@ def refine(source=None, scene=None, seed=2000, policy=None, cameras=5, person=No
         hide(clip, unseen)
     if contact_model == "learned" and not DEFAULT_MODEL.is_file():
         raise InputError(f"{DEFAULT_MODEL}: no contact classifier; run maopose train-contacts, or --contacts rule")
+    if contact_model == "learned":
+        try:
+            load_classifier()
+        except ValueError as exc:   # one of other inputs: said before any work
+            raise InputError(str(exc)) from None
     args = PPOArgs(steps=steps)
     n_windows = len(windows_of(len(control_times(len(clip.raw_cm), clip.fps))))
     updates = max(1, steps // (args.rollout * args.envs)) * args.rollout * args.envs
@@ -108,7 +114,8 @@ def _card(r):
     rows = "\n".join(f"| {name} | {r[name]['precision']:.3f} | {r[name]['recall']:.3f} | {r[name]['f1']:.3f} |"
                      for name in ("learned", "rule"))
     return (f"# contacts.pt: end-effector contact from 3D poses\n\n"
-            f"A two-layer MLP (64 tanh units) over each end effector's height, floor speed and vertical speed "
+            f"A two-layer MLP (64 tanh units) over each end effector's height, floor speed and vertical speed, "
+            f"the other foot's (or hand's), its height above that one, and the pelvis's floor speed and height, "
             f"in a window of ±{WINDOW} frames at 10 Hz, trained on the fused estimates of runs of "
             f"{', '.join(r['scenes'])} (5 cameras, the fixed rig, seeds {r['seeds'][0]}–{r['seeds'][-1]}, "
             f"{r['train_frames']} person-frames) against the world's true contacts. Held-out seeds "
