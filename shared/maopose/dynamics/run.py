@@ -94,17 +94,21 @@ def contact_examples(scenes, seeds, frames, cameras=5, policy="fixed"):
 
 
 def train_contacts(out, seeds=range(0, 6), held_out=range(2000, 2003), frames=200, epochs=20):
-    """Train the contact classifier on runs of CONTACT_SCENES at `seeds`, score it and the rule on
+    """Train the contact classifier on runs of CONTACT_SCENES at `seeds`, each under the fixed rig and
+    under the shipped MAO-Pose agents (their estimates err differently: trained on the rig's alone,
+    F1 0.930 on the rig's held-out estimates but 0.905 on the agents'), score it and the rule on
     `held_out` seeds, save it to `out` with a card beside it. Returns the scores."""
-    train = contact_examples(CONTACT_SCENES, list(seeds), frames)
-    test = contact_examples(CONTACT_SCENES, list(held_out), frames)
+    policies = ("fixed", default_policy(5, dome_mod.from_spec("hd")))
+    train = [e for policy in policies for e in contact_examples(CONTACT_SCENES, list(seeds), frames, policy=policy)]
+    test = [e for policy in policies for e in contact_examples(CONTACT_SCENES, list(held_out), frames, policy=policy)]
     net = train_classifier(train, epochs)
     truth = np.concatenate([c for _, _, c in test])
     learned = np.concatenate([learned_contacts(j, fps, net) for j, fps, _ in test])
     rule = np.concatenate([rule_contacts(j, fps) for j, fps, _ in test])
     result = {"learned": scores(learned, truth), "rule": scores(rule, truth),
               "train_frames": int(sum(len(c) for _, _, c in train)), "test_frames": int(len(truth)),
-              "scenes": list(CONTACT_SCENES), "seeds": list(seeds), "held_out": list(held_out)}
+              "scenes": list(CONTACT_SCENES), "seeds": list(seeds), "held_out": list(held_out),
+              "policies": [p.split("=")[0] + (f" ({Path(p.split('=', 1)[1]).name})" if "=" in p else "") for p in policies]}
     save_classifier(net, out, json.dumps(result))
     Path(out).with_suffix(".md").write_text(_card(result))
     return result
@@ -117,7 +121,8 @@ def _card(r):
             f"A two-layer MLP (64 tanh units) over each end effector's height, floor speed and vertical speed, "
             f"the other foot's (or hand's), its height above that one, and the pelvis's floor speed and height, "
             f"in a window of ±{WINDOW} frames at 10 Hz, trained on the fused estimates of runs of "
-            f"{', '.join(r['scenes'])} (5 cameras, the fixed rig, seeds {r['seeds'][0]}–{r['seeds'][-1]}, "
+            f"{', '.join(r['scenes'])} (5 cameras, each run under {' and under '.join(r['policies'])}, seeds "
+            f"{r['seeds'][0]}–{r['seeds'][-1]}, "
             f"{r['train_frames']} person-frames) against the world's true contacts. Held-out seeds "
             f"{r['held_out'][0]}–{r['held_out'][-1]} ({r['test_frames']} person-frames), all four end effectors:\n\n"
             f"| model | precision | recall | F1 |\n|---|---|---|---|\n{rows}\n\n"
