@@ -21,7 +21,7 @@ from ..world.people import body_sizes_cm
 MASS_FRACTION = {"head": 0.0694, "trunk": 0.4346, "upper_arm": 0.0271, "forearm": 0.0162, "hand": 0.0061,
                  "thigh": 0.1416, "shank": 0.0433, "foot": 0.0137}
 BMI = 23.0                      # body mass from height, kg/m²
-BONE_QUANTILE = 0.4
+BONE_QUANTILE = 0.4              # of a bone's lengths over the frames (Bones.measure)
 CONTROL_HZ = 30.0
 SUBSTEPS = 16                   # physics steps per control step (2.1 ms each)
 FOOT_LENGTH_M, FOOT_WIDTH_M, SOLE_M = 0.24, 0.09, 0.03
@@ -73,7 +73,7 @@ class Bones:
         lengthens a bone more often than it shortens it, and an estimate whose ankles wander put the
         shins of one person 40 % long, a leg that no reference can be tracked with. The factor is the
         median over bones of each one's 40th percentile over the frames (the median of lengths runs
-        5-13 % long on the system's own estimates, the 40th percentile within 2 %)."""
+        2-13 % long on the system's own estimates, the 40th percentile within 5 %)."""
         x = to_sim(joints_cm)
         template = body_sizes_cm()
 

@@ -17,7 +17,7 @@ FALL_DRIFT_M = 0.5         # ... or the pelvis this far from its reference
 CONTACT_M = 0.01           # a sole or hand this near the floor touches it
 # the root assist's gains per kg of body: 60 N/m per kg pulls a 62 kg body with 186 N at 5 cm; the
 # turning gain holds a walker upright (at 5 N·m/rad per kg one tipped 30-60° and hung in the assist,
-# feet off the floor: 1.3-1.9 × the estimate's MPJPE; at 20, 1.0-1.1); more damping than 0.5 N·m·s/rad
+# feet off the floor: 1.3-1.9 × the estimate's MPJPE; at 20, 0.8-1.1); more damping than 0.5 N·m·s/rad
 # per kg, applied outside the integrator, makes the pelvis's small inertia blow up
 ASSIST_KP, ASSIST_KD, ASSIST_KP_ROT, ASSIST_KD_ROT = 60.0, 12.0, 20.0, 0.5
 REST_HEIGHT_M = np.array([0.0, 0.0, 0.035, 0.035])   # soles, and wrists at their forearm's radius
