@@ -311,13 +311,14 @@ def test_rotated_keypoints_turn_back_and_each_person_is_kept_once():
 
 
 @pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped backbone")
-def test_rotation_tta_runs_the_turns_and_finds_people(scene, hd_dome):
+@pytest.mark.parametrize("spec", ["cnn", f"onnx={SHIPPED.with_suffix('.onnx')}"])   # the graph takes turned images
+def test_rotation_tta_runs_the_turns_and_finds_people(scene, hd_dome, spec):
     from maopose.backbones import make_backend
 
     joints, valid = scene.truth(0)
     frames = [{"image": encode_jpeg(Renderer(0).render(joints, valid, Camera.of(hd_dome, vp), vp)),
                "image_encoding": "jpeg", "resolution_px": [1920, 1080], "camera": i} for i, vp in enumerate((2, 4))]
-    backend = make_backend("cnn", tta="rotate")
+    backend = make_backend(spec, tta="rotate")
     first = backend.infer_batch(frames)
     again = backend.infer_batch(frames)  # now with the previous frame to be coherent with
     assert all(len(o.people) > 0 for o in first + again)

@@ -20,7 +20,8 @@ class _LastStage(torch.nn.Module):
 
 def export_onnx(checkpoint, path):
     """Write the checkpoint's network to `path`; returns its input size (w, h). The graph takes
-    (B, 3, h, w) float32 normalised as openpose.normalise does; the batch size is free."""
+    (B, 3, h, w) float32 normalised as openpose.normalise does; the batch size is free, and so are h
+    and w (the network is convolutional: `--tta rotate` feeds it the image turned, h and w swapped)."""
     import onnx
 
     net = TorchNet(checkpoint)
@@ -31,7 +32,7 @@ def export_onnx(checkpoint, path):
         # for a graph of plain convolutions that this one writes exactly (tests/test_pixels.py)
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(_LastStage(net.net), example, path, input_names=["images"], output_names=["heatmaps", "pafs"],
-                          dynamic_axes={"images": {0: "batch"}, "heatmaps": {0: "batch"}, "pafs": {0: "batch"}},
+                          dynamic_axes={name: {0: "batch", 2: "height", 3: "width"} for name in ("images", "heatmaps", "pafs")},
                           opset_version=17, dynamo=False)
     model = onnx.load(path)
     for key, value in {"input_size_px": f"{w},{h}", "source": str(checkpoint or "models/backbone-small.pt")}.items():
