@@ -343,7 +343,9 @@ def test_bench_render_and_bench_backbone_report_what_they_measured(capsys):
 
 def test_train_backbone_logs_validates_and_fine_tunes_from_its_checkpoint(tmp_path, capsys):
     from maopose.cli import main
+    from maopose.train.backbone import cosine
 
+    assert (cosine(1e-4, 1e-5, 0.0), cosine(1e-4, 1e-5, 0.5), cosine(1e-4, 1e-5, 2.0)) == pytest.approx((1e-4, 5.5e-5, 1e-5))
     out = tmp_path / "backbone-tiny.pt"
     tiny = ["--name", "tiny", "--channels", "8", "--input-width", "96", "--input-height", "64", "--scenes", "mafia",
             "--train-seeds", "1", "--val-views", "2", "--batch", "1", "--validate-every", "2", "--threads", "1",

@@ -73,7 +73,7 @@ class Bones:
         lengthens a bone more often than it shortens it, and an estimate whose ankles wander put the
         shins of one person 40 % long, a leg that no reference can be tracked with. The factor is the
         median over bones of each one's 40th percentile over the frames (the median of lengths runs
-        2-13 % long on the system's own estimates, the 40th percentile within 5 %)."""
+        1-13 % long on the system's own estimates, the 40th percentile within 5 %)."""
         x = to_sim(joints_cm)
         template = body_sizes_cm()
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .character import CONTROL_HZ, Bones, Character, from_sim
-from .contacts import SOLE_CM, learned_contacts, load_classifier, rule_contacts, scores
+from .contacts import SOLE_CM, learned_contacts, rule_contacts, scores
 from .ppo import PPOArgs, train_window, run_policy
 from .reference import FEET, fill_gaps, make_reference
 from .tracking import Tracker
@@ -57,13 +57,13 @@ def windows_of(frames, hz=CONTROL_HZ, window_s=WINDOW_S, hop_s=HOP_S):
     return [(s, s + size) for s in starts]
 
 
-def refine_clip(clip, ppo=PPOArgs(), contact_model="learned", progress=None):
-    """Refine `clip` with PPO budget `ppo` per window; contact_model "learned" (models/contacts.pt)
-    or "rule". Returns Refined."""
+def refine_clip(clip, ppo=PPOArgs(), classifier=None, progress=None):
+    """Refine `clip` with PPO budget `ppo` per window; contacts by `classifier` (a ContactNet, as
+    contacts.load_classifier gives) or, where None, the height/speed rule. Returns Refined."""
     started = time.perf_counter()
     seen = np.where(clip.fresh[..., None], clip.raw_cm, np.nan)
     filled, _ = fill_gaps(seen)
-    contacts = (learned_contacts(filled, clip.fps, load_classifier()) if contact_model == "learned"
+    contacts = (learned_contacts(filled, clip.fps, classifier) if classifier is not None
                 else rule_contacts(filled, clip.fps))
     character = Character(Bones.measure(seen))
     reference = make_reference(character, filled, contacts, clip.fps)

@@ -32,6 +32,14 @@ def refine(source=None, scene=None, seed=2000, policy=None, cameras=5, person=No
         raise InputError(f"--steps {steps}: expected a PPO budget of 0 or more control steps per window")
     if unseen is not None:
         seconds_span(unseen, "--unseen", "1.5:2.1")     # checked before the work, used once the clip is in
+    classifier = None   # the height/speed rule
+    if contact_model == "learned":   # said before any work: missing, or one of other inputs
+        if not DEFAULT_MODEL.is_file():
+            raise InputError(f"{DEFAULT_MODEL}: no contact classifier; run maopose train-contacts, or --contacts rule")
+        try:
+            classifier = load_classifier()
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
     if source is not None:
         clip = session_clip(source, person, seconds)
     else:
@@ -39,19 +47,12 @@ def refine(source=None, scene=None, seed=2000, policy=None, cameras=5, person=No
         clip = eval_clip(scene, seed, seconds or "0:4", person or 0, cameras, policy)
     if unseen is not None:
         hide(clip, unseen)
-    if contact_model == "learned" and not DEFAULT_MODEL.is_file():
-        raise InputError(f"{DEFAULT_MODEL}: no contact classifier; run maopose train-contacts, or --contacts rule")
-    if contact_model == "learned":
-        try:
-            load_classifier()
-        except ValueError as exc:   # one of other inputs: said before any work
-            raise InputError(str(exc)) from None
     args = PPOArgs(steps=steps)
     n_windows = len(windows_of(len(control_times(len(clip.raw_cm), clip.fps))))
     updates = max(1, steps // (args.rollout * args.envs)) * args.rollout * args.envs
     with tqdm(total=n_windows * updates, unit="step", desc=f"refine person {clip.person}", disable=quiet) as bar:
         try:
-            refined = refine_clip(clip, args, contact_model, bar.update)
+            refined = refine_clip(clip, args, classifier, bar.update)
         except ValueError as exc:     # a joint never seen, a clip shorter than a window
             raise InputError(f"person {clip.person} of {clip.about.get('source')}: {exc}; nothing to refine "
                              "from") from None

@@ -133,11 +133,10 @@ def train(args: BackboneArgs, command=""):
     window_start, window_images = time.monotonic(), 0
     meta = {"name": args.name, "trained_on": {"scenes": scenes, "seeds": [TRAIN_SEED_BASE,
             TRAIN_SEED_BASE + args.train_seeds - 1], "view_mix": asdict(mix)}, "args": asdict(args)}
-    first_step = start_step
     for step in tqdm(range(start_step, args.steps), desc="backbone", file=sys.stderr, initial=start_step,
                      total=args.steps):
         if args.final_learning_rate:
-            spent = (step - first_step) / max(args.steps - first_step, 1)
+            spent = (step - start_step) / max(args.steps - start_step, 1)
             if args.max_minutes:
                 spent = max(spent, (time.monotonic() - started) / (60 * args.max_minutes))
             for param_group in optimizer.param_groups:
