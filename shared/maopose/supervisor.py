@@ -27,7 +27,10 @@ class Supervisor:
         self.restarts = {}       # name -> restarts so far
 
     def check(self, now=None):
-        now = time.monotonic() if now is None else now
+        with self.stack.lock:
+            self._check(time.monotonic() if now is None else now)
+
+    def _check(self, now):
         stack = self.stack
         for name, proc in stack.procs.items():
             code = proc.poll()

@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -69,6 +70,9 @@ class Stack:
         self.commands = {}   # name -> argv (to restart one)
         self.started_at = {}  # name -> monotonic time of its last start
         self.held = set()    # services stopped on purpose (kill()): the supervisor leaves them down
+        # start() and kill() may come from another thread than the supervisor's check(): under this lock
+        # the supervisor never sees a dead process that is no longer held before its successor is in procs
+        self.lock = threading.RLock()
         self.recordings = [options.record] if options.record else []  # a restarted recorder starts a new file
 
     def scene_args(self):
@@ -113,13 +117,12 @@ class Stack:
         self.start(name)
 
     def start(self, name):
-        log = open(self.log_dir / f"{name}.log", "ab")
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "MAOPOSE_PARENT_PID": str(os.getpid())}  # ends with us
-        self.held.discard(name)
-        self.started_at[name] = time.monotonic()
-        self.procs[name] = subprocess.Popen(self.commands[name], stdout=log, stderr=subprocess.STDOUT, env=env,
-                                            cwd=ROOT, start_new_session=True)
-        log.close()
+        with self.lock, open(self.log_dir / f"{name}.log", "ab") as log:
+            self.started_at[name] = time.monotonic()
+            self.procs[name] = subprocess.Popen(self.commands[name], stdout=log, stderr=subprocess.STDOUT, env=env,
+                                                cwd=ROOT, start_new_session=True)
+            self.held.discard(name)
 
     def restart(self, name, count):
         """Start a service that died again, for the `count`th time: a recorder into a new file
@@ -186,10 +189,12 @@ class Stack:
     def kill(self, name, sig=signal.SIGKILL, hold=True):
         """Send `sig` to a service and wait for its end; held (the default), it stays down until
         start(name), else the supervisor restarts it as it would any service that died."""
-        if hold:
-            self.held.add(name)
-        self.procs[name].send_signal(sig)
-        self.procs[name].wait(10)
+        with self.lock:
+            if hold:
+                self.held.add(name)
+            proc = self.procs[name]
+            proc.send_signal(sig)
+        proc.wait(10)
 
     def scrape(self, name):
         try:
