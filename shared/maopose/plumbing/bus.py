@@ -160,7 +160,7 @@ class Bus:
         else:  # zenoh reads no set of channels: each key's callback feeds one queue
             samples = queue.Queue(capacity * len(keys))
             for key in keys:
-                self._keep.append(self.session.declare_subscriber(key, samples.put))
+                self._keep.append(self.session.declare_subscriber(key, direct(samples.put)))
             self._keep.append(_Closer(samples))
             receive = samples.get
 
@@ -231,7 +231,7 @@ class Bus:
                 if last:
                     query.drop()  # the query's end: the asker stops waiting
             handler(request, respond)
-        self._keep.append(self.session.declare_queryable(key, on_query))
+        self._keep.append(self.session.declare_queryable(key, direct(on_query)))
 
     def ask(self, key, request, timeout_s):
         """The first reply (ok or error) to a query on `key`, or None by the timeout."""
@@ -353,6 +353,14 @@ def replies(session, key, payload, timeout_s, any_key=False):
     """The replies to a query as they come, unconsolidated; `any_key`: on keys other than the query's too."""
     return session.get(key, payload=payload, timeout=timeout_s, express=True, consolidation=zenoh.ConsolidationMode.NONE,
                        accept_replies=zenoh.ReplyKeyExpr.ANY if any_key else zenoh.ReplyKeyExpr.MATCHING_QUERY)
+
+
+def direct(callback):
+    """`callback` run on zenoh's own receiving thread: zenoh-python otherwise hands every sample to
+    a Python thread of the callback's own, one more wake-up a message. Only for callbacks that
+    return at once and never wait for the bus (a sample queued, a query's request decoded and
+    answered): a callback that waited would hold up everything the session receives."""
+    return zenoh.handlers.Callback(callback, indirect=False)
 
 
 def now_ns():
