@@ -222,3 +222,14 @@ def test_a_contact_classifier_of_other_inputs_is_refused_in_one_line(tmp_path):
     torch.save({"state_dict": {"net.0.weight": torch.zeros(64, 43)}, "window": 6}, old)
     with pytest.raises(ValueError, match="run maopose train-contacts"):
         load_classifier(old)
+
+
+def test_an_effectors_height_above_its_own_low_ignores_a_constant_offset_of_the_estimate():
+    from maopose.dynamics.contacts import WINDOW, windowed
+    people = make_people("walk", 60, 10.0, seed=3)
+    joints = people.joints_cm[:, 0]
+    lifted = joints + np.array([0.0, -4.0, 0.0])          # every joint 4 cm higher (y is down)
+    low, lifted_low = (windowed(j, 10.0)[..., -(2 * WINDOW + 1):] for j in (joints, lifted))
+    np.testing.assert_allclose(low, lifted_low, atol=1e-6)
+    own_height = windowed(joints, 10.0)[..., :2 * WINDOW + 1]
+    assert not np.allclose(own_height, windowed(lifted, 10.0)[..., :2 * WINDOW + 1])

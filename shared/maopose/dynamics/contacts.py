@@ -19,6 +19,7 @@ WINDOW = 10                                             # frames either side the
 PARTNER = [1, 0, 3, 2]                                  # the other foot, the other hand
 CUE_SCALE = np.array([10.0, 100.0, 100.0])              # cm, cm/s, cm/s
 RULE_HEIGHT_CM, RULE_SPEED_CM_S = 6.0, 30.0
+LOW_PERCENTILE = 10         # an effector's "floor" in a sequence: its height this low a percentile
 DEFAULT_MODEL = Path(__file__).resolve().parents[3] / "models" / "contacts.pt"
 
 
@@ -41,22 +42,27 @@ def windowed(joints_cm, fps):
     """(T, J, 3) filled joints -> (T, 4, N_INPUTS) inputs, for each end effector the window round
     each frame (edges repeated, scaled) of: its own cues, its partner's (the other foot, the other
     hand), its height above the partner's, and the pelvis's floor speed and height; and which
-    effector it is. A walker's feet take turns: the planted one is the lower and slower of the two,
-    which the pair shows better than either foot's noisy height alone (held-out F1 0.907 -> 0.93)."""
+    effector it is; and its height above its own low in the whole sequence (its LOW_PERCENTILE-th
+    percentile). A walker's feet take turns: the planted one is the lower and slower of the two,
+    which the pair shows better than either foot's noisy height alone (held-out F1 0.907 -> 0.93).
+    An estimate's feet may sit a few cm off the floor throughout: the height above the sequence's
+    own low reads past that (the F1 of six 4-s held-out clips 0.897 -> 0.912)."""
     c = cues(joints_cm, fps)
     T = len(c)
     index = np.clip(np.arange(T)[:, None] + np.arange(-WINDOW, WINDOW + 1), 0, T - 1)     # (T, 2W+1)
     own = np.tanh(np.moveaxis(c[index] / CUE_SCALE, 1, 2).reshape(T, 4, -1))
     above_partner = np.tanh((c[..., 0] - c[:, PARTNER, 0])[index] / CUE_SCALE[0]).transpose(0, 2, 1)
+    above_low = c[..., 0] - np.percentile(c[..., 0], LOW_PERCENTILE, axis=0)
+    above_low = np.tanh(above_low[index] / CUE_SCALE[0]).transpose(0, 2, 1)
     pelvis = joints_cm[:, INDEX["body_center"]]
     v = np.gradient(pelvis, 1.0 / fps, axis=0) if T > 1 else np.zeros_like(pelvis)
     body = np.stack([np.linalg.norm(v[:, [0, 2]], axis=-1), -pelvis[:, 1]], -1) / 100.0       # m/s, m
     body = np.broadcast_to(np.tanh(body[index]).reshape(T, 1, -1), (T, 4, 2 * (2 * WINDOW + 1)))
     which = np.broadcast_to(np.eye(4), (T, 4, 4))
-    return np.concatenate([own, own[:, PARTNER], above_partner, body, which], -1).astype(np.float32)
+    return np.concatenate([own, own[:, PARTNER], above_partner, body, which, above_low], -1).astype(np.float32)
 
 
-N_INPUTS = (3 + 3 + 1 + 2) * (2 * WINDOW + 1) + 4
+N_INPUTS = (3 + 3 + 1 + 2 + 1) * (2 * WINDOW + 1) + 4
 
 
 class ContactNet(nn.Module):

@@ -10,8 +10,8 @@ from .. import dome as dome_mod
 from ..errors import InputError
 from ..stack.options import default_policy
 from .clips import eval_clip, eval_clips, seconds_span, session_clip
-from .contacts import (DEFAULT_MODEL, WINDOW, learned_contacts, load_classifier, rule_contacts, save_classifier, scores,
-                       train_classifier)
+from .contacts import (DEFAULT_MODEL, LOW_PERCENTILE, WINDOW, learned_contacts, load_classifier, rule_contacts,
+                       save_classifier, scores, train_classifier)
 from .output import write_refined
 from .ppo import PPOArgs
 from .reference import control_times, fill_gaps
@@ -120,7 +120,8 @@ def _card(r):
                      for name in ("learned", "rule"))
     return (f"# contacts.pt: end-effector contact from 3D poses\n\n"
             f"A two-layer MLP (64 tanh units) over each end effector's height, floor speed and vertical speed, "
-            f"the other foot's (or hand's), its height above that one, and the pelvis's floor speed and height, "
+            f"the other foot's (or hand's), its height above that one and above its own low in the sequence "
+            f"(its {LOW_PERCENTILE}th percentile), and the pelvis's floor speed and height, "
             f"in a window of ±{WINDOW} frames at 10 Hz, trained on the fused estimates of runs of "
             f"{', '.join(r['scenes'])} (5 cameras, each run under {' and under '.join(r['policies'])}, seeds "
             f"{r['seeds'][0]}–{r['seeds'][-1]}, "
