@@ -99,6 +99,10 @@ class Monitor:
         self.joined = {}     # (service, id) -> monotonic times its liveliness token appeared
         self.outages = Outages(stale_after_s(rate_hz))
         self.last_eval_at = None
+        # what the run's loop asks 20 times a second and the status line once, kept as the messages
+        # come: scanning every commit each time cost 0.4 ms a tick after 60 s and 14 ms after an hour
+        self._ticks, self._last_commit_at, self._fallbacks, self._misses = 0, None, 0, 0
+        self._last = {"commits": -1, "evals": -1, "target_evals": -1}   # the highest tick of each
         k = bus.keys
         for service in ("agent", "backbone", "world", "fusion", "recorder"):
             bus.watch_alive(service, self._presence(service))
@@ -122,8 +126,10 @@ class Monitor:
     def _on_eval(self, key, m):
         with self.lock:
             self.evals[m["tick"]] = m["mpjpe_mm"]
+            self._last["evals"] = max(self._last["evals"], m["tick"])
             if m["target_mpjpe_mm"] is not None:
                 self.target_evals[m["tick"]] = m["target_mpjpe_mm"]
+                self._last["target_evals"] = max(self._last["target_evals"], m["tick"])
             self.last_eval_at = time.monotonic()
 
     def _on_truth(self, key, m):
@@ -137,7 +143,17 @@ class Monitor:
     def _on_commit(self, key, m):
         now = time.monotonic()
         with self.lock:
+            before = self.commits.get(m["tick"])      # a commit repeated for its tick replaces the first
+            if before is None and m["tick"] >= 0:
+                self._ticks += 1
+            if before is not None:
+                self._fallbacks -= len(before["fallbacks"])
+                self._misses -= bool(before["deadline_missed"])
             self.commits[m["tick"]] = {**{k: m[k] for k in COMMIT_KEPT}, "received_at": now}
+            self._fallbacks += len(m["fallbacks"])
+            self._misses += bool(m["deadline_missed"])
+            self._last_commit_at = now
+            self._last["commits"] = max(self._last["commits"], m["tick"])
             if m["tick"] >= 0 and self.first_commit_at is None:
                 self.first_commit_at = now
             if m["tick"] >= 0:
@@ -161,11 +177,16 @@ class Monitor:
 
     def ticks(self):
         with self.lock:
-            return sum(1 for t in self.commits if t >= 0)
+            return self._ticks
 
     def last_commit_at(self):
         with self.lock:
-            return max((c["received_at"] for c in self.commits.values()), default=None)
+            return self._last_commit_at
+
+    def _latest(self, name, n=50):
+        """The values of the last `n` ticks (of ticks 0 on) of self.<name>, in tick order; under self.lock."""
+        by_tick, last = getattr(self, name), self._last[name]
+        return [by_tick[t] for t in range(max(0, last - n + 1), last + 1) if t in by_tick]
 
     def down(self):
         """(Outages.down() now, the age in seconds of the last MPJPE where it is stale, else None)."""
@@ -218,11 +239,8 @@ class Monitor:
 
     def status_line(self):
         with self.lock:
-            commits = [self.commits[t] for t in sorted(self.commits)[-50:] if t >= 0]
-            mpjpe = [self.evals[t] for t in sorted(self.evals)[-50:]]
-            target = [self.target_evals[t] for t in sorted(self.target_evals)[-50:]]
-            fallbacks = sum(len(c["fallbacks"]) for c in self.commits.values())
-            misses = sum(bool(c["deadline_missed"]) for c in self.commits.values())
+            commits, mpjpe, target = (self._latest(name) for name in ("commits", "evals", "target_evals"))
+            fallbacks, misses = self._fallbacks, self._misses
             up = sum(service != "recorder" for service, _ in self.joined)  # the recorder is not waited for
         if not commits:  # the start takes seconds on few cores (13 processes importing their libraries)
             ready = f": {up} of {self.expected_tokens} ready (world, fusion, each camera's backbone and agent)" \
