@@ -12,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from maopose.cli import summary_line
@@ -140,6 +141,29 @@ def test_a_quiet_span_that_an_upstream_producer_caused_is_that_ones_outage():
     outages.seen("agent 0", 5.0, UPSTREAM["agent"])    # but this quiet span, the world up, is its own
     assert set(outages.summary(5.0)) == {"world", "agent 0"}
     assert outages.summary(5.0)["agent 0"]["count"] == 1 and outages.summary(5.0)["world"]["count"] == 1
+
+
+def test_the_monitor_counts_each_tick_once_when_its_commit_is_repeated_and_shows_the_last_ticks():
+    from types import SimpleNamespace
+    from maopose.monitor import Monitor
+    bus = SimpleNamespace(keys=SimpleNamespace(commit="c", eval="e", pose3d="p", truth="t", drones="d"),
+                          watch_alive=lambda *a: None, subscribe=lambda *a: None)
+    monitor = Monitor(bus, rate_hz=10.0)
+
+    def commit(tick, fallbacks=(), missed=False):
+        monitor._on_commit("c", dict(tick=tick, capture_ns=tick * 10**8, targets=[0, 1], fallbacks=list(fallbacks),
+                                     commit_ns=tick * 10**8 + 10**7, consensus_s=0.002, plan_s=np.zeros(2),
+                                     encode_s=np.zeros(2), deadline_missed=missed, next_capture_ns=0, last=False))
+    commit(-1)
+    for tick in range(120):
+        commit(tick, fallbacks=[1] if tick == 7 else [], missed=tick == 7)
+        monitor._on_eval("e", dict(tick=tick, mpjpe_mm=100.0 if tick < 70 else 50.0, target_mpjpe_mm=None,
+                                   viewpoints=[0, 1]))
+    commit(119, fallbacks=[0, 1], missed=True)   # the coordinator repeated its last commit
+    assert monitor.ticks() == 120 and monitor.last_commit_at() == monitor.commits[119]["received_at"]
+    line = monitor.status_line()
+    assert line.startswith("tick    119") and "fallbacks 3  misses 2" in line
+    assert "MPJPE   50.0 mm" in line        # the last 50 ticks' mean, not the run's
 
 
 def children(pid):
