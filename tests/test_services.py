@@ -308,6 +308,39 @@ def kill_for_2_s_and_restart(stack, monitor, process, agent, events):
     events["rejoined"] = monitor.joined[("agent", agent)][-1]
 
 
+def test_a_reader_of_several_keys_that_falls_behind_drops_and_counts_rather_than_holds_up_the_bus():
+    """Its samples are queued on zenoh's own thread, which must never wait: past the queue's room they
+    are dropped and counted, and the session goes on receiving (here, a plain subscriber's samples)."""
+    from types import SimpleNamespace
+    from maopose.plumbing.bus import Bus
+    from maopose.stack import free_port
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    flags = dict(zenoh_config=None, prefix="test", metrics_port=-1, log_level="ERROR")
+    reader = Bus("reader", 0, SimpleNamespace(mode="peer", connect="", listen=endpoint, **flags))
+    writer = Bus("writer", 0, SimpleNamespace(mode="peer", connect=endpoint, listen="", **flags), block=True)
+    release, handled, plain = threading.Event(), [], []
+    try:
+        reader.subscribe_raw(["test/a", "test/b"], lambda k, p, t: (release.wait(10), handled.append(k)), capacity=2)
+        reader.subscribe("test/tick", "world_state", lambda k, m: plain.append(m["tick"]))
+        time.sleep(1.0)   # the peers find each other
+        for i in range(30):
+            writer.put_raw("test/a" if i % 2 else "test/b", b"x")
+        for tick in range(5):
+            writer.put("test/tick", "world_state", tick=tick, targets=[])
+        deadline = time.monotonic() + 5
+        while len(plain) < 5 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert plain == [0, 1, 2, 3, 4]          # the session kept receiving while the reader was stuck
+        dropped = sum(reader.telemetry.bad_messages.labels(key=k)._value.get() for k in ("test/a", "test/b"))
+        release.set()
+        while len(handled) + dropped < 30 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert dropped >= 30 - 2 * 2 - 1 and len(handled) + dropped == 30   # the queue's room, one in the handler
+    finally:
+        writer.close()
+        reader.close()
+
+
 def test_agent_killed_keeps_ticking_and_rejoins_within_a_second_and_bad_messages_are_dropped():
     events = {}
 

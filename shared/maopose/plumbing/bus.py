@@ -159,8 +159,15 @@ class Bus:
             receive = subscriber.recv
         else:  # zenoh reads no set of channels: each key's callback feeds one queue
             samples = queue.Queue(capacity * len(keys))
+
+            def enqueue(sample):  # on zenoh's thread, which must never wait: a full queue drops, counted
+                try:
+                    samples.put_nowait(sample)
+                except queue.Full:
+                    self.telemetry.bad_message(str(sample.key_expr), f"dropped: its handler is {samples.maxsize} "
+                                                                     "samples behind")
             for key in keys:
-                self._keep.append(self.session.declare_subscriber(key, direct(samples.put)))
+                self._keep.append(self.session.declare_subscriber(key, direct(enqueue)))
             self._keep.append(_Closer(samples))
             receive = samples.get
 
