@@ -331,7 +331,8 @@ def test_a_reader_of_several_keys_that_falls_behind_drops_and_counts_rather_than
         while len(plain) < 5 and time.monotonic() < deadline:
             time.sleep(0.02)
         assert plain == [0, 1, 2, 3, 4]          # the session kept receiving while the reader was stuck
-        dropped = sum(reader.telemetry.bad_messages.labels(key=k)._value.get() for k in ("test/a", "test/b"))
+        dropped = sum(reader.telemetry.registry.get_sample_value("maopose_bad_messages_total", {"key": k}) or 0
+                      for k in ("test/a", "test/b"))
         release.set()
         while len(handled) + dropped < 30 and time.monotonic() < deadline:
             time.sleep(0.02)
