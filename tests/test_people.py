@@ -6,7 +6,7 @@ import pytest
 from maopose.errors import InputError
 from maopose.skeleton import BONES, INDEX
 from maopose.world.people import body_sizes_cm, load_panoptic_poses
-from maopose.world.scenes import SCENES, make_people, shift_floor
+from maopose.world.scenes import SCENES, SEATED_SCENES, make_people, shift_floor
 
 
 def test_real_panoptic_frames_load_and_downsample(poses_dir):
@@ -39,10 +39,10 @@ def test_procedural_scenes_are_seeded_and_have_real_body_sizes(scene):
     sizes = body_sizes_cm()
     thigh = np.linalg.norm(a.joints_cm[:, :, 6] - a.joints_cm[:, :, 7], axis=-1)
     assert abs(np.median(thigh) - sizes["thigh"]) < 0.15 * sizes["thigh"]
-    # Standing on the floor (y = 0, y down) with the head up high.
+    # On the floor (y = 0, y down) with the head up high: standing, or seated (mafia)
     ankles = a.joints_cm[:, :, [8, 14], 1]
     assert ankles.max() < 2 and ankles.min() > -40
-    assert np.median(a.joints_cm[:, :, 1, 1]) < -140
+    assert np.median(a.joints_cm[:, :, 1, 1]) < (-100 if scene in SEATED_SCENES else -140)
     bones = np.linalg.norm(a.joints_cm[:, :, BONES[:, 0]] - a.joints_cm[:, :, BONES[:, 1]], axis=-1)
     assert bones.std(0).max() < 1e-6 + 0.05 * bones.mean()  # rigid limbs: lengths hold over time
 

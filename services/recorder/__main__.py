@@ -18,6 +18,7 @@ from maopose.record.live import LiveView
 from maopose.record.recorder import Recorder
 from maopose.record.scene import STATS_SCHEMA, TOPIC_STATS, SceneDrawer, drawn_topics
 from maopose.record.session import Recording, session_metadata, session_path
+from maopose.world.scenes import SCENES, make_people
 
 
 def main(argv=None):
@@ -36,6 +37,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     os.nice(max(args.nice, 0))
     drawer = SceneDrawer(dome_of(args))
+    if args.scene in SCENES:   # the scene's furniture: where its people sit
+        drawer.chairs = make_people(args.scene, 1, args.fps, args.people, args.seed).chairs
     bus = Bus("recorder", 0, args)
     metrics = RecorderMetrics(bus.telemetry)
     stop = stop_event()

@@ -28,7 +28,7 @@ def bench_render(args):
     frames = args.frames or 10
     people = make_people(args.scene, frames, args.fps, args.people, args.seed)
     world = World(people, dome, seed=args.seed)
-    renderer = Renderer(args.seed)
+    renderer = Renderer(args.seed, chairs=people.chairs)
     cameras = [Camera.of(dome, vp) for vp in range(dome.size)]
     for vp, camera in enumerate(cameras):  # the rig's backdrops are drawn once, before the first tick
         renderer.backdrop(camera, vp)

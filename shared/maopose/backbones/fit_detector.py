@@ -296,7 +296,8 @@ def run(backend, dome, seeds=2, ticks=4, size_px=(456, 256), scenes=FIT_SCENES, 
     renderers = {}
     for capture, world in captures(dome, scenes, range(FIT_SEED_BASE, FIT_SEED_BASE + seeds),
                                    tuple(range(0, spacing * ticks, spacing))):
-        renderer = renderers.setdefault((capture.scene, capture.seed), Renderer(capture.seed, size_px))
+        renderer = renderers.setdefault((capture.scene, capture.seed), Renderer(capture.seed, size_px,
+                                                                                    world.people.chairs))
         detections = backbone_detections(backend, dome, capture, world, renderer, size_px)
         caps.append(capture), cnn.append(observe(capture, detections))
         if progress:

@@ -16,13 +16,16 @@ MATCH_PX = 120.0   # at 1080 lines: a detection further than this from every tru
 class PixelDetections:
     def __init__(self, backend, seed, images=None, size_px=(456, 256)):
         """`images(tick, viewpoint)` -> RGB image (a video folder's frames); default: the renderer."""
-        self.backend, self.images, self.renderer = backend, images, Renderer(seed, size_px)
+        self.backend, self.images, self.seed, self.size_px = backend, images, seed, tuple(size_px)
+        self.renderer = None     # made for the first world it images (its chairs are in the backdrops)
 
     def __call__(self, world, tick, vps, uv_px):
         """(V, P, J, 3) detections of viewpoints `vps` at `tick`, by identity; uv_px (V, P, J, 2) are
         the true projections the identities are matched on."""
         joints, valid = world.truth(tick)
         P, J = valid.shape
+        if self.renderer is None:
+            self.renderer = Renderer(self.seed, self.size_px, world.people.chairs)
         frames = []
         for i, vp in enumerate(vps):
             image = self.images(tick, vp) if self.images else \

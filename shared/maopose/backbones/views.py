@@ -44,7 +44,6 @@ class PhotographedScenes:
     def __init__(self, dome, scenes, seeds, frames=60, fps=10.0, mix=ViewMix(), size_px=(456, 256)):
         self.dome, self.mix, self.size_px = dome, mix, tuple(size_px)
         self.people = [(seed, make_people(scene, frames, fps, None, seed)) for scene in scenes for seed in seeds]
-        self.renderers = {seed: Renderer(seed, size_px) for seed, _ in self.people}
 
     def sample(self, rng):
         seed, people = self.people[rng.integers(len(self.people))]
@@ -52,7 +51,7 @@ class PhotographedScenes:
         joints, valid = people.joints_cm[frame], people.valid[frame]
         camera, elevation, centre = photograph(self.dome, joints, valid, rng, self.mix, self.size_px)
         # a photographer's camera has no fixed place: its backdrop is drawn for it alone
-        renderer = Renderer(seed, self.size_px)
+        renderer = Renderer(seed, self.size_px, people.chairs)
         return view_of(renderer, camera, centre, joints, valid, int(rng.integers(1 << 30)), elevation)
 
 
@@ -60,7 +59,7 @@ def dome_views(dome, scene, seed, ticks, size_px=(456, 256)):
     """The views of every viewpoint of `dome` at `ticks` of a scene and seed: what the rig's cameras
     see (the held-out views a backbone is scored on)."""
     people = make_people(scene, max(ticks) + 1, 10.0, None, seed)
-    renderer = Renderer(seed, size_px)
+    renderer = Renderer(seed, size_px, people.chairs)
     centre = people.joints_cm[..., :].reshape(-1, 3)
     target = np.nanmean(np.where(people.valid.reshape(-1)[:, None], centre, np.nan), 0)
     for tick in ticks:

@@ -83,6 +83,7 @@ TRUTH_COLOR = (0.6, 0.6, 0.6, 0.5)
 DOME_COLOR = (0.55, 0.6, 0.7, 0.8)
 CAMERA_COLOR = (1.0, 0.85, 0.2, 1.0)
 TARGET_COLOR = (1.0, 0.3, 0.3, 1.0)
+CHAIR_COLOR = (0.47, 0.32, 0.2, 0.8)
 
 
 class SceneDrawer:
@@ -99,6 +100,7 @@ class SceneDrawer:
         self.frusta = {}
         self.image_scale = {}  # camera -> (sx, sy) from its calibration's pixels to its image's
         self.moving = False    # the drones' world: the viewpoints are drawn where each tick has them
+        self.chairs = None     # world.chairs.Boxes of the scene, drawn with the viewpoints
 
     def dome_frame(self, ns):
         return fg.FrameTransform(timestamp=timestamp(ns), parent_frame_id=WORLD, child_frame_id=DOME,
@@ -116,7 +118,18 @@ class SceneDrawer:
             pose=fg.Pose(position=_vec(centre_cm * CM), orientation=IDENTITY), billboard=True, font_size=14.0,
             scale_invariant=True, color=_color(TARGET_COLOR), text="target")]
         entity = fg.SceneEntity(timestamp=timestamp(ns), frame_id=DOME, id="viewpoints", spheres=spheres, texts=texts)
-        return [(TOPIC_TF, self.dome_frame(ns)), (TOPIC_DOME, fg.SceneUpdate(entities=[entity]))]
+        entities = [entity] + ([self.boxes(ns, "chairs", self.chairs)] if self.chairs is not None else [])
+        return [(TOPIC_TF, self.dome_frame(ns)), (TOPIC_DOME, fg.SceneUpdate(entities=entities))]
+
+    def boxes(self, ns, name, boxes, color=CHAIR_COLOR):
+        """world.chairs.Boxes as one entity of cubes."""
+        cubes = []
+        for centre, half, left, forward in zip(boxes.centre_cm, boxes.half_cm, boxes.left(), boxes.forward()):
+            # the cube's axes: left, down (the dome's y) and backward, a right-handed frame
+            turn = Rotation.from_matrix(np.stack([left, [0.0, 1.0, 0.0], -forward], 1))
+            cubes.append(fg.CubePrimitive(pose=fg.Pose(position=_vec(centre * CM), orientation=_quat(turn)),
+                                          size=_vec(2 * half * CM), color=_color(color)))
+        return fg.SceneEntity(timestamp=timestamp(ns), frame_id=DOME, id=name, cubes=cubes)
 
     def viewpoint_positions(self, centre_cm=None):
         """(V, 3) cm: the dome's viewpoints, or the drones' virtual dome placed round `centre_cm`."""

@@ -23,6 +23,7 @@ class People:
     ids: np.ndarray         # (P,) person ids
     fps: float
     contacts: np.ndarray = None   # (T, P, 4) END_EFFECTORS on the floor (procedural scenes' truth)
+    chairs: object = None         # world.chairs.Boxes, one per person, where the people sit
 
     @property
     def frames(self):

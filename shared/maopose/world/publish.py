@@ -124,7 +124,7 @@ class RenderedImages:
     def __init__(self, seed, size_px, world):
         from .render import Renderer  # OpenCV: loaded only by a world that renders
 
-        self.renderer, self.world = Renderer(seed, size_px), world
+        self.renderer, self.world = Renderer(seed, size_px, world.people.chairs), world
 
     def __call__(self, frame, vp):
         from .render import Camera

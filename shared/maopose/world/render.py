@@ -103,17 +103,42 @@ def _floor_and_dome(camera, seed, viewpoint):
     return cv2.resize(image, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
-class Renderer:
-    """Draws views of the scene; keeps each camera's empty dome (it does not change with the tick)."""
+# a box's faces as corner indices of Boxes.corners_cm (bottom, top, its sides), and each face's shade
+_BOX_FACES = np.array([[0, 1, 3, 2], [4, 5, 7, 6], [0, 1, 5, 4], [2, 3, 7, 6], [0, 2, 6, 4], [1, 3, 7, 5]])
+_BOX_SHADE = np.array([0.5, 1.0, 0.7, 0.8, 0.6, 0.9])
+_CHAIR_RGB = np.array([120.0, 82.0, 50.0])
 
-    def __init__(self, seed=0, size_px=DEFAULT_SIZE_PX):
-        self.seed, self.size_px = seed, tuple(size_px)
+
+def _draw_boxes(image, boxes, camera, gain):
+    """Boxes (world.chairs.Boxes) painted on `image` face by face, far faces first; a box with a
+    corner behind the camera is left out."""
+    corners = boxes.corners_cm()                                                  # (K, 8, 3)
+    uv, z, _ = project(corners.reshape(-1, 3), camera.K[None], camera.dist[None], camera.R[None], camera.t[None])
+    uv, z = uv[0].reshape(-1, 8, 2), z[0].reshape(-1, 8)
+    faces = [(z[k, f].mean(), k, i) for k in range(len(boxes)) if (z[k] > MIN_DEPTH_CM).all()
+             for i, f in enumerate(_BOX_FACES)]
+    for _, k, i in sorted(faces, reverse=True):
+        colour = np.clip(_CHAIR_RGB * _BOX_SHADE[i] * gain, 0, 255).tolist()
+        cv2.fillConvexPoly(image, np.rint(uv[k, _BOX_FACES[i]] * 16).astype(np.int32), colour, cv2.LINE_AA, 4)
+    return image
+
+
+class Renderer:
+    """Draws views of the scene; keeps each camera's empty dome, with the scene's chairs in it (they
+    do not change with the tick)."""
+
+    def __init__(self, seed=0, size_px=DEFAULT_SIZE_PX, chairs=None):
+        self.seed, self.size_px, self.chairs = seed, tuple(size_px), chairs
         self._backdrops = {}
 
     def backdrop(self, camera, viewpoint):
         key = (int(viewpoint), camera.size_px)
         if key not in self._backdrops:
-            self._backdrops[key] = _floor_and_dome(camera, self.seed, viewpoint)
+            image = _floor_and_dome(camera, self.seed, viewpoint)
+            if self.chairs is not None and len(self.chairs):
+                # behind every body: the world's sight does not count chairs as occluders
+                image = _draw_boxes(image, self.chairs, camera, lighting(self.seed, viewpoint)[0])
+            self._backdrops[key] = image
         return self._backdrops[key]
 
     def render(self, joints_cm, valid, camera, viewpoint=0, labels=False):

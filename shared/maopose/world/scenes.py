@@ -16,10 +16,14 @@ import numpy as np
 from ..errors import InputError
 from ..skeleton import INDEX, J
 from . import gait
+from .chairs import HIP_ABOVE_SEAT_CM, SEAT_AHEAD_CM, chairs_under, draw_seat_drops
 from .people import People, body_sizes_cm, load_panoptic_poses
 
 SCENES = ("mafia", "ultimatum", "haggling", "walk", "groups", "mingle", "street")
 # None: drawn per seed from CROWD_SIZES
+# people who sit on chairs throughout, as the Panoptic mafia game is played (its haggling and
+# ultimatum sequences are played standing)
+SEATED_SCENES = ("mafia",)
 DEFAULT_PEOPLE = {"mafia": 7, "ultimatum": 7, "haggling": 3, "walk": 5, "groups": 7, "mingle": None, "street": 12}
 STREET_AREA_M = 12.0
 CROWD_SIZES = (4, 9)                 # a drawn crowd: this many people or more, fewer than the second
@@ -62,8 +66,10 @@ def make_people(scene, frames, fps=10.0, people=None, seed=0, area_m=STREET_AREA
     offsets, grid, grid_root, grid_heading = keep_apart(roots_at, t)
     root = root + offsets
     rng.bit_generator.state = after
-    joints, contacts = _bodies(rng, t, root, heading, activity, grid, grid_root, grid_heading)
-    return People(joints, np.ones((frames, n, J), bool), np.arange(n), fps, contacts)
+    # each sitter's chair at their place, facing the circle's centre
+    seats = (root[0], _facing(root[0], 0.0), draw_seat_drops(seed, n)) if scene in SEATED_SCENES else None
+    joints, contacts, chairs = _bodies(rng, t, root, heading, activity, grid, grid_root, grid_heading, seats)
+    return People(joints, np.ones((frames, n, J), bool), np.arange(n), fps, contacts, chairs)
 
 
 def shift_floor(people, max_cm, seed):
@@ -72,7 +78,8 @@ def shift_floor(people, max_cm, seed):
     rng = np.random.default_rng([seed, zlib.crc32(b"shift")])
     radius, angle = max_cm * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi)
     offset = np.array([radius * np.cos(angle), 0.0, radius * np.sin(angle)])
-    return People(people.joints_cm + offset, people.valid, people.ids, people.fps, people.contacts)
+    chairs = people.chairs.moved(offset) if people.chairs is not None else None
+    return People(people.joints_cm + offset, people.valid, people.ids, people.fps, people.contacts, chairs)
 
 
 # --- root trajectories: (T, P, 2) floor position (x, z) cm, (T, P) heading rad, gesture activity -----
@@ -97,8 +104,10 @@ def _circle(rng, t, n, radius, jitter):
 
 
 def _mafia(rng, t, n):
-    root = _circle(rng, t, n, radius=rng.uniform(95, 115), jitter=6.0)
-    heading = _facing(root, 0.0) + _smooth(rng, t, (n,), 0.6)  # turn to whoever speaks
+    # seated: a sitter shifts on the chair by a centimetre or two, and turns to whoever speaks
+    # a circle wide enough for everyone's chair (65 cm a seat)
+    root = _circle(rng, t, n, radius=max(rng.uniform(95, 115), 65.0 * n / (2 * np.pi)), jitter=1.5)
+    heading = _facing(root, 0.0) + _smooth(rng, t, (n,), 0.6)
     return root, heading, np.full(n, 1.0)
 
 
@@ -272,9 +281,13 @@ def _rot2(a):
 
 
 # --- bodies ----------------------------------------------------------------------------------------
-def _bodies(rng, t, root, heading, activity, grid, grid_root, grid_heading):
-    """coco19 joints (T, P, 19, 3) from floor positions, headings and gesture activity, and the feet's
-    true floor contacts (T, P, 4) in END_EFFECTORS order (hands never touch anything here)."""
+def _bodies(rng, t, root, heading, activity, grid, grid_root, grid_heading, seats=None):
+    """coco19 joints (T, P, 19, 3) from floor positions, headings and gesture activity, the feet's
+    true floor contacts (T, P, 4) in END_EFFECTORS order (hands never touch anything here), and the
+    chairs (None where nobody sits). With `seats` (each person's place (P, 2), the way their chair
+    faces (P,) and its seat's drop below level thighs (P,)), everyone sits on a chair made for them
+    there: the pelvis on the seat, the legs the chair's way (the feet flat on the floor, still, under
+    the knees), the upper body turning with the heading."""
     T, n = heading.shape
     size = body_sizes_cm()
     scale = rng.normal(1.0, 0.05, n)  # people differ in height by ~5 %
@@ -307,17 +320,29 @@ def _bodies(rng, t, root, heading, activity, grid, grid_root, grid_heading):
     hip_height = gait.ANKLE_CM + (L["thigh"] + L["shin"]) * (0.97 - 0.05 * stride)
     lean = 0.08 * gait_amount + _smooth(rng, t, (n,), 0.08)
     pelvis = ground + up * hip_height[..., None]
+    leg_fwd, leg_left, chairs = fwd, left, None
+    if seats is not None:   # the seat under level thighs: the knees, less the hips' height above a seat
+        place, yaw, drop = seats
+        chairs = chairs_under(place, yaw, gait.ANKLE_CM + L["shin"] - HIP_ABOVE_SEAT_CM - drop)
+        pelvis = ground + up * (chairs.height_cm + HIP_ABOVE_SEAT_CM)[None, :, None]
+        leg_fwd, leg_left = np.broadcast_to(chairs.forward(), fwd.shape), np.broadcast_to(chairs.left(), fwd.shape)
+        seat_back = chairs.centre_cm - chairs.forward() * SEAT_AHEAD_CM      # where the pelvis sits
     joints = np.zeros((T, n, J, 3))
     joints[:, :, INDEX["body_center"]] = pelvis
     for k, (name, sign) in enumerate((("l", 1), ("r", -1))):
-        hip = pelvis + left * sign * L["hip_half"][None, :, None]
-        ankle = np.stack([feet[..., k, 0], -(gait.ANKLE_CM + lift[..., k]), feet[..., k, 1]], -1)
-        knee, ankle = gait.knees(hip, ankle, fwd, L["thigh"][None, :], L["shin"][None, :])
+        hip = pelvis + leg_left * sign * L["hip_half"][None, :, None]
+        if chairs is None:
+            ankle = np.stack([feet[..., k, 0], -(gait.ANKLE_CM + lift[..., k]), feet[..., k, 1]], -1)
+        else:   # a sitter's feet rest a thigh's length ahead of the pelvis, under the knees
+            ankle = seat_back + chairs.forward() * L["thigh"][:, None] + chairs.left() * sign * \
+                L["hip_half"][:, None]
+            ankle = np.broadcast_to(ankle * [1, 0, 1] + UP * gait.ANKLE_CM, hip.shape)
+        knee, ankle = gait.knees(hip, ankle, leg_fwd, L["thigh"][None, :], L["shin"][None, :])
         joints[:, :, INDEX[f"{name}_hip"]] = hip
         joints[:, :, INDEX[f"{name}_knee"]] = knee
         joints[:, :, INDEX[f"{name}_ankle"]] = ankle
     contacts = np.zeros((T, n, 4), bool)
-    contacts[..., :2] = planted
+    contacts[..., :2] = planted if chairs is None else True
 
     # Torso, leaning forward a little when walking or listening.
     spine = up * np.cos(lean)[..., None] + fwd * np.sin(lean)[..., None] + left * sway[..., None]  # up, tilted
@@ -352,4 +377,4 @@ def _bodies(rng, t, root, heading, activity, grid, grid_root, grid_heading):
     for name, sign in (("l", 1), ("r", -1)):
         joints[:, :, INDEX[f"{name}_eye"]] = nose + (head_up * 3.5 - face * 2.0 + head_left * sign * 3.2) * h
         joints[:, :, INDEX[f"{name}_ear"]] = nose + (head_up * 1.5 - face * 9.5 + head_left * sign * 7.5) * h
-    return joints, contacts
+    return joints, contacts, chairs

@@ -100,7 +100,7 @@ def write_panoptic(out, calibration, dome, people, seed=0, size_px=(456, 256), p
                   for p, i in enumerate(people.ids) if valid[p].any()]
         (out / "hdPose3d_stage1_coco19" / f"body3DScene_{t:08d}.json").write_text(
             json.dumps({"version": 0.7, "univTime": t / PANOPTIC_FPS * 1e3, "fpsType": "hd_29_97", "bodies": bodies}))
-    renderer = Renderer(seed, size_px)
+    renderer = Renderer(seed, size_px, people.chairs)
     for vp, name in enumerate(dome.names):
         camera = Camera.of(dome, vp, size_px)
         writer = cv2.VideoWriter(str(out / "hdVideos" / f"hd_{name}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"),
