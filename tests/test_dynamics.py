@@ -100,7 +100,7 @@ def test_inverse_kinematics_reaches_the_estimate_and_fills_gaps_linearly():
 
 
 def test_a_standing_character_tracks_its_reference_in_physics_and_a_bad_one_falls():
-    people = make_people("mafia", 21, 10.0, seed=2)
+    people = make_people("ultimatum", 21, 10.0, seed=2)   # person 0 stands on both feet throughout
     joints = people.joints_cm[:, 0]
     character = Character(Bones.measure(joints))
     ref = make_reference(character, joints, people.contacts[:, 0], 10.0)
@@ -182,6 +182,26 @@ def test_refine_a_session_writes_the_refined_skeleton_beside_the_raw_one(tmp_pat
     assert topics["/refined/figures"] == 1
 
 
+@pytest.mark.slow  # as above, for a person who sits: the seat estimated, fitted and drawn
+def test_refine_of_a_sitter_fits_a_seat_near_their_chair_and_draws_it(tmp_path):
+    world = _session(tmp_path / "s.mcap", frames=25, people=2, scene="mafia", seed=4)
+    out = tmp_path / "refined.mcap"
+    run = _refine(str(tmp_path / "s.mcap"), "--person", "0", "--steps", "0", "--out", str(out), "--json",
+                  "--quiet", "--contacts", "rule")
+    assert run.returncode == 0, run.stderr
+    figures = json.loads(run.stdout)
+    assert figures["scene_objects"] and figures["no_fall_fraction"] == 1.0 and figures["seat"]["played"] == "estimate"
+    first, fitted = figures["seat"]["first_estimate"], figures["seat"]["fitted"]
+    assert abs(2 * first["half_cm"][1] - world.chairs.height_cm[0]) < 3.0    # from the pelvis, 1.5 cm of noise
+    assert abs(first["height_error_cm"]) < 3.0 and first["place_error_cm"] < 5.0     # the session's own world
+    assert abs(fitted["height_error_cm"]) < 3.0 + 5.0 and fitted["place_error_cm"] < 5.0 + 9.0   # the fit's range
+    topics = {m.topic for m in Session(out).messages()}
+    assert "/refined/objects" in topics
+    plain = _refine(str(tmp_path / "s.mcap"), "--person", "0", "--steps", "0", "--json", "--quiet", "--contacts",
+                    "rule", "--no-objects")
+    assert plain.returncode == 0 and "seat" not in json.loads(plain.stdout)
+
+
 def test_refine_bad_input_says_what_in_one_line(tmp_path, capsys):
     from maopose import cli
     _session(tmp_path / "s.mcap")
@@ -233,3 +253,72 @@ def test_an_effectors_height_above_its_own_low_ignores_a_constant_offset_of_the_
     np.testing.assert_allclose(low, lifted_low, atol=1e-6)
     own_height = windowed(joints, 10.0)[..., :2 * WINDOW + 1]
     assert not np.allclose(own_height, windowed(lifted, 10.0)[..., :2 * WINDOW + 1])
+
+
+def test_the_mafia_sit_on_chairs_still_and_the_standing_scenes_have_none():
+    from maopose.world.chairs import HIP_ABOVE_SEAT_CM
+    from maopose.world.scenes import shift_floor
+    people = make_people("mafia", 60, 10.0, seed=4)
+    chairs = people.chairs
+    assert len(chairs) == people.count
+    pelvis = people.joints_cm[:, :, INDEX["body_center"]]
+    assert np.allclose(-pelvis[..., 1], chairs.height_cm + HIP_ABOVE_SEAT_CM)    # on the seat
+    rel = pelvis[..., [0, 2]] - chairs.centre_cm[:, [0, 2]]
+    along = (rel * chairs.forward()[:, [0, 2]]).sum(-1)
+    across = (rel * chairs.left()[:, [0, 2]]).sum(-1)
+    assert (np.abs(along) < chairs.half_cm[:, 2]).all() and (np.abs(across) < chairs.half_cm[:, 0]).all()
+    feet = people.joints_cm[:, :, FEET]
+    assert np.abs(feet - feet[0]).max() < 1e-9 and people.contacts[..., :2].all()   # still, on the floor
+    rise = people.joints_cm[:, :, INDEX["l_hip"], 1] - people.joints_cm[:, :, INDEX["l_knee"], 1]
+    assert (rise > -0.5).all() and (rise < 3.5).all()     # thighs level on the seat, or the knees a little up
+    crowd = make_people("mafia", 3, 10.0, people=14, seed=4)           # a wider circle: no two chairs meet
+    gaps_cm = np.linalg.norm(crowd.chairs.centre_cm[:, None] - crowd.chairs.centre_cm[None], axis=-1)
+    assert gaps_cm[~np.eye(14, dtype=bool)].min() > 2 * crowd.chairs.half_cm[0, 0]
+    moved = shift_floor(people, 80.0, seed=1)
+    assert np.allclose(moved.chairs.centre_cm - chairs.centre_cm, moved.joints_cm[0, 0, 0] - people.joints_cm[0, 0, 0])
+    for scene in ("ultimatum", "haggling", "walk"):
+        assert make_people(scene, 5, 10.0, seed=4).chairs is None
+
+
+def test_a_sitter_rests_on_the_seat_estimated_from_their_pelvis_and_the_assist_carries_less():
+    from maopose.dynamics.scene import Seat, estimate_seat
+    from maopose.world.gait import ANKLE_CM
+    people = make_people("mafia", 31, 10.0, seed=2)
+    joints = people.joints_cm[:, 0]
+    bones = Bones.measure(joints)
+    seat = estimate_seat(to_sim(joints), ANKLE_CM / 100 + bones.thigh + bones.shin, 10.0)
+    truth = Seat.from_world(people.chairs, 0)
+    assert abs(seat.height_m - truth.height_m) < 0.01 and abs(np.cos(seat.yaw - truth.yaw)) > 0.99
+    assert np.linalg.norm(seat.target_m() - truth.target_m()) < 0.03
+    standing = make_people("ultimatum", 31, 10.0, seed=2).joints_cm[:, 0]
+    assert estimate_seat(to_sim(standing), ANKLE_CM / 100 + bones.thigh + bones.shin, 10.0) is None
+    carried = {}
+    for with_seat in (False, True):
+        character = Character(bones, seat=with_seat)
+        ref = make_reference(character, joints, people.contacts[:, 0], 10.0)
+        env = Tracker(character, ref, 0, ref.frames, 1, seat if with_seat else None)
+        env.reset(0, 0)
+        force = []
+        for _ in range(ref.frames - 1):
+            _, reward, _, fell, terms = env.step(0, np.zeros(character.nu))
+            assert not fell and 0.0 <= reward <= 1.0
+            force.append(env.assist_n[0][2])
+        carried[with_seat] = np.mean(force[30:]) / (bones.mass_kg * 9.81)   # after it has settled
+        assert ("scene" in terms) == with_seat
+    assert carried[True] < 0.5 * carried[False]      # the seat, not the assist, holds the sitter up
+
+
+def test_scene_fitting_takes_the_seat_the_value_functions_rate_best():
+    from maopose.dynamics.scene import FIT_GRID_M, Seat, fit
+    first = Seat(np.array([0.5, -0.2]), 0.45, 0.3)
+    best = first.moved(FIT_GRID_M[0][3], FIT_GRID_M[1][0], FIT_GRID_M[2][1])
+    pelvis = np.array([0.4, -0.2, 0.55])
+
+    def values(obs):   # a window's value at its start: highest on the seat `best`; at its end: 0
+        miss = np.square(obs[:, -7:-4] - (best.target_m() - pelvis)).sum(-1) + np.square(obs[:, -2] - best.height_m)
+        return -100 * obs[:, 0] * miss
+
+    start, end = (np.ones(5, np.float32), pelvis), (np.zeros(5, np.float32), pelvis)
+    chosen, score, first_score = fit(first, [(values, start, end)] * 2)
+    assert np.allclose(chosen.target_m(), best.target_m()) and np.isclose(chosen.height_m, best.height_m)
+    assert score > first_score

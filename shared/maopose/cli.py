@@ -438,7 +438,7 @@ def _cmd_view(args):
 def _cmd_refine(args):
     from .dynamics.run import refine
     result = refine(args.session, args.eval, args.seed, args.policy, args.cameras, args.person, args.seconds,
-                    args.out, args.steps, args.contacts, args.quiet, args.unseen)
+                    args.out, args.steps, args.contacts, args.quiet, args.unseen, not args.no_objects, args.seat)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -602,6 +602,12 @@ def build_parser():
     p.add_argument("--steps", type=int, default=20_000, help="PPO control steps per window (0: one update)")
     p.add_argument("--contacts", choices=("learned", "rule"), default="learned",
                    help="contact estimation: models/contacts.pt, or the height/speed rule")
+    p.add_argument("--no-objects", action="store_true",
+                   help="no scene objects: a person who sits is held up by the root assist alone, not by a fitted "
+                        "seat")
+    p.add_argument("--seat", choices=("estimate", "fitted"), default="estimate",
+                   help="the seat a sitter's motion is played on: the first estimate, under the pelvis, or the one "
+                        "the windows' value functions chose (both are in the figures)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_refine)

@@ -29,6 +29,9 @@ FOOT_LENGTH_M, FOOT_WIDTH_M, SOLE_M = 0.24, 0.09, 0.03
 DAMPING_S = 0.1
 STIFFNESS = {"hip": 600.0, "knee": 500.0, "ankle": 400.0, "spine": 700.0, "neck": 100.0, "shoulder": 150.0,
              "elbow": 80.0}
+PELVIS_RADIUS_M = 0.09
+SEAT_HALF_M = 0.20              # a seat's half width and depth
+SEAT_BOX_HALF_M = 0.5           # the seat's box: tall enough to reach under the floor from any seat
 TORQUE_LIMIT = {"hip": 300.0, "knee": 300.0, "ankle": 200.0, "spine": 300.0, "neck": 50.0, "shoulder": 100.0,
                 "elbow": 60.0}
 
@@ -132,9 +135,9 @@ def _joint(name, group, side="l"):
     return "".join(out)
 
 
-def build_xml(bones):
+def build_xml(bones, seat=False):
     """MJCF of the character standing in its rest pose (feet flat, arms down), pelvis at the origin's
-    standing height."""
+    standing height; with `seat`, a box on the floor (the scene object, placed by Character.place_seat)."""
     b, m = bones, bones.mass_kg
     mass = {k: f * m for k, f in MASS_FRACTION.items()}
     hip_z = ANKLE_CM / 100.0 + b.thigh + b.shin
@@ -149,9 +152,13 @@ def build_xml(bones):
                  f'<position kp="{kp * scale:.3f}" kv="{kp * scale * DAMPING_S:.3f}" forcelimited="true" '
                  f'forcerange="-{TORQUE_LIMIT[group] * scale:.1f} {TORQUE_LIMIT[group] * scale:.1f}"/></default>')
     s.append('</default><worldbody><geom name="floor" type="plane" size="20 20 0.1" contype="2" conaffinity="1"/>')
+    if seat:  # a mocap body, placed per MjData (parked under the floor until then); touched as the floor is
+        s.append(f'<body name="seat" mocap="true" pos="0 0 -5"><geom name="seat" type="box" '
+                 f'size="{SEAT_HALF_M} {SEAT_HALF_M} {SEAT_BOX_HALF_M}" contype="2" conaffinity="1" '
+                 'rgba="0.47 0.32 0.2 1"/></body>')
     s.append(f'<body name="pelvis" pos="0 0 {hip_z:.4f}"><freejoint name="root"/>'
              f'<geom name="pelvis" type="capsule" fromto="0 {b.hip_half:.4f} 0 0 -{b.hip_half:.4f} 0" '
-             f'size="0.09" mass="{0.25 * mass["trunk"]:.3f}"/><site name="body_center"/>')
+             f'size="{PELVIS_RADIUS_M}" mass="{0.25 * mass["trunk"]:.3f}"/><site name="body_center"/>')
     for side, sign in (("l", 1), ("r", -1)):
         y = sign * b.hip_half
         s.append(f'<body name="{side}_thigh" pos="0 {y:.4f} 0">{_joint(side + "_hip", "hip", side)}'
@@ -206,9 +213,9 @@ class Character:
     """The compiled model and what reading it needs: hinge joints and their servos, the coco19 sites,
     the feet's soles."""
 
-    def __init__(self, bones):
+    def __init__(self, bones, seat=False):
         self.bones = bones
-        xml = build_xml(bones)
+        xml = build_xml(bones, seat)
         self.model = mujoco.MjModel.from_xml_string(xml)
         scale = bones.mass_kg / 70.0
         self.torque_limit = np.array([TORQUE_LIMIT[group] * scale for _, group in hinge_groups(xml)])
@@ -221,10 +228,18 @@ class Character:
         self.soles = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n) for n in ("l_sole", "r_sole")])
         self.feet = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("l_foot", "r_foot")])
         self.floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
-        self.links = np.arange(1, m.nbody)                    # every body but the world
         self.pelvis = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "pelvis")
         self.head = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "head")
         self.nq, self.nu = m.nq, m.nu
+        # every body but the world and the seat
+        self.links = np.array([b for b in range(1, m.nbody) if m.body_mocapid[b] < 0])
+
+    def place_seat(self, seat, data):
+        """Put the box of MjData `data` where `seat` (dynamics.scene.Seat) says: a mocap body's pose,
+        its top at the seat's height and the rest of it under the floor (a static box touches nothing
+        static), so that every character of a batch may sit on a seat of its own."""
+        data.mocap_pos[0] = [seat.centre_xy_m[0], seat.centre_xy_m[1], seat.height_m - SEAT_BOX_HALF_M]
+        data.mocap_quat[0] = [np.cos(seat.yaw / 2.0), 0.0, 0.0, np.sin(seat.yaw / 2.0)]
 
     @staticmethod
     def servo_targets(target, target_velocity):

@@ -10,6 +10,7 @@ from ..plumbing.schema import BadMessage, decode
 from ..record.replay import read_whole
 from ..world.scenes import SCENES, make_people
 from .refine import WINDOW_S, Clip
+from .scene import Seat
 
 SAME_PERSON_CM = 30.0     # an estimate this near a true person, at the median joint, is that person
 
@@ -70,7 +71,7 @@ def session_clip(path, person=None, seconds=None):
             known = joints[:, 3] > 0
             raw[k, known] = joints[known, :3]
             fresh[k] = joints[:, 3] > HELD_CONFIDENCE
-    truth = contacts = None
+    truth = contacts = seat = None
     if all(t in truths for t in ticks):
         stacked = [np.asarray(truths[t]["joints_cm"]) for t in ticks]
         if person < min(len(s) for s in stacked):     # the sim backbone's ids are the world's people
@@ -78,24 +79,25 @@ def session_clip(path, person=None, seconds=None):
             if np.nanmedian(np.linalg.norm(raw - truth, axis=-1)) > SAME_PERSON_CM:
                 truth = None      # ids of a tracker's own (a pixel backbone): not the world's person
             else:
-                contacts = _world_contacts(meta, ticks, person, truth)
+                contacts, seat = _world_contacts(meta, ticks, person, truth)
     return Clip(raw, fresh, fps, person, truth, contacts,
                 {"source": str(path), "scene": meta.get("scene"), "seed": meta.get("seed"),
-                 "ticks": [int(ticks[0]), int(ticks[-1])]}, np.array([poses[t]["capture_ns"] for t in ticks]))
+                 "ticks": [int(ticks[0]), int(ticks[-1])]}, np.array([poses[t]["capture_ns"] for t in ticks]), seat)
 
 
 def _world_contacts(meta, ticks, person, truth):
-    """The true contacts of a procedural scene, from the world the session's metadata names, if it
-    is the one recorded (the joints agree); None otherwise."""
+    """The true contacts of a procedural scene and the person's chair (a Seat, None if they stand),
+    from the world the session's metadata names, if it is the one recorded (the joints agree);
+    (None, None) otherwise."""
     scene = meta.get("scene", "")
     if scene not in SCENES:
-        return None
+        return None, None
     # session metadata values are strings (MCAP metadata)
     people = make_people(scene, int(ticks[-1]) + 1, float(meta.get("fps", 10.0)),
                          int(meta["people"]) if meta.get("people") else None, int(meta.get("seed", 0)))
     if person >= people.count or np.abs(people.joints_cm[ticks, person] - truth).max() > 1.0:
-        return None
-    return people.contacts[ticks, person]
+        return None, None
+    return people.contacts[ticks, person], Seat.from_world(people.chairs, person) if people.chairs is not None else None
 
 
 def eval_clip(scene, seed, seconds, person=0, cameras=5, policy="fixed", fps=10.0):
@@ -120,4 +122,6 @@ def eval_clips(scene, seed, seconds, cameras=5, policy="fixed", fps=10.0):
     raw, fresh = np.array(episode.estimates_cm)[a:b], np.array(episode.fresh)[a:b]
     truth, contacts = world.people.joints_cm[a:b], world.people.contacts[a:b]
     about = {"source": "eval", "scene": scene, "seed": seed, "policy": policy, "cameras": cameras}
-    return [Clip(raw[:, p], fresh[:, p], fps, p, truth[:, p], contacts[:, p], about) for p in range(world.people.count)]
+    chairs = world.people.chairs
+    return [Clip(raw[:, p], fresh[:, p], fps, p, truth[:, p], contacts[:, p], about,
+                 seat=Seat.from_world(chairs, p) if chairs is not None else None) for p in range(world.people.count)]

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from . import scene
 from .tracking import Tracker
 
 
@@ -63,18 +64,25 @@ class WindowResult:
     falls: int
 
 
-def train_window(character, reference, start, end, args=PPOArgs(), agent=None, progress=None):
+def train_window(character, reference, start, end, args=PPOArgs(), agent=None, progress=None, seat=None):
     """A policy for the window [start, end) of reference's control steps, from `agent` (the last
-    window's, carried over) or a fresh one."""
+    window's, carried over) or a fresh one. With `seat` (the first estimate of the scene object),
+    each episode sits on a seat drawn around it, so that the value function learns what a seat's
+    place and height are worth (scene fitting reads it)."""
     rng = np.random.default_rng(args.seed)
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)      # small networks: threads cost more than they give, and the physics is serial
-    env = Tracker(character, reference, start, end, args.envs)
+    env = Tracker(character, reference, start, end, args.envs, seat)
     n_obs, n_act = env.obs_size, character.nu
     agent = agent or Agent(n_obs, n_act, args.init_log_std)
     opt = torch.optim.Adam(agent.parameters(), lr=args.lr, eps=1e-5)
     last = max(start, end - 2)
-    obs = np.stack([env.reset(i, int(rng.integers(start, last + 1))) for i in range(args.envs)])
+
+    def restart(i):
+        if seat is not None:
+            env.use_seat(i, scene.training_seat(seat, rng))
+        return env.reset(i, int(rng.integers(start, last + 1)))
+    obs = np.stack([restart(i) for i in range(args.envs)])
     B = args.rollout * args.envs
     episodes, falls = 0, 0
     updates = max(1, args.steps // B)
@@ -91,7 +99,7 @@ def train_window(character, reference, start, end, args=PPOArgs(), agent=None, p
                 buf_rew[k, i], buf_done[k, i] = r, done
                 if done:
                     episodes, falls = episodes + 1, falls + int(fell)
-                    o = env.reset(i, int(rng.integers(start, last + 1)))
+                    o = restart(i)
                 obs[i] = o
         with torch.no_grad():
             next_value = agent.value(torch.from_numpy(obs)).numpy()

@@ -16,6 +16,7 @@ from ..world.gait import ANKLE_CM
 from .character import CONTROL_HZ, to_sim
 
 FEET = [INDEX["l_ankle"], INDEX["r_ankle"]]
+PELVIS = [INDEX["body_center"], INDEX["l_hip"], INDEX["r_hip"]]
 UP = np.array([0.0, 0.0, 1.0])
 
 # IK weights: the torso's joints anchor the root; the face sites are many and small
@@ -151,12 +152,25 @@ def plant_feet(joints_cm, contacts):
     return x
 
 
-def make_reference(character, joints_cm, contacts, fps, smooth_s=SMOOTH_S):
+def plant_pelvis(joints_cm, seated):
+    """The pelvis and hips held still through each run of `seated` (T,) frames, at the run's median:
+    a seated body cannot follow an estimate whose pelvis wanders on the seat by its noise (the seat
+    holds it, and a pull after the noise only fights the seat's friction). (T, J, 3) cm."""
+    x = np.array(joints_cm, float)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], np.asarray(seated).astype(int), [0]])))
+    for start, end in zip(edges[::2], edges[1::2]):
+        x[start:end, PELVIS] = np.median(x[start:end, PELVIS], axis=0)
+    return x
+
+
+def make_reference(character, joints_cm, contacts, fps, smooth_s=SMOOTH_S, seated=None):
     """The Reference of one person's filled (T, J, 3) cm estimate at fps, with its (T, 4) contacts:
     smoothed in time (a Gaussian of smooth_s), so that a servo is not asked to follow the
-    estimate's frame-to-frame noise, its feet planted where they are in contact, then brought to
-    the control rate."""
+    estimate's frame-to-frame noise, its feet planted where they are in contact and its pelvis
+    where it is `seated` (T,), then brought to the control rate."""
     smooth = gaussian_filter1d(np.asarray(joints_cm, float), smooth_s * fps, axis=0, mode="nearest")
+    if seated is not None:
+        smooth = plant_pelvis(smooth, seated)
     times, joints = upsample(to_sim(plant_feet(smooth, contacts)), fps)
     step = np.clip(np.round(times * fps).astype(int), 0, len(contacts) - 1)
     contacts = np.asarray(contacts)[step]

@@ -3,12 +3,17 @@ the person, the estimate turned into a reference q̂, a sequence of tracking pol
 short overlapping windows, each window played from where the last one left the character; and the
 figures that say what it changed."""
 
+import copy
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
-from .character import CONTROL_HZ, Bones, Character, from_sim
+from ..skeleton import INDEX
+from ..world.gait import ANKLE_CM
+from . import scene
+from .character import CONTROL_HZ, Bones, Character, from_sim, to_sim
 from .contacts import SOLE_CM, learned_contacts, rule_contacts, scores
 from .ppo import PPOArgs, train_window, run_policy
 from .reference import FEET, fill_gaps, make_reference
@@ -30,6 +35,7 @@ class Clip:
     contacts: np.ndarray = None   # (T, 4) true END_EFFECTORS contacts
     about: dict = field(default_factory=dict)
     capture_ns: np.ndarray = None  # (T,) when each frame was captured (a session's), else from fps
+    seat: object = None           # dynamics.scene.Seat: what the person truly sits on (the world's chair)
 
     @property
     def seconds(self):
@@ -44,6 +50,9 @@ class Refined:
     windows: list                 # per window: start_s, end_s, converged, fell, mean_reward, steps
     assist_fraction: float        # the root assist's mean force over body weight
     seconds: float
+    seat_fitted: object = None    # the seat the value functions chose (None: the person never sits)
+    seat_estimate: object = None  # the first estimate the fit started from
+    seat_fit: dict = None         # Σ f_n of the fitted seat and of the first estimate, and which was played
 
 
 def windows_of(frames, hz=CONTROL_HZ, window_s=WINDOW_S, hop_s=HOP_S):
@@ -57,45 +66,85 @@ def windows_of(frames, hz=CONTROL_HZ, window_s=WINDOW_S, hop_s=HOP_S):
     return [(s, s + size) for s in starts]
 
 
-def refine_clip(clip, ppo=PPOArgs(), classifier=None, progress=None):
+def refine_clip(clip, ppo=PPOArgs(), classifier=None, progress=None, objects=True, seat_choice="estimate"):
     """Refine `clip` with PPO budget `ppo` per window; contacts by `classifier` (a ContactNet, as
-    contacts.load_classifier gives) or, where None, the height/speed rule. Returns Refined."""
+    contacts.load_classifier gives) or, where None, the height/speed rule. A person who sits gets a
+    seat: first estimated from their pelvis, then fitted by the windows' value functions; the motion
+    is played on the first estimate, or with `seat_choice` "fitted" on the fitted one (docs/BENCHMARKS.md,
+    "Chairs": the fit lands further from the true chair). `objects` False: no seat, the root assist
+    alone holds a sitter up. Returns Refined."""
     started = time.perf_counter()
     seen = np.where(clip.fresh[..., None], clip.raw_cm, np.nan)
     filled, _ = fill_gaps(seen)
     contacts = (learned_contacts(filled, clip.fps, classifier) if classifier is not None
                 else rule_contacts(filled, clip.fps))
-    character = Character(Bones.measure(seen))
-    reference = make_reference(character, filled, contacts, clip.fps)
+    bones = Bones.measure(seen)
+    first_seat = scene.estimate_seat(to_sim(filled), ANKLE_CM / 100.0 + bones.thigh + bones.shin, clip.fps) \
+        if objects else None
+    character = Character(bones, seat=first_seat is not None)
+    seated = scene.in_use(first_seat, to_sim(filled)[:, INDEX["body_center"]]) if first_seat is not None else None
+    reference = make_reference(character, filled, contacts, clip.fps, seated=seated)
     spans = windows_of(reference.frames)
-    player = Tracker(character, reference, 0, reference.frames, 1)
+    agents, results, agent = [], [], None
+    for start, end in spans:
+        result = train_window(character, reference, start, end, ppo, agent, progress, first_seat)
+        agent = result.agent
+        agents.append(copy.deepcopy(agent))   # the next window trains on from it; its value function is kept
+        results.append(result)
+    seat, fit, fitted = first_seat, None, None
+    if first_seat is not None:
+        played = _play(character, reference, spans, agents, first_seat)
+        windows = [(_values(a), s, e) for a, (s, e) in zip(agents, played["states"])]
+        fitted, score, first_score = scene.fit(first_seat, windows)
+        fit = {"fitted": score, "first_estimate": first_score, "played": seat_choice}
+        seat = fitted if seat_choice == "fitted" else first_seat
+    played = _play(character, reference, spans, agents, seat)
+    windows = [{"start_s": start / CONTROL_HZ, "end_s": end / CONTROL_HZ, "fell": fell,
+                "mean_reward": float(np.mean(rewards)) if len(rewards) else 0.0,
+                "converged": bool(not fell and len(rewards) and np.mean(rewards) >= CONVERGED_REWARD),
+                "steps": r.steps, "training_falls": r.falls, "training_episodes": r.episodes}
+               for (start, end), r, (rewards, fell) in zip(spans, results, played["outcomes"])]
+    joints = np.array(played["joints"][:reference.frames])
+    at = np.clip(np.round(np.arange(len(clip.raw_cm)) / clip.fps * CONTROL_HZ).astype(int), 0, len(joints) - 1)
+    weight = character.bones.mass_kg * 9.81
+    assist = played["assist"]
+    push = np.linalg.norm(np.array(assist)[:, :3], axis=-1).mean() / weight if assist else 0.0
+    return Refined(from_sim(joints[at]), contacts, np.array(played["touched"])[at], windows, float(push),
+                   time.perf_counter() - started, fitted, first_seat, fit)
+
+
+def _values(agent):
+    def values(obs):
+        with torch.no_grad():
+            return agent.value(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
+    return values
+
+
+def _play(character, reference, spans, agents, seat):
+    """The windows' policies played in turn on `seat` (or none), each from where the last left the
+    character, up to the next window's start: the joints, contacts and root assist of every control
+    step, each window's (rewards, fell), and its states at its start and end (the state without the
+    seat, and the pelvis) for scene fitting."""
+    player = Tracker(character, reference, 0, reference.frames, 1, seat)
     player.reset(0, 0)
     joints, touched = [character.joints_m(player.data[0])], [player.contacts(0)]
-    assist, windows, agent = [], [], None
-    for n, (start, end) in enumerate(spans):
-        result = train_window(character, reference, start, end, ppo, agent, progress)
-        agent = result.agent
-        # play this window from where the last left the character, up to the next window's start
+    out = {"assist": [], "outcomes": [], "states": []}
+    for n, ((start, end), agent) in enumerate(zip(spans, agents)):
         stop = spans[n + 1][0] if n + 1 < len(spans) else reference.frames - 1
         player.start, player.end = start, end
+        at_start = (player.state(0), player.data[0].xpos[character.pelvis].copy())
         played, touching, pushed, rewards, fell = run_policy(player, agent, 0, stop - start)
         joints += list(played)
         touched += list(touching)
-        assist += list(pushed)
+        out["assist"] += list(pushed)
+        out["states"].append((at_start, (player.state(0), player.data[0].xpos[character.pelvis].copy())))
         if fell:      # the rest of the window is the reference's, the next starts from it, and it is said
             joints += list(reference.joints_m[start + len(played) + 1:stop + 1])
             touched += list(reference.contacts[start + len(played) + 1:stop + 1])
             player.reset(0, stop)
-        windows.append({"start_s": start / CONTROL_HZ, "end_s": end / CONTROL_HZ, "fell": bool(fell),
-                        "mean_reward": float(np.mean(rewards)) if len(rewards) else 0.0,
-                        "converged": bool(not fell and len(rewards) and np.mean(rewards) >= CONVERGED_REWARD),
-                        "steps": result.steps, "training_falls": result.falls, "training_episodes": result.episodes})
-    joints = np.array(joints[:reference.frames])
-    at = np.clip(np.round(np.arange(len(clip.raw_cm)) / clip.fps * CONTROL_HZ).astype(int), 0, len(joints) - 1)
-    weight = character.bones.mass_kg * 9.81
-    push = np.linalg.norm(np.array(assist)[:, :3], axis=-1).mean() / weight if assist else 0.0
-    return Refined(from_sim(joints[at]), contacts, np.array(touched)[at], windows, float(push),
-                   time.perf_counter() - started)
+        out["outcomes"].append((rewards, bool(fell)))
+    out.update(joints=joints, touched=touched)
+    return out
 
 
 # --- the figures (NaN where the raw estimate had nothing yet: means over what is there) ----------------
@@ -164,11 +213,24 @@ def figures(clip, refined):
                   "gap_joint_frames": int(in_gap.sum()),
                   "gap_mpjpe_ratio_vs_interpolation": _ratio(mpjpe_mm(refined.joints_cm, clip.truth_cm, joints=in_gap),
                                                              mpjpe_mm(interpolated, clip.truth_cm, joints=in_gap))})
+    if refined.seat_fitted is not None:
+        f["seat"] = {"played": refined.seat_fit["played"], "fitted": refined.seat_fitted.to_world(),
+                     "first_estimate": refined.seat_estimate.to_world(),
+                     "value_sums": {k: refined.seat_fit[k] for k in ("fitted", "first_estimate")}}
+        if clip.seat is not None:    # how far each is from the chair the person sits on
+            for name, seat in (("fitted", refined.seat_fitted), ("first_estimate", refined.seat_estimate)):
+                f["seat"][name].update(_seat_errors(seat, clip.seat))
     if clip.contacts is not None:
         s = scores(refined.contacts, clip.contacts)
         f.update({"contact_f1": s["f1"], "contact_precision": s["precision"], "contact_recall": s["recall"],
                   "contact_f1_rule": scores(rule_contacts(interpolated, clip.fps), clip.contacts)["f1"]})
     return f
+
+
+def _seat_errors(seat, truth):
+    """A seat's height error and the floor distance of its target zone from the true seat's (cm)."""
+    return {"height_error_cm": round(100 * (seat.height_m - truth.height_m), 2),
+            "place_error_cm": round(100 * float(np.linalg.norm(seat.target_m()[:2] - truth.target_m()[:2])), 2)}
 
 
 def _ratio(a, b):

@@ -21,7 +21,7 @@ CONTACT_SCENES = ("mafia", "ultimatum", "walk", "mingle", "haggling")
 
 
 def refine(source=None, scene=None, seed=2000, policy=None, cameras=5, person=None, seconds=None, out=None,
-           steps=20_000, contact_model="learned", quiet=False, unseen=None):
+           steps=20_000, contact_model="learned", quiet=False, unseen=None, objects=True, seat="estimate"):
     """Refine one person of a session file (`source`) or of an in-process run of `scene`; write
     `out` if given; `unseen` ("A:B" seconds into the clip) takes the person out of sight there, as
     fusion would have carried them, to measure gap filling. Returns the figures, with the
@@ -52,13 +52,13 @@ def refine(source=None, scene=None, seed=2000, policy=None, cameras=5, person=No
     updates = max(1, steps // (args.rollout * args.envs)) * args.rollout * args.envs
     with tqdm(total=n_windows * updates, unit="step", desc=f"refine person {clip.person}", disable=quiet) as bar:
         try:
-            refined = refine_clip(clip, args, classifier, bar.update)
+            refined = refine_clip(clip, args, classifier, bar.update, objects, seat)
         except ValueError as exc:     # a joint never seen, a clip shorter than a window
             raise InputError(f"person {clip.person} of {clip.about.get('source')}: {exc}; nothing to refine "
                              "from") from None
     result = figures(clip, refined)
     result.update({"person": clip.person, "source": clip.about, "steps_per_window": steps,
-                   "contact_model": contact_model, "window_report": refined.windows})
+                   "contact_model": contact_model, "scene_objects": objects, "window_report": refined.windows})
     if out:
         from ..record.session import session_dome
         meta = {"scene": clip.about.get("scene") or "", "seed": clip.about.get("seed", ""), "fps": clip.fps,

@@ -5,7 +5,8 @@ characters steps together (one MjData each) so that a policy's forward pass serv
 import mujoco
 import numpy as np
 
-from .character import SUBSTEPS
+from . import scene
+from .character import PELVIS_RADIUS_M, SUBSTEPS
 
 ACTION_SCALE_RAD = 0.3
 # r_track = Σ w · exp(-α · error²), the paper's terms
@@ -30,9 +31,10 @@ def up_angle(head, pelvis):
 
 
 class Tracker:
-    """n characters tracking `reference` within the window [start, end) of its control steps."""
+    """n characters tracking `reference` within the window [start, end) of its control steps; with
+    `seat` (dynamics.scene.Seat, the character built with one), on it where the reference sits."""
 
-    def __init__(self, character, reference, start, end, n=1):
+    def __init__(self, character, reference, start, end, n=1, seat=None):
         self.c, self.ref, self.start, self.end = character, reference, start, end
         self.data = [mujoco.MjData(character.model) for _ in range(n)]
         self.t = np.full(n, start)
@@ -42,6 +44,17 @@ class Tracker:
         self.effectors = np.concatenate([character.soles, hands])       # END_EFFECTORS order
         self.torque_limit = character.torque_limit
         self.assist_n = np.zeros((n, 6))      # the root assist of each character's last step (N, N·m)
+        self.seats = [None] * n                  # each character's seat
+        self.seat_frames = np.zeros(reference.frames, bool)
+        if seat is not None:
+            self.seat_frames = scene.in_use(seat, reference.joints_m[:, 2])
+            for i in range(n):
+                self.use_seat(i, seat)
+
+    def use_seat(self, i, seat):
+        """Character i's seat, in the physics, in the state and in the reward from now on."""
+        self.seats[i] = seat
+        self.c.place_seat(seat, self.data[i])
 
     @property
     def obs_size(self):
@@ -51,6 +64,8 @@ class Tracker:
         """Character i at control step t: in the reference's state, or the one given."""
         d = self.data[i]
         mujoco.mj_resetData(self.c.model, d)
+        if self.seats[i] is not None:     # a reset parks the seat's mocap body again
+            self.c.place_seat(self.seats[i], d)
         d.qpos[:] = self.ref.qpos[t] if qpos is None else qpos
         d.qvel[:] = self.ref.qvel[t] if qvel is None else qvel
         mujoco.mj_forward(self.c.model, d)
@@ -58,6 +73,10 @@ class Tracker:
         return self.observe(i)
 
     def observe(self, i):
+        """The state and the scene: state(i), then the seat as scene.features gives it."""
+        return np.concatenate([self.state(i), scene.features(self.seats[i], self.data[i].xpos[self.c.pelvis])])
+
+    def state(self, i):
         """[φ, p, R, v, ω] with positions relative to the pelvis, and the next reference angles
         relative to the character's (so that one network can be carried from window to window)."""
         d, c = self.data[i], self.c
@@ -87,6 +106,12 @@ class Tracker:
         self.t[i] = t
         terms = self.reward_terms(i, t)
         reward = sum(WEIGHTS[k] * terms[k] for k in WEIGHTS)
+        if self.seat_frames[t] and self.seats[i] is not None:   # r = (1 - share) r_track + share r_scene
+            pelvis = d.xpos[c.pelvis]
+            r_scene, scene_terms = scene.reward(self.seats[i], pelvis, d.xmat[c.pelvis].reshape(3, 3)[:2, 0],
+                                                d.subtree_com[c.pelvis])
+            reward = (1.0 - scene.SCENE_SHARE) * reward + scene.SCENE_SHARE * r_scene
+            terms.update({f"scene_{k}": v for k, v in scene_terms.items()}, scene=r_scene)
         fell = self.fallen(i, t)
         done = fell or t >= self.end - 1
         return self.observe(i), (0.0 if fell else reward), done, fell, terms
@@ -94,10 +119,15 @@ class Tracker:
     def assist(self, i, t):
         """The root's residual wrench (RFC, Yuan & Kitani 2020): a PD pull of the pelvis towards its
         reference position and orientation, applied as an external force, so that a short window's
-        policy need not learn balance from nothing; its size is reported, never hidden."""
+        policy need not learn balance from nothing; its size is reported, never hidden. On a seat it
+        never pulls the pelvis lower than resting on it: an estimate's pelvis dips into the seat by
+        its noise, and a pull after it only pressed the body into the box."""
         d, c, q_hat, v_hat = self.data[i], self.c, self.ref.qpos[t], self.ref.qvel[t]
         m = self.c.bones.mass_kg
-        force = ASSIST_KP * m * (q_hat[:3] - d.qpos[:3]) + ASSIST_KD * m * (v_hat[:3] - d.qvel[:3])
+        goal = q_hat[:3]
+        if self.seat_frames[t] and self.seats[i] is not None:
+            goal = np.array([goal[0], goal[1], max(goal[2], self.seats[i].height_m + PELVIS_RADIUS_M)])
+        force = ASSIST_KP * m * (goal - d.qpos[:3]) + ASSIST_KD * m * (v_hat[:3] - d.qvel[:3])
         error = np.zeros(3)
         mujoco.mju_subQuat(error, q_hat[3:7], d.qpos[3:7])      # body frame, as the free joint's ω
         torque = ASSIST_KP_ROT * m * error + ASSIST_KD_ROT * m * (v_hat[3:6] - d.qvel[3:6])
