@@ -42,6 +42,17 @@ def test_the_image_hides_what_sight_hides(scene, hd_dome):
     assert agree / total > 0.93, agree / total  # `maopose bench render` measures it over more views
 
 
+def test_the_chairs_are_painted_behind_the_people_and_hide_nothing(scene, hd_dome):
+    joints, valid = scene.truth(0)
+    camera = Camera.of(hd_dome, 13)       # from high up: every chair in sight
+    bare, bare_label = Renderer(seed=0).render(joints, valid, camera, 13, labels=True)
+    seated, label = Renderer(seed=0, chairs=scene.people.chairs).render(joints, valid, camera, 13, labels=True)
+    assert np.array_equal(label, bare_label)                      # every body pixel as it was
+    changed = (seated != bare).any(-1)
+    # the chairs show, and behind the bodies: only their anti-aliased edges blend with a chair
+    assert changed.sum() > 500 and changed[label > 0].mean() < 0.05
+
+
 def test_a_person_keeps_their_clothes_in_every_camera_and_the_image_round_trips_through_jpeg(scene, hd_dome):
     renderer = Renderer(seed=0)
     joints, valid = scene.truth(0)
