@@ -226,7 +226,8 @@ def test_feature_maps_have_the_declared_shape_and_peaks(hd_dome):
     assert 0 <= f.min() and f.max() <= 1
     # The neck heat map peaks in the cell of a detected neck (one inside the map).
     cells = np.rint(o.detections[0, :, 0, :2] / (1920 / features.INPUT_WIDTH_PX * features.STRIDE) - 0.5)
-    inside = np.isfinite(cells).all(-1) & (cells >= 0).all(-1) & (cells < [shape.as_tuple()[2], shape.as_tuple()[1]]).all(-1)
+    _, H, W = shape.as_tuple()
+    inside = np.isfinite(cells).all(-1) & (cells >= 0).all(-1) & (cells < [W, H]).all(-1)
     x, y = cells[np.flatnonzero(inside)[0]].astype(int)
     assert f[0, 0, y, x] > 0.5
     assert f[:, -2].max() > 0 and f[:, -1].max() > 0  # skeleton and occlusion cue drawn

@@ -2,18 +2,18 @@
 objects e of the human-dynamics refinement (their height, size and location).
 
 A chair is a solid box standing on the floor, its top the seat (no backrest: the seated bodies here
-lean on nothing), as high as its sitter's knees less their thighs' thickness (their thighs level, or
-the knees a little higher). Boxes are in the world's frame (cm, y down, the floor y = 0); a box's yaw is the
-direction its sitter faces, as a person's heading: forward (cos yaw, 0, sin yaw), left = up × forward.
-Chairs are furniture the cameras see past: `sight` does not count them as occluders, and the renderer
-paints them behind the people, so the images agree with `sight`.
+lean on nothing), as high as its sitter's knees less their thighs' thickness (their thighs level,
+or the knees a little higher). Boxes are in the world's frame (cm, y down, the floor y = 0); a
+box's yaw is the direction its sitter faces, as a person's heading: forward (cos yaw, 0, sin yaw),
+left = up × forward. Chairs are furniture the cameras see past: `sight` does not count them as
+occluders, and the renderer paints them behind the people, so the images agree with `sight`.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
 
-SEAT_BELOW_KNEE_CM = (0.0, 3.0)  # a seat's top under its sitter's hip height at the knees, drawn per chair
+SEAT_BELOW_KNEE_CM = (0.0, 3.0)  # a seat below the height that puts its sitter's thighs level, drawn per chair
 SEAT_HALF_CM = 20.0            # half the seat's width and depth
 HIP_ABOVE_SEAT_CM = 10.0       # a sitter's hip joints above the seat: the pelvis's capsule radius
 SEAT_AHEAD_CM = 10.0           # the seat's centre ahead of the sitter's pelvis: the thighs lie on it

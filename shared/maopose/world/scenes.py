@@ -20,10 +20,10 @@ from .chairs import HIP_ABOVE_SEAT_CM, SEAT_AHEAD_CM, chairs_under, draw_seat_dr
 from .people import People, body_sizes_cm, load_panoptic_poses
 
 SCENES = ("mafia", "ultimatum", "haggling", "walk", "groups", "mingle", "street")
-# None: drawn per seed from CROWD_SIZES
 # people who sit on chairs throughout, as the Panoptic mafia game is played (its haggling and
 # ultimatum sequences are played standing)
 SEATED_SCENES = ("mafia",)
+# None: drawn per seed from CROWD_SIZES
 DEFAULT_PEOPLE = {"mafia": 7, "ultimatum": 7, "haggling": 3, "walk": 5, "groups": 7, "mingle": None, "street": 12}
 STREET_AREA_M = 12.0
 CROWD_SIZES = (4, 9)                 # a drawn crowd: this many people or more, fewer than the second
@@ -104,8 +104,8 @@ def _circle(rng, t, n, radius, jitter):
 
 
 def _mafia(rng, t, n):
-    # seated: a sitter shifts on the chair by a centimetre or two, and turns to whoever speaks
-    # a circle wide enough for everyone's chair (65 cm a seat)
+    # seated, in a circle wide enough for everyone's chair (65 cm a seat): a sitter shifts on the
+    # chair by a centimetre or two, and turns to whoever speaks
     root = _circle(rng, t, n, radius=max(rng.uniform(95, 115), 65.0 * n / (2 * np.pi)), jitter=1.5)
     heading = _facing(root, 0.0) + _smooth(rng, t, (n,), 0.6)
     return root, heading, np.full(n, 1.0)
