@@ -308,17 +308,21 @@ def test_a_sitter_rests_on_the_seat_estimated_from_their_pelvis_and_the_assist_c
     assert carried[True] < 0.5 * carried[False]      # the seat, not the assist, holds the sitter up
 
 
-def test_scene_fitting_takes_the_seat_the_value_functions_rate_best():
-    from maopose.dynamics.scene import FIT_GRID_M, Seat, fit
+def test_scene_fitting_takes_the_seat_the_values_rate_best():
+    from maopose.dynamics.scene import FIT_GRID_M, Seat, fit_by_critic, fit_by_returns
     first = Seat(np.array([0.5, -0.2]), 0.45, 0.3)
     best = first.moved(FIT_GRID_M[0][3], FIT_GRID_M[1][0], FIT_GRID_M[2][1])
     pelvis = np.array([0.4, -0.2, 0.55])
 
-    def values(obs):   # a window's value at its start: highest on the seat `best`; at its end: 0
-        miss = np.square(obs[:, -7:-4] - (best.target_m() - pelvis)).sum(-1) + np.square(obs[:, -2] - best.height_m)
-        return -100 * obs[:, 0] * miss
+    def miss(target_from_pelvis, height):
+        return np.square(target_from_pelvis - (best.target_m() - pelvis)).sum(-1) + np.square(height - best.height_m)
+
+    def values(obs):   # a window's critic at its start: highest on the seat `best`; at its end: 0
+        return -100 * obs[:, 0] * miss(obs[:, -7:-4], obs[:, -2])
 
     start, end = (np.ones(5, np.float32), pelvis), (np.zeros(5, np.float32), pelvis)
-    chosen, score, first_score = fit(first, [(values, start, end)] * 2)
+    chosen, score, first_score = fit_by_critic(first, [(values, start, end)] * 2)
     assert np.allclose(chosen.target_m(), best.target_m()) and np.isclose(chosen.height_m, best.height_m)
     assert score > first_score
+    played = fit_by_returns(first, lambda e: -miss(e.target_m() - pelvis, e.height_m))
+    assert np.allclose(played[0].target_m(), best.target_m()) and played[1] > played[2]

@@ -50,9 +50,9 @@ class Refined:
     windows: list                 # per window: start_s, end_s, converged, fell, mean_reward, steps
     assist_fraction: float        # the root assist's mean force over body weight
     seconds: float
-    seat_fitted: object = None    # the seat the value functions chose (None: the person never sits)
-    seat_estimate: object = None  # the first estimate the fit started from
-    seat_fit: dict = None         # Σ f_n of the fitted seat and of the first estimate, and which was played
+    seat_estimate: object = None  # the first estimate of the seat (None: the person never sits)
+    seat_fit: dict = None         # the seats fitted (by the played values and by the critics), their
+    #                               sums of f_n beside the first estimate's, and which seat was played
 
 
 def windows_of(frames, hz=CONTROL_HZ, window_s=WINDOW_S, hop_s=HOP_S):
@@ -91,12 +91,16 @@ def refine_clip(clip, ppo=PPOArgs(), classifier=None, progress=None, objects=Tru
         agent = result.agent
         agents.append(copy.deepcopy(agent))   # the next window trains on from it; its value function is kept
         results.append(result)
-    seat, fit, fitted = first_seat, None, None
+    seat, fit = first_seat, None
     if first_seat is not None:
         played = _play(character, reference, spans, agents, first_seat)
         windows = [(_values(a), s, e) for a, (s, e) in zip(agents, played["states"])]
-        fitted, score, first_score = scene.fit(first_seat, windows)
-        fit = {"fitted": score, "first_estimate": first_score, "played": seat_choice}
+        critic, critic_sum, critic_first = scene.fit_by_critic(first_seat, windows)
+        fitted, fitted_sum, first_sum = scene.fit_by_returns(
+            first_seat, lambda e: _play(character, reference, spans, agents, e)["return"])
+        fit = {"played": seat_choice, "fitted": fitted, "critic": critic,
+               "value_sums": {"fitted": fitted_sum, "first_estimate": first_sum},
+               "critic_value_sums": {"fitted": critic_sum, "first_estimate": critic_first}}
         seat = fitted if seat_choice == "fitted" else first_seat
     played = _play(character, reference, spans, agents, seat)
     windows = [{"start_s": start / CONTROL_HZ, "end_s": end / CONTROL_HZ, "fell": fell,
@@ -110,7 +114,7 @@ def refine_clip(clip, ppo=PPOArgs(), classifier=None, progress=None, objects=Tru
     assist = played["assist"]
     push = np.linalg.norm(np.array(assist)[:, :3], axis=-1).mean() / weight if assist else 0.0
     return Refined(from_sim(joints[at]), contacts, np.array(played["touched"])[at], windows, float(push),
-                   time.perf_counter() - started, fitted, first_seat, fit)
+                   time.perf_counter() - started, first_seat, fit)
 
 
 def _values(agent):
@@ -123,8 +127,8 @@ def _values(agent):
 def _play(character, reference, spans, agents, seat):
     """The windows' policies played in turn on `seat` (or none), each from where the last left the
     character, up to the next window's start: the joints, contacts and root assist of every control
-    step, each window's (rewards, fell), and its states at its start and end (the state without the
-    seat, and the pelvis) for scene fitting."""
+    step, each window's (rewards, fell), its states at its start and end (the state without the
+    seat, and the pelvis) and the rewards' sum ("return") for scene fitting."""
     player = Tracker(character, reference, 0, reference.frames, 1, seat)
     player.reset(0, 0)
     joints, touched = [character.joints_m(player.data[0])], [player.contacts(0)]
@@ -143,7 +147,7 @@ def _play(character, reference, spans, agents, seat):
             touched += list(reference.contacts[start + len(played) + 1:stop + 1])
             player.reset(0, stop)
         out["outcomes"].append((rewards, bool(fell)))
-    out.update(joints=joints, touched=touched)
+    out.update(joints=joints, touched=touched, **{"return": float(sum(np.sum(r) for r, _ in out["outcomes"]))})
     return out
 
 
@@ -213,12 +217,13 @@ def figures(clip, refined):
                   "gap_joint_frames": int(in_gap.sum()),
                   "gap_mpjpe_ratio_vs_interpolation": _ratio(mpjpe_mm(refined.joints_cm, clip.truth_cm, joints=in_gap),
                                                              mpjpe_mm(interpolated, clip.truth_cm, joints=in_gap))})
-    if refined.seat_fitted is not None:
-        f["seat"] = {"played": refined.seat_fit["played"], "fitted": refined.seat_fitted.to_world(),
-                     "first_estimate": refined.seat_estimate.to_world(),
-                     "value_sums": {k: refined.seat_fit[k] for k in ("fitted", "first_estimate")}}
+    if refined.seat_estimate is not None:
+        fit = refined.seat_fit
+        seats = {"first_estimate": refined.seat_estimate, "fitted": fit["fitted"], "critic_fitted": fit["critic"]}
+        f["seat"] = {"played": fit["played"], **{k: s.to_world() for k, s in seats.items()},
+                     "value_sums": fit["value_sums"], "critic_value_sums": fit["critic_value_sums"]}
         if clip.seat is not None:    # how far each is from the chair the person sits on
-            for name, seat in (("fitted", refined.seat_fitted), ("first_estimate", refined.seat_estimate)):
+            for name, seat in seats.items():
                 f["seat"][name].update(_seat_errors(seat, clip.seat))
     if clip.contacts is not None:
         s = scores(refined.contacts, clip.contacts)

@@ -3,9 +3,12 @@ r_scene = w_dist r_dist + w_align r_align + w_com r_com, and scene fitting e* = 
 f_n(e) = V^{π_n}(s(t_{n-1}), e) − V^{π_n}(s(t_n), e), as the dynamics paper defines them.
 
 A seat is estimated first from the person's own estimate (the pelvis low and still over a spot for
-a while: a box under it), then fitted by the windows' value functions, which were trained with the
-seat drawn around that first estimate so that they tell one seat from another. In the simulation
-frame (m, z up), as character.py.
+a while: a box under it), then fitted among seats around it by the windows' values. The windows'
+policies were trained with the seat drawn around that first estimate; their learned critics came
+out nearly linear in the seat's place and height (docs/BENCHMARKS.md, "Chairs"), so that their
+argmax is always a corner of the search, and the values are estimated by playing the policies on
+each candidate instead (fit_by_returns; fit_by_critic is the critics'). In the simulation frame (m,
+z up), as character.py.
 """
 
 from dataclasses import dataclass
@@ -125,21 +128,28 @@ def candidates(seat):
     return [seat.moved(f, lft, h) for f in FIT_GRID_M[0] for lft in FIT_GRID_M[1] for h in FIT_GRID_M[2]]
 
 
-def fit(seat, windows):
-    """e* among the candidates around `seat`: windows [(value(obs batch) -> values, states at the
-    window's start and end as (state obs without the seat, pelvis (3,)))]. Returns (e*, its score,
-    the first estimate's score)."""
+def fit_by_returns(seat, returns):
+    """e* among the candidates around `seat` by Σ_n f_n(e) estimated by playing: `returns(e)` the
+    reward the windows' policies collect played in turn on seat e, each window from where the last
+    left the character (Σ_n V(s(t_{n−1}), e) − V(s(t_n), e) of the policies, sampled). Returns (e*,
+    its sum, the first estimate's)."""
+    options = candidates(seat)
+    total = np.array([returns(e) for e in options])
+    best = int(np.argmax(total))
+    return options[best], float(total[best]), float(returns(seat))
+
+
+def fit_by_critic(seat, windows):
+    """The same by the windows' learned critics: windows [(value(obs batch) -> values, states at the
+    window's start and end as (state obs without the seat, pelvis (3,)))]. Returns (e*, its sum,
+    the first estimate's)."""
     options = candidates(seat)
 
-    def score(values, state):
+    def score(values, state, seats):
         obs, pelvis = state
-        batch = np.stack([np.concatenate([obs, features(e, pelvis)]) for e in options])
-        return values(batch)
+        return values(np.stack([np.concatenate([obs, features(e, pelvis)]) for e in seats]))
 
-    total = np.zeros(len(options))
-    for values, start, end in windows:
-        total += score(values, start) - score(values, end)
-    first = float(sum(values(np.concatenate([s[0], features(seat, s[1])])[None])[0] -
-                      values(np.concatenate([e[0], features(seat, e[1])])[None])[0] for values, s, e in windows))
+    total = sum(score(values, start, options) - score(values, end, options) for values, start, end in windows)
+    first = sum(score(values, start, [seat])[0] - score(values, end, [seat])[0] for values, start, end in windows)
     best = int(np.argmax(total))
-    return options[best], float(total[best]), first
+    return options[best], float(total[best]), float(first)
