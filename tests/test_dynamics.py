@@ -190,7 +190,7 @@ def test_refine_of_a_sitter_fits_a_seat_near_their_chair_and_draws_it(tmp_path):
                   "--quiet", "--contacts", "rule")
     assert run.returncode == 0, run.stderr
     figures = json.loads(run.stdout)
-    assert figures["scene_objects"] and figures["no_fall_fraction"] == 1.0 and figures["seat"]["played"] == "estimate"
+    assert figures["scene_objects"] and figures["no_fall_fraction"] == 1.0 and figures["seat"]["played"] == "fitted"
     first, fitted = figures["seat"]["first_estimate"], figures["seat"]["fitted"]
     assert abs(2 * first["half_cm"][1] - world.chairs.height_cm[0]) < 3.0    # from the pelvis, 1.5 cm of noise
     assert abs(first["height_error_cm"]) < 3.0 and first["place_error_cm"] < 5.0     # the session's own world

@@ -605,9 +605,9 @@ def build_parser():
     p.add_argument("--no-objects", action="store_true",
                    help="no scene objects: a person who sits is held up by the root assist alone, not by a fitted "
                         "seat")
-    p.add_argument("--seat", choices=("estimate", "fitted"), default="estimate",
-                   help="the seat a sitter's motion is played on: the first estimate, under the pelvis, or the one "
-                        "the windows' value functions chose (both are in the figures)")
+    p.add_argument("--seat", choices=("fitted", "estimate"), default="fitted",
+                   help="the seat a sitter's motion is played on: the one scene fitting chose by the windows' "
+                        "values, or the first estimate under the pelvis (both are in the figures)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_refine)

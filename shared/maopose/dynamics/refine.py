@@ -66,13 +66,12 @@ def windows_of(frames, hz=CONTROL_HZ, window_s=WINDOW_S, hop_s=HOP_S):
     return [(s, s + size) for s in starts]
 
 
-def refine_clip(clip, ppo=PPOArgs(), classifier=None, progress=None, objects=True, seat_choice="estimate"):
+def refine_clip(clip, ppo=PPOArgs(), classifier=None, progress=None, objects=True, seat_choice="fitted"):
     """Refine `clip` with PPO budget `ppo` per window; contacts by `classifier` (a ContactNet, as
     contacts.load_classifier gives) or, where None, the height/speed rule. A person who sits gets a
-    seat: first estimated from their pelvis, then fitted by the windows' value functions; the motion
-    is played on the first estimate, or with `seat_choice` "fitted" on the fitted one (docs/BENCHMARKS.md,
-    "Chairs": the fit lands further from the true chair). `objects` False: no seat, the root assist
-    alone holds a sitter up. Returns Refined."""
+    seat: first estimated from their pelvis, then fitted by the windows' values, and the motion is
+    played on the fitted seat (`seat_choice` "estimate": on the first estimate). `objects` False: no
+    seat, the root assist alone holds a sitter up. Returns Refined."""
     started = time.perf_counter()
     seen = np.where(clip.fresh[..., None], clip.raw_cm, np.nan)
     filled, _ = fill_gaps(seen)
