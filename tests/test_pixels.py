@@ -85,7 +85,10 @@ def test_a_checkpoint_that_does_not_fit_is_refused_in_one_line(tmp_path):
         TorchNet(tmp_path / "junk.pth")
 
 
-def test_targets_decode_back_into_the_people(scene, hd_dome):
+def test_targets_decode_back_into_the_people(hd_dome):
+    # standing people: a seated body's folded joints lie within a Gaussian of one another, and their
+    # peaks pull each other off by a few px
+    scene = World(make_people("ultimatum", 3, 10.0, None, 0), hd_dome, seed=0)
     vp = 2
     camera = Camera.of(hd_dome, vp)
     uv, _, inside, _ = scene.capture(0, np.array([vp]))

@@ -294,7 +294,7 @@ def test_imitating_greedy_fits_its_views_and_warm_starts_training(tmp_path, caps
     from maopose.train.imitate import IMITATION_KAPPA, collect, imitate, imitation_loss
     from maopose.train.reinforce import make_env, validate
 
-    args = _tiny(tmp_path, imitate_rounds=2)
+    args = _tiny(tmp_path, imitate_rounds=2, scene="ultimatum")   # people who move: new states each round
     env = make_env(args, [1000, 1001], dome_mod.from_spec("hd"), 6)
     torch.manual_seed(0)
     agents = Agents(3, env.feature_shape.as_tuple(), (env.dome.grid_h, env.dome.grid_w), 1.0, shared=True)
