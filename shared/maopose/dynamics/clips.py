@@ -10,7 +10,7 @@ from ..plumbing.schema import BadMessage, decode
 from ..record.replay import read_whole
 from ..world.scenes import SCENES, make_people
 from .refine import WINDOW_S, Clip
-from .scene import Seat
+from .scene import seat_of
 
 SAME_PERSON_CM = 30.0     # an estimate this near a true person, at the median joint, is that person
 
@@ -97,7 +97,7 @@ def _world_contacts(meta, ticks, person, truth):
                          int(meta["people"]) if meta.get("people") else None, int(meta.get("seed", 0)))
     if person >= people.count or np.abs(people.joints_cm[ticks, person] - truth).max() > 1.0:
         return None, None
-    return people.contacts[ticks, person], Seat.from_world(people.chairs, person) if people.chairs is not None else None
+    return people.contacts[ticks, person], seat_of(people, person)
 
 
 def eval_clip(scene, seed, seconds, person=0, cameras=5, policy="fixed", fps=10.0):
@@ -122,6 +122,5 @@ def eval_clips(scene, seed, seconds, cameras=5, policy="fixed", fps=10.0):
     raw, fresh = np.array(episode.estimates_cm)[a:b], np.array(episode.fresh)[a:b]
     truth, contacts = world.people.joints_cm[a:b], world.people.contacts[a:b]
     about = {"source": "eval", "scene": scene, "seed": seed, "policy": policy, "cameras": cameras}
-    chairs = world.people.chairs
-    return [Clip(raw[:, p], fresh[:, p], fps, p, truth[:, p], contacts[:, p], about,
-                 seat=Seat.from_world(chairs, p) if chairs is not None else None) for p in range(world.people.count)]
+    return [Clip(raw[:, p], fresh[:, p], fps, p, truth[:, p], contacts[:, p], about, seat=seat_of(world.people, p))
+            for p in range(world.people.count)]

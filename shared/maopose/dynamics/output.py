@@ -40,10 +40,9 @@ def write_refined(path, clip, refined, figures, metadata, dome):
             writer.json(TOPIC_CONTACTS, CONTACTS_SCHEMA,
                         {"frame": k, "estimated": dict(zip(END_EFFECTORS, map(bool, refined.contacts[k]))),
                          "character": dict(zip(END_EFFECTORS, map(bool, refined.touched[k])))}, t_ns)
-        if refined.seat_estimate is not None:
-            played = refined.seat_fit["fitted"] if refined.seat_fit["played"] == "fitted" else refined.seat_estimate
+        if refined.seat is not None:
             writer.drawn(TOPIC_OBJECTS, fg.SceneUpdate(entities=[
-                drawer.boxes(int(ns[0]), "seat", Boxes.from_list([played.to_world()]), REFINED_COLOR)] + (
+                drawer.boxes(int(ns[0]), "seat", Boxes.from_list([refined.seat.to_world()]), REFINED_COLOR)] + (
                 [drawer.boxes(int(ns[0]), "true_seat", Boxes.from_list([clip.seat.to_world()]), TRUTH_COLOR)]
                 if clip.seat is not None else [])), int(ns[0]))
         writer.json(TOPIC_FIGURES, FIGURES_SCHEMA, figures, int(ns[-1]))

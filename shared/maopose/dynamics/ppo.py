@@ -67,8 +67,8 @@ class WindowResult:
 def train_window(character, reference, start, end, args=PPOArgs(), agent=None, progress=None, seat=None):
     """A policy for the window [start, end) of reference's control steps, from `agent` (the last
     window's, carried over) or a fresh one. With `seat` (the first estimate of the scene object),
-    each episode sits on a seat drawn around it, so that the value function learns what a seat's
-    place and height are worth (scene fitting reads it)."""
+    each episode sits on a seat drawn around it, so that the policy knows what to do on any of the
+    seats scene fitting plays it on."""
     rng = np.random.default_rng(args.seed)
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)      # small networks: threads cost more than they give, and the physics is serial

@@ -50,7 +50,8 @@ class Refined:
     windows: list                 # per window: start_s, end_s, converged, fell, mean_reward, steps
     assist_fraction: float        # the root assist's mean force over body weight
     seconds: float
-    seat_estimate: object = None  # the first estimate of the seat (None: the person never sits)
+    seat: object = None           # the seat the motion was played on (None: the person never sits)
+    seat_estimate: object = None  # the first estimate of the seat
     seat_fit: dict = None         # the seats fitted (by the played values and by the critics), their
     #                               sums of f_n beside the first estimate's, and which seat was played
 
@@ -113,7 +114,7 @@ def refine_clip(clip, ppo=PPOArgs(), classifier=None, progress=None, objects=Tru
     assist = played["assist"]
     push = np.linalg.norm(np.array(assist)[:, :3], axis=-1).mean() / weight if assist else 0.0
     return Refined(from_sim(joints[at]), contacts, np.array(played["touched"])[at], windows, float(push),
-                   time.perf_counter() - started, first_seat, fit)
+                   time.perf_counter() - started, seat, first_seat, fit)
 
 
 def _values(agent):

@@ -25,8 +25,9 @@ SITTING_S = 1.0             # ... for this long at least, over one spot
 W_SCENE = {"dist": 0.5, "align": 0.25, "com": 0.25}
 ALPHA_SCENE = {"dist": 50.0, "align": 5.0, "com": 50.0}
 SCENE_SHARE = 0.3
-# the seats the value functions are trained on, and choose among within that range (outside it a
-# value function only extrapolates): around the first estimate (m)
+# the seats the policies are trained on, and scene fitting chooses among within that range (outside
+# it a policy only extrapolates): around the first estimate (m); an odd count on each axis, so that
+# the middle candidate is the first estimate itself
 TRAIN_JITTER_M = np.array([0.06, 0.06, 0.05])          # forward, left, height
 FIT_GRID_M = tuple(np.linspace(-j, j, n) for j, n in zip(TRAIN_JITTER_M, (5, 3, 7)))
 N_FEATURES = 7
@@ -85,8 +86,7 @@ def estimate_seat(joints_m, hip_height_m, fps):
     left = np.median(left, 0)
     yaw = float(np.arctan2(-left[0], left[1]))            # forward = left turned a quarter clockwise
     at = np.median(pelvis[sitting], 0)
-    seat = Seat(at[:2], float(at[2] - SEAT_BELOW_HIP_M), yaw)
-    return Seat(at[:2] + 0.5 * seat.half_m * seat.forward, seat.height_m, yaw)
+    return Seat(at[:2], float(at[2] - SEAT_BELOW_HIP_M), yaw).moved(forward_m=0.5 * SEAT_HALF_M)
 
 
 def in_use(seat, pelvis_m, margin_m=0.15):
@@ -107,6 +107,11 @@ def features(seat, pelvis_m):
                           ).astype(np.float32)
 
 
+def seat_of(people, p):
+    """Person p's chair in the world (world.people.People) as a Seat, None where nobody sits."""
+    return Seat.from_world(people.chairs, p) if people.chairs is not None else None
+
+
 def reward(seat, pelvis_m, pelvis_forward_xy, com_m):
     """r_scene and its terms for a character on `seat`."""
     d = pelvis_m - seat.target_m()
@@ -119,12 +124,13 @@ def reward(seat, pelvis_m, pelvis_forward_xy, com_m):
 
 
 def training_seat(seat, rng):
-    """A seat drawn around the first estimate, for one PPO update."""
+    """A seat drawn around the first estimate, for one training episode."""
     f, lft, h = rng.uniform(-1, 1, 3) * TRAIN_JITTER_M
     return seat.moved(f, lft, h)
 
 
 def candidates(seat):
+    """The seats scene fitting chooses among; the middle one is `seat`."""
     return [seat.moved(f, lft, h) for f in FIT_GRID_M[0] for lft in FIT_GRID_M[1] for h in FIT_GRID_M[2]]
 
 
@@ -136,7 +142,7 @@ def fit_by_returns(seat, returns):
     options = candidates(seat)
     total = np.array([returns(e) for e in options])
     best = int(np.argmax(total))
-    return options[best], float(total[best]), float(returns(seat))
+    return options[best], float(total[best]), float(total[len(options) // 2])
 
 
 def fit_by_critic(seat, windows):
@@ -150,6 +156,5 @@ def fit_by_critic(seat, windows):
         return values(np.stack([np.concatenate([obs, features(e, pelvis)]) for e in seats]))
 
     total = sum(score(values, start, options) - score(values, end, options) for values, start, end in windows)
-    first = sum(score(values, start, [seat])[0] - score(values, end, [seat])[0] for values, start, end in windows)
     best = int(np.argmax(total))
-    return options[best], float(total[best]), float(first)
+    return options[best], float(total[best]), float(total[len(options) // 2])
