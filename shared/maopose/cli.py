@@ -599,7 +599,7 @@ def build_parser():
     p.add_argument("--unseen", metavar="A:B", help="take the person out of sight for A:B seconds of the clip (the "
                    "estimate carried, as fusion does), to measure how the gap is filled")
     p.add_argument("--out", metavar="REFINED.mcap", help="write the refined skeleton beside the raw one")
-    p.add_argument("--steps", type=int, default=20_000, help="PPO control steps per window (0: one update)")
+    p.add_argument("--steps", type=int, default=40_000, help="PPO control steps per window (0: one update)")
     p.add_argument("--contacts", choices=("learned", "rule"), default="learned",
                    help="contact estimation: models/contacts.pt, or the height/speed rule")
     p.add_argument("--no-objects", action="store_true",

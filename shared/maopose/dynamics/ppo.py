@@ -15,7 +15,7 @@ from .tracking import Tracker
 
 @dataclass
 class PPOArgs:
-    steps: int = 20_000          # control steps of experience per window
+    steps: int = 40_000          # control steps of experience per window
     envs: int = 8
     rollout: int = 64            # steps per character per update
     epochs: int = 4
