@@ -12,7 +12,7 @@ pytest.importorskip("mujoco")
 
 from maopose.dynamics.character import Bones, Character, to_sim, from_sim, MASS_FRACTION  # noqa: E402
 from maopose.dynamics.contacts import rule_contacts, scores  # noqa: E402
-from maopose.dynamics.reference import fill_gaps, make_reference  # noqa: E402
+from maopose.dynamics.reference import fill_gaps, make_reference, round_gaps  # noqa: E402
 from maopose.dynamics.refine import gaps, windows_of  # noqa: E402
 from maopose.dynamics.tracking import Tracker  # noqa: E402
 from maopose.plumbing import schema  # noqa: E402
@@ -97,6 +97,21 @@ def test_inverse_kinematics_reaches_the_estimate_and_fills_gaps_linearly():
     assert ref.frames == 61                                   # 2 s at the 30 Hz control rate
     error_mm = np.linalg.norm(ref.fit_m - ref.joints_m, axis=-1).mean() * 1000
     assert error_mm < 15
+
+
+def test_a_gaps_kinks_are_rounded_off_and_the_seen_frames_away_from_it_kept():
+    # a walker at 100 cm/s who stops dead where the estimate loses them: the interpolation's kink
+    t = np.arange(40) / 10.0
+    x = np.zeros((40, 19, 3))
+    x[..., 0] = np.minimum(t, 2.0)[:, None] * 100.0
+    unseen = np.zeros(40, bool)
+    unseen[15:25] = True
+    rounded = round_gaps(x, unseen, 10.0)
+    assert np.abs(rounded[:10] - x[:10]).max() < 1e-3
+    assert np.abs(rounded[30:] - x[30:]).max() < 1e-3
+    kink = np.abs(np.diff(x[..., 0], 2, axis=0))[15:25].max()
+    assert np.abs(np.diff(rounded[..., 0], 2, axis=0))[15:25].max() < 0.5 * kink
+    assert np.array_equal(round_gaps(x, np.zeros(40, bool), 10.0), x)
 
 
 def test_a_standing_character_tracks_its_reference_in_physics_and_a_bad_one_falls():

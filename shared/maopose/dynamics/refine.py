@@ -75,7 +75,7 @@ def refine_clip(clip, ppo=PPOArgs(), classifier=None, progress=None, objects=Tru
     seat, the root assist alone holds a sitter up. Returns Refined."""
     started = time.perf_counter()
     seen = np.where(clip.fresh[..., None], clip.raw_cm, np.nan)
-    filled, _ = fill_gaps(seen)
+    filled, seen_at_all = fill_gaps(seen)
     contacts = (learned_contacts(filled, clip.fps, classifier) if classifier is not None
                 else rule_contacts(filled, clip.fps))
     bones = Bones.measure(seen)
@@ -83,7 +83,7 @@ def refine_clip(clip, ppo=PPOArgs(), classifier=None, progress=None, objects=Tru
         if objects else None
     character = Character(bones, seat=first_seat is not None)
     seated = scene.in_use(first_seat, to_sim(filled)[:, INDEX["body_center"]]) if first_seat is not None else None
-    reference = make_reference(character, filled, contacts, clip.fps, seated=seated)
+    reference = make_reference(character, filled, contacts, clip.fps, seated=seated, unseen=~seen_at_all)
     spans = windows_of(reference.frames)
     agents, results, agent = [], [], None
     for start, end in spans:
