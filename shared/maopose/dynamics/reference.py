@@ -27,7 +27,7 @@ FLAT_FOOT_WEIGHT = 0.5       # m of residual per unit of sole tilt: soles flat (
 SMOOTH_WEIGHT = 0.02         # m per radian of change from the last frame: ill-seen angles hold still
 FLOOR_WEIGHT = 20.0          # a sole in the floor, or off it in contact: nearly a constraint
 SMOOTH_S = 0.1               # the Gaussian the estimate is smoothed with in time
-GAP_SMOOTH_S = 0.3           # ... and where the person was unseen (see make_reference)
+GAP_SMOOTH_S = 0.3           # ... and where the person was unseen (round_gaps)
 MAX_ROOT_SPEED_M_S, MAX_JOINT_SPEED_RAD_S = 4.0, 15.0
 
 
