@@ -21,7 +21,7 @@ CONTACT_SCENES = ("mafia", "ultimatum", "walk", "mingle", "haggling")
 
 
 def refine(source=None, scene=None, seed=2000, policy=None, cameras=5, person=None, seconds=None, out=None,
-           steps=40_000, contact_model="learned", quiet=False, unseen=None, objects=True, seat="fitted"):
+           steps=PPOArgs.steps, contact_model="learned", quiet=False, unseen=None, objects=True, seat="fitted"):
     """Refine one person of a session file (`source`) or of an in-process run of `scene`; write
     `out` if given; `unseen` ("A:B" seconds into the clip) takes the person out of sight there, as
     fusion would have carried them, to measure gap filling. Returns the figures, with the

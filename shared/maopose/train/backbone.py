@@ -206,7 +206,7 @@ def write_card(out, meta, config, validation):
 
 Lightweight OpenPose (`backbones/openpose.py`) at width {config.width}, {config.channels} CPM channels,
 {config.refinement_stages} refinement stage(s), input {config.input_size_px[0]}x{config.input_size_px[1]} px
-(frames are resized to it), trained from scratch by `maopose train-backbone` for {meta['step']} steps.
+(frames are resized to it), trained by `maopose train-backbone` for {meta['step']} steps in all (the commands below).
 
 **Data.** Rendered photographs (`world/photographs.py`, `world/render.py`) of the procedural scenes
 {', '.join(meta['trained_on']['scenes'])} at seeds {meta['trained_on']['seeds'][0]}-{meta['trained_on']['seeds'][1]}
