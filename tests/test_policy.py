@@ -60,9 +60,9 @@ def test_concentrations_anneal_linearly_then_stop():
     assert kappa_at(args, 100) == (5, 5)
 
 
-def _agents(hd_dome, n=3, prophet=False):
+def _agents(hd_dome, n=3, prophet=False, fused=False):
     return Agents(n, features.feature_shape().as_tuple(), (hd_dome.grid_h, hd_dome.grid_w),
-                  float(np.ptp(hd_dome.elevation_range)), prophet=prophet)
+                  float(np.ptp(hd_dome.elevation_range)), prophet=prophet, fused=fused)
 
 
 def test_agents_act_on_valid_viewpoints_and_the_mode_is_deterministic(hd_dome):
@@ -80,18 +80,19 @@ def test_agents_act_on_valid_viewpoints_and_the_mode_is_deterministic(hd_dome):
     assert states.shape[:2] == (2, 3)
 
 
-@pytest.mark.parametrize("prophet", [False, True])
-def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet):
+@pytest.mark.parametrize("prophet, fused", [(False, False), (True, False), (False, True), (True, True)])
+def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet, fused):
     """CameraAgent (the agent service's numpy path) against PolicyNet in torch: the same mode and
-    viewpoints through a Consensus round, for random weights that move the cameras."""
+    viewpoints through a Consensus round, for random weights that move the cameras (and read C3)."""
     from maopose.evaluate import EvalSettings, make_world
     from maopose.policy.camera_agent import CameraAgent
     from maopose.train.env import BatchedEnv
 
     torch.manual_seed(1)
-    env = BatchedEnv([make_world(EvalSettings(frames=4), seed=2, dome=hd_dome)], 3)
+    env = BatchedEnv([make_world(EvalSettings(frames=4), seed=2, dome=hd_dome)], 3, fused=fused)
     obs = env.reset()
-    agents = _agents(hd_dome, prophet=prophet)
+    assert (obs.c3 is not None) == fused
+    agents = _agents(hd_dome, prophet=prophet, fused=fused)
     for p in agents.parameters():
         p.data.normal_(0, 0.3)
     with torch.no_grad():
@@ -105,12 +106,17 @@ def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet):
         np.testing.assert_allclose(cam.z, z, rtol=1e-5, atol=1e-5)  # float32 sums in another order
     planned = []
     for i, cam in enumerate(cams):
-        plan = cam.plan(cam.heard(planned))
+        c3 = cam.c3(env._sight[0]) if fused else None
+        if fused:
+            np.testing.assert_array_equal(c3, obs.c3[0, i])
+            assert c3.max() > 0.2
+        plan = cam.plan(cam.heard(planned), c3)
         with torch.no_grad():
             net = agents.net(i)
-            state = (torch.from_numpy(a[:1, i]) for a in (obs.c2, obs.n1, obs.n2))
+            state = [torch.from_numpy(a[:1, i]) for a in (obs.c2, obs.n1, obs.n2)]
             loc_az, loc_el, _ = net.plan(net.encode(torch.from_numpy(obs.feature[:1, i])),
-                                         torch.from_numpy(cam.heard(planned)), *state)
+                                         torch.from_numpy(cam.heard(planned)), *state,
+                                         torch.from_numpy(obs.c3[:1, i]) if fused else None)
         az, el = hd_dome.to_global(loc_az.numpy(), loc_el.numpy(), env.viewpoints[:1, i])
         # float32 sums in another order (numpy's BLAS against torch's kernels, which differ by CPU)
         # move the mode by ~1e-5 rad; a viewpoint is ~0.2 rad from the next
@@ -286,6 +292,30 @@ def test_training_can_start_from_another_checkpoint_and_its_concentrations(tmp_p
                 out=str(tmp_path / "s4.pt")))
     s3, s4 = (torch.load(tmp_path / f, weights_only=False) for f in ("s3.pt", "s4.pt"))
     assert s4["meta"]["cameras"] == 4 and all(torch.equal(w, s4["state_dict"][k]) for k, w in s3["state_dict"].items())
+
+
+def test_the_fused_state_starts_as_the_paper_policy_it_is_initialised_from_and_is_refused_off_the_dome(tmp_path):
+    """--state fused --init a paper's-state checkpoint: C3's weights start at zero, so the first
+    fused checkpoint plans every tick as the paper's did; its meta says the state, and a drones
+    world or an imitation warm start are refused in one line."""
+    from maopose.evaluate import EvalSettings, make_world, run_episode
+    from maopose.policy.planner import load_planner
+
+    train(_tiny(tmp_path, shared=True, cameras=5))
+    train(_tiny(tmp_path, shared=True, cameras=5, state="fused", iterations=1, learning_rate=0.0,
+                init=str(tmp_path / "m.pt"), out=str(tmp_path / "f.pt")))
+    fused = load_planner(tmp_path / "f.pt")
+    assert fused.meta["state"] == "fused" and fused.camera_agents_fused
+    world = make_world(EvalSettings(scene="ultimatum", frames=20), seed=0)
+    paths = [run_episode(world, load_planner(tmp_path / f), 5, 0).viewpoints for f in ("m.pt", "f.pt")]
+    np.testing.assert_array_equal(*paths)
+    with pytest.raises(InputError, match="--state fused with --imitate-rounds|--imitate-rounds with --state fused"):
+        train(_tiny(tmp_path, state="fused", imitate_rounds=1, out=str(tmp_path / "g.pt")))
+    with pytest.raises(InputError, match="expected one of paper, fused"):
+        train(_tiny(tmp_path, state="own", out=str(tmp_path / "g.pt")))
+    drones = make_world(EvalSettings(world="drones", scene="street", frames=5, cameras=(5,)), seed=0)
+    with pytest.raises(InputError, match="fused state plan on the studio's fixed dome"):
+        fused.reset(drones, 5, np.random.default_rng(0))
 
 
 @pytest.mark.slow

@@ -64,6 +64,31 @@ def test_parity_holds_with_every_camera_in_one_backbone_and_one_agent_process_as
     assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
 
 
+def test_parity_holds_for_agents_that_read_the_fused_people_in_their_plan_queries(tmp_path):
+    """The fused state's C3 comes from fusion's pose3d, carried by the coordinator in each plan
+    query; with its weights made large (so that the paths depend on it), the stack still plans
+    every tick as `maopose eval` does, one agent process per camera and every agent in one."""
+    import torch
+
+    from maopose.policy import checkpoint
+
+    agents, doc = checkpoint.load("models/maopose-fused-5cam.pt")
+    w = agents.state_dict()["nets.0.head.0.weight"]
+    hw = doc["meta"]["grid_hw"][0] * doc["meta"]["grid_hw"][1]
+    with torch.no_grad():
+        w[:, -hw:] += 2.0 * torch.randn(w.shape[0], hw, generator=torch.Generator().manual_seed(0))
+    checkpoint.save(tmp_path / "loud.pt", agents, doc["meta"])
+    for per_process in (1, 5):
+        options = parity_options(f"maopose={tmp_path / 'loud.pt'}", 12)
+        options.agents_per_process = options.cameras_per_backbone = per_process
+        summary, stack = run(options)
+        assert summary["ticks"] == 12 and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
+        parity = check_parity(options, summary)
+        assert parity["paths_equal"] and parity["max_abs_mpjpe_diff_mm"] <= 1e-6, parity
+        moved = np.abs(np.diff(np.array(summary["paths"]), axis=0)).sum()
+        assert moved > 0, summary["paths"]
+
+
 def test_a_delay_line_relays_every_byte_in_order_after_its_delay_each_way():
     echo = socket.create_server(("127.0.0.1", 0))
 

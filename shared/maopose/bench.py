@@ -83,20 +83,28 @@ def bench_env(args):
     worlds = [make_world(EvalSettings(scene="mafia", frames=100), seed=s, dome=dome) for s in range(n_envs)]
     env = BatchedEnv(worlds, agents, seed=0)
     build_s = time.perf_counter() - t0
-    rng = np.random.default_rng(0)
-    env.reset()
-    steps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < (args.seconds or 5.0):
-        vps = np.argsort(rng.random((n_envs, dome.size)), axis=1)[:, :agents]
-        _, _, done, _ = env.step(vps)
-        steps += 1
-        if done:
-            env.reset()
-    dt = time.perf_counter() - t0
-    return {"steps_per_second": steps * n_envs / dt, "agents": agents, "people": worlds[0].people.count,
-            "batch": n_envs, "batch_steps_per_second": steps / dt, "scene_build_seconds": build_s,
+
+    def batch_steps_per_second(env):
+        rng = np.random.default_rng(0)
+        env.reset()
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < (args.seconds or 5.0):
+            vps = np.argsort(rng.random((n_envs, dome.size)), axis=1)[:, :agents]
+            _, _, done, _ = env.step(vps)
+            steps += 1
+            if done:
+                env.reset()
+        return steps / (time.perf_counter() - t0)
+
+    paper = batch_steps_per_second(env)
+    env.fused = True  # the same scenes, observations with C3 (maopose train --state fused)
+    fused = batch_steps_per_second(env)
+    return {"steps_per_second": paper * n_envs, "fused_steps_per_second": fused * n_envs, "agents": agents,
+            "people": worlds[0].people.count, "batch": n_envs, "batch_steps_per_second": paper,
+            "scene_build_seconds": build_s,
             "note": "a step moves all agents of one scene; scene_build_seconds is the one-off cost of "
-                    "computing what every viewpoint sees in every frame of the 32 scenes"}
+                    "computing what every viewpoint sees in every frame of the 32 scenes; fused: the "
+                    "observations also carry C3 (--state fused)"}
 
 
 def bench_reward(args):

@@ -17,7 +17,7 @@ from .world.scenes import DEFAULT_PEOPLE
 BASELINES = ("random", "anglespread", "fixed", "best-static", "greedy-lagged", "greedy")
 # by camera count: the frame-late oracle (four detector draws a set) left out, for time
 SWEEP_BASELINES = ("random", "anglespread", "fixed", "best-static", "greedy")
-LEARNED = ("maopose", "cons", "nocomm", "supervised", "cons-supervised", "actor")
+LEARNED = ("maopose", "maopose-fused", "cons", "nocomm", "supervised", "cons-supervised", "actor")
 SCENES = ("mafia", "ultimatum", "haggling")
 # the drones' world (world/drones.py): what a practitioner would fly, and Greedy for the bound
 DRONE_BASELINES = ("fixed", "fixed-dome", "follow", "anglespread", "random", "greedy")
@@ -111,6 +111,8 @@ def build(models_dir="models", out="RESULTS.md", plots_dir="docs/results", camer
               f"- MAO-Pose / Greedy MPJPE: {ratio('maopose', 'greedy')} (paper 1.05; Greedy reads the truth)",
               f"- MAO-Pose / Fixed MPJPE: {ratio('maopose', 'fixed')}",
               f"- MAO-Pose / best static rig MPJPE: {ratio('maopose', 'best-static')}",
+              f"- MAO-Pose with the fused state / MAO-Pose MPJPE: {ratio('maopose-fused', 'maopose')}; / Random: "
+              f"{ratio('maopose-fused', 'random')}; / best static rig: {ratio('maopose-fused', 'best-static')}",
               f"- greedy-lagged / best static rig MPJPE: {ratio('greedy-lagged', 'best-static')} (what moving is worth "
               "to a planner that knows where everyone was a frame ago)",
               f"- MAO-Pose / ACTOR MPJPE: {ratio('maopose', 'actor')} (paper 0.94)",
@@ -282,7 +284,9 @@ def write_model_card(path, results, results_file, seeds=5, scenes=SCENES):
             else f"best validation MPJPE {value:.2f} mm, with the reconstruction of that commit")
     lines = [f"# {stem}", "",
              f"- variant: `{meta['variant']}`{' + Prophet' if meta.get('prophet') else ''}; {meta['cameras']} cameras; "
-             f"{'one shared network' if meta.get('shared') else 'one network per agent'}",
+             f"{'one shared network' if meta.get('shared') else 'one network per agent'}"
+             + ("; the fused state: S_i and C3, what the last fused 3D people say each viewpoint would see "
+                "(policy/fused_view.py)" if meta.get("state") == "fused" else ""),
              f"- trained with: {_runs_line(train)}"
              + (f", starting from `{args['init']}` (its own training not counted below)" if args.get("init") else ""),
              f"- training on this project's 2-core CPU machine (one core per run): this checkpoint, the best on "

@@ -64,7 +64,9 @@ SPECS = {
     "ready": {**HEADER, "agent": INT, "viewpoint": INT, "stage_s": FLOAT, "agents": optional(INTS)},
     # through: the last agent the query asks for; the process of the asked agent answers for those
     # of its agents up to it in turn, each reply on its agent's key (None: the asked agent alone)
-    "plan_request": {"tick": INT, "earlier": INTS, "deadline_ns": INT, "through": optional(INT)},
+    # people: the tick's fused people as pose3d carries them, for agents of the fused state (C3)
+    "plan_request": {"tick": INT, "earlier": INTS, "deadline_ns": INT, "through": optional(INT),
+                     "people": optional(_array(F64, ("m", J, 4)))},
     # agent i's answer and the plans before it, told to agent i + 1 in another process: a hint to
     # plan ahead, used only if the coordinator's query then carries the same plans
     "planned": {"tick": INT, "earlier": INTS},

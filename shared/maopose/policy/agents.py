@@ -10,10 +10,10 @@ from .networks import PolicyNet, action_distributions
 
 class Agents(nn.Module):
     def __init__(self, n_agents, feature_shape, grid_hw, elevation_span_rad, shared=False, hidden=256,
-                 prophet=False, activation="relu"):
+                 prophet=False, activation="relu", fused=False):
         super().__init__()
         self.n_agents, self.shared = n_agents, shared
-        make = lambda: PolicyNet(feature_shape, grid_hw, elevation_span_rad, hidden, prophet, activation)  # noqa: E731
+        make = lambda: PolicyNet(feature_shape, grid_hw, elevation_span_rad, hidden, prophet, activation, fused)  # noqa: E731
         self.nets = nn.ModuleList([make()] if shared else [make() for _ in range(n_agents)])
 
     def net(self, i):
@@ -23,7 +23,7 @@ class Agents(nn.Module):
         """Agent i's network in numpy, as a CameraAgent runs it."""
         net = self.net(i)
         meta = {"shared": self.shared, "prophet": net.prophet is not None, "encoder_activation": net.activation,
-                "elevation_span_rad": net.elevation_span}
+                "elevation_span_rad": net.elevation_span, "state": "fused" if net.fused else "paper"}
         return policy_weights({k: v.detach().numpy() for k, v in self.state_dict().items()}, meta, i)
 
     def encode(self, feature):
@@ -40,9 +40,11 @@ class Agents(nn.Module):
         feature = torch.from_numpy(obs.feature)
         z = self.encode(feature)
         c2, n1, n2 = (torch.from_numpy(a) for a in (obs.c2, obs.n1, obs.n2))
+        c3 = None if obs.c3 is None else torch.from_numpy(obs.c3)
 
         def plan(i, c1_i):
-            loc_az, loc_el, state = self.net(i).plan(z[i], torch.from_numpy(c1_i), c2[:, i], n1[:, i], n2[:, i])
+            loc_az, loc_el, state = self.net(i).plan(z[i], torch.from_numpy(c1_i), c2[:, i], n1[:, i], n2[:, i],
+                                                     None if c3 is None else c3[:, i])
             d_az, d_el = action_distributions(loc_az, loc_el, *kappa)
             if sample:
                 a_az, a_el = d_az.sample(), d_el.sample()

@@ -12,15 +12,46 @@ import time
 
 import numpy as np
 
+from ..plumbing.schema import joints_from_wire
 from .camera_agent import Encoder
+from .consensus_bus import warn_at_most_every_10_s
+from .fused_view import viewpoint_sight
+
+
+class FusedSight:
+    """The viewpoints' share of the last fused people (fused_view.viewpoint_sight), computed once a
+    tick for the agents of a process from the people the plan query carries (fused state)."""
+
+    def __init__(self, dome, log):
+        self.dome, self.log = dome, log
+        self.lock = threading.Lock()
+        self.tick, self.sight = None, np.zeros(dome.size, np.float32)
+
+    def of(self, tick, people):
+        """The sight for `tick` from the query's `people` (pose3d's (m, J, 4)); a query that came
+        without them (fusion late) plans on the last tick's, said in the log."""
+        with self.lock:
+            if self.tick != tick and people is not None:
+                self.tick, self.sight = tick, viewpoint_sight(self.dome, joints_from_wire(people)[..., :3])
+            elif self.tick != tick:
+                warn_at_most_every_10_s(self.log, "fused", "tick %d: the plan query carries no fused people; "
+                                        "C3 from tick %s", tick, self.tick)
+            return self.sight
+
+    def known(self, tick):
+        """The sight of `tick` if it is in (to plan ahead with), else None."""
+        with self.lock:
+            return self.sight if self.tick == tick else None
 
 
 class AgentService:
     """One agent's state between its feature (read on the bus's reader thread) and its plan query
     (on zenoh's query thread)."""
 
-    def __init__(self, bus, agent, feature_shape, dome):
+    def __init__(self, bus, agent, feature_shape, dome, sights=None):
+        """sights: the process's FusedSight, for agents of the fused state."""
         self.bus, self.agent, self.feature_shape, self.dome = bus, agent, feature_shape, dome
+        self.sights = sights
         self.id = agent.index
         self.state = threading.Condition()
         self.encoded = {"tick": None, "capture_ns": 0, "encode_s": 0.0}
@@ -30,22 +61,26 @@ class AgentService:
         self.speculated = None  # (tick, earlier plans, plan): this tick's plan, made ahead
         self.answered = None    # the last tick answered (a hint that comes later is stale)
 
-    def plan(self, tick, earlier):
-        """This tick's plan after the `earlier` ones, and the seconds it took (0 if made ahead)."""
+    def plan(self, tick, earlier, sight=None):
+        """This tick's plan after the `earlier` ones, and the seconds it took (0 if made ahead);
+        `sight` for C3 (fused state)."""
         if self.speculated is not None and self.speculated[:2] == (tick, tuple(earlier)):
             return self.speculated[2], 0.0
         start = time.perf_counter()
-        plan = self.agent.plan(self.agent.heard(earlier))
+        plan = self.agent.plan(self.agent.heard(earlier), self.agent.c3(sight) if self.agent.fused else None)
         compute_s = time.perf_counter() - start
         self.bus.telemetry.observe_stage("agent_plan", compute_s)
         return plan, compute_s
 
     def speculate(self, tick, earlier):
         """Plan ahead for the query the coordinator will send next, while our reply is on its way."""
+        sight = self.sights.known(tick) if self.agent.fused else None
+        if self.agent.fused and sight is None:  # C3 comes with the query: nothing to plan ahead with
+            return
         with self.state:
             if (self.encoded["tick"] == tick and self.answered != tick
                     and (self.speculated is None or self.speculated[0] != tick)):
-                self.speculated = (tick, tuple(earlier), self.plan(tick, earlier)[0])
+                self.speculated = (tick, tuple(earlier), self.plan(tick, earlier, sight)[0])
 
     def earlier_problem(self, earlier):
         """What is wrong with the plans said to come before this agent's, or None."""
@@ -66,7 +101,8 @@ class AgentService:
         serves the next one, it answers the same query in turn (one query for a process's agents)."""
         start = time.perf_counter()
         tick = request["tick"]
-        plan, compute_s = self.plan(tick, request["earlier"])
+        sight = self.sights.of(tick, request.get("people")) if self.agent.fused else None
+        plan, compute_s = self.plan(tick, request["earlier"], sight)
         self.answered = tick
         plans = list(request["earlier"]) + [plan.viewpoint]
         chained = self.next if self.next is not None and (request.get("through") or 0) > self.id else None
@@ -143,7 +179,8 @@ class AgentProcess:
 
     def __init__(self, bus, agents, feature_shape, dome, cameras):
         self.bus, self.agents = bus, agents
-        self.services = {bus.keys.feature(i): AgentService(bus, agent, feature_shape, dome)
+        sights = FusedSight(dome, bus.log)
+        self.services = {bus.keys.feature(i): AgentService(bus, agent, feature_shape, dome, sights)
                          for i, agent in agents.items()}
         by_id = {service.id: service for service in self.services.values()}
         for service in self.services.values():
@@ -187,4 +224,4 @@ def warm_up(encoder, agents, feature_shape):
     for _ in range(3):
         for agent, z in zip(agents, encoder(np.stack([zeros] * len(agents)))):
             agent.ingest(-1, zeros, 0, 0, first=True, z=z)
-            agent.plan(agent.heard([]))
+            agent.plan(agent.heard([]), agent.c3(np.zeros(agent.dome.size)) if agent.fused else None)

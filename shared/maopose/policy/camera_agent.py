@@ -19,6 +19,7 @@ import numpy as np
 
 from ..errors import InputError
 from .consensus import heard_c1
+from .fused_view import local_c3
 
 
 def _elu(x):
@@ -36,6 +37,17 @@ def check_encoder_activation(name):
         raise InputError(f"encoder activation {name!r}: expected one of {', '.join(_ACTIVATIONS)}")
 
 
+STATES = ("paper", "fused")  # the agent's own view (S_i), or that and C3 (policy/fused_view.py)
+
+
+def fused_state(meta):
+    """Whether a checkpoint's agents read C3 (checkpoints before the option: the paper's state)."""
+    state = meta.get("state", "paper")
+    if state not in STATES:
+        raise InputError(f"agent state {state!r}: expected one of {', '.join(STATES)}")
+    return state == "fused"
+
+
 @dataclass
 class PolicyWeights:
     """One PolicyNet's weights in numpy, as CameraAgent runs them."""
@@ -44,6 +56,7 @@ class PolicyWeights:
     transition: list        # the Prophet's transition (two linear layers, as the head's), or None
     activation: str         # the encoder's
     elevation_span: float   # rad
+    fused: bool = False     # the state ends with C3
 
 
 def policy_weights(state_dict, meta, index):
@@ -60,14 +73,14 @@ def policy_weights(state_dict, meta, index):
     convs = [layer("encoder.0"), layer("encoder.3")]
     head = [layer(f"head.{k}", True) for k in (0, 2, 4)]
     transition = [layer(f"prophet.transition.{k}", True) for k in (0, 2)] if meta.get("prophet") else None
-    return PolicyWeights(convs, head, transition, activation, float(meta["elevation_span_rad"]))
+    return PolicyWeights(convs, head, transition, activation, float(meta["elevation_span_rad"]), fused_state(meta))
 
 
 def check_fits(weights, feature_shape, grid_hw):
     """Raise ValueError where `weights` do not make a network for these features and this grid
     (as torch's load_state_dict would): a zero state through every layer."""
     z = Encoder([weights])(np.zeros((1, *feature_shape), np.float32))[0]
-    x = np.zeros((1, z.shape[1] + 2 * grid_hw[0] * grid_hw[1] + 2), np.float32)
+    x = np.zeros((1, z.shape[1] + (3 if weights.fused else 2) * grid_hw[0] * grid_hw[1] + 2), np.float32)
     for w, b in (weights.transition or []) + weights.head:
         x = x @ w + b
     if x.shape != (1, 3):
@@ -137,9 +150,14 @@ class CameraAgent:
         self.tick = None
         self.encode = Encoder([weights])
         self.head, self.transition = weights.head, weights.transition
-        # the first layer's rows for C1, the only input the earlier agents' plans change
+        # the first layer's rows for C1, the only input the earlier agents' plans change, and for C3,
+        # which comes with the plan query: S_i = [z, C1, C2 / 4, N1 / 10, N2 (, C3)]
         hw, state_size = dome.grid_h * dome.grid_w, self.head[0][0].shape[0]
-        self.c1_rows = slice(state_size - 2 * hw - 2, state_size - hw - 2)
+        self.fused = weights.fused
+        z_size = state_size - (3 if self.fused else 2) * hw - 2
+        self.c1_rows = slice(z_size, z_size + hw)
+        self.u_rows = slice(z_size + hw, z_size + 2 * hw + 2)
+        self.c3_rows = slice(z_size + 2 * hw + 2, state_size)
         self.elevation_span = weights.elevation_span
         # log-density of a von Mises at its mode: -log(2 pi I0(kappa)) + kappa (numpy's I0, not
         # scipy's i0e: scipy.special alone took 0.16 s of every agent's start; kappa stays far below
@@ -156,10 +174,14 @@ class CameraAgent:
         # the state S_i as PolicyNet.plan assembles it: [z, C1, C2 / 4, N1 / 10, N2]
         self.u = np.concatenate([self.local_c2[viewpoint].reshape(1, -1) / 4.0,
                                  [[float(n_people) / 10.0, float(first)]]], 1).astype(np.float32)
-        if self.transition is None:  # all of the first layer but C1's part, now rather than inside Consensus
+        if self.transition is None:  # all of the first layer but C1's (and C3's) part, now rather than in Consensus
             w, b = self.head[0]
-            self.first_layer_but_c1 = self.z @ w[:self.c1_rows.start] + self.u @ w[self.c1_rows.stop:] + b
+            self.first_layer_but_c1 = self.z @ w[:self.c1_rows.start] + self.u @ w[self.u_rows] + b
         self.tick = tick
+
+    def c3(self, sight):
+        """C3 (h, w) from the viewpoints' share of the fused people (fused_view.viewpoint_sight)."""
+        return local_c3(self.dome, sight, [self.viewpoint])[0]
 
     def heard(self, earlier):
         """C1 (1, h, w) after the earlier agents' planned viewpoints."""
@@ -169,13 +191,18 @@ class CameraAgent:
     def local_bin(self, observer, viewpoint):
         return self.local_bins[observer, viewpoint]
 
-    def plan(self, c1):
-        """The mode of the policy given C1 (1, h, w)."""
+    def plan(self, c1, c3=None):
+        """The mode of the policy given C1 (1, h, w) and, for the fused state, C3 (h, w)."""
+        if self.fused and c3 is None:
+            raise ValueError(f"agent {self.index} reads C3: a plan needs the last fused people")
         (w, b), layers = self.head[0], self.head[1:]
+        c3 = () if not self.fused else (np.asarray(c3, np.float32).reshape(1, -1),)
         if self.transition is None:
             x = self.first_layer_but_c1 + c1.reshape(1, -1) @ w[self.c1_rows]
+            if c3:
+                x = x + c3[0] @ w[self.c3_rows]
         else:  # the actor acts on the Prophet's next state: S + transition(S), ELU between its layers
-            state = np.concatenate([self.z, c1.reshape(1, -1), self.u], 1)
+            state = np.concatenate([self.z, c1.reshape(1, -1), self.u, *c3], 1)
             (w1, b1), (w2, b2) = self.transition
             x = (state + _elu(state @ w1 + b1) @ w2 + b2) @ w + b
         for w, b in layers:

@@ -43,10 +43,12 @@ def save(path, agents, meta, optimizer=None, iteration=0):
 
 def build_agents(meta):
     from .agents import Agents
+    from .camera_agent import fused_state
 
     return Agents(meta["cameras"], meta["feature_shape"], meta["grid_hw"], meta["elevation_span_rad"],
                   shared=meta["shared"], hidden=meta["hidden"], prophet=meta.get("prophet", False),
-                  activation=meta.get("encoder_activation", "relu"))  # checkpoints before the option: relu
+                  activation=meta.get("encoder_activation", "relu"),  # checkpoints before the option: relu
+                  fused=fused_state(meta))
 
 
 def check(path, meta, feature_shape=None, cameras=None):

@@ -46,6 +46,31 @@ class Readiness:
             return self.capture_ns.get(tick)
 
 
+class FusedPeople:
+    """Fusion's people of each tick (pose3d's), for a round whose agents read them (fused state)."""
+
+    def __init__(self):
+        self.cond = threading.Condition()
+        self.people = {}
+
+    def mark(self, tick, people):
+        with self.cond:
+            self.people[tick] = people
+            for old in [t for t in self.people if t < tick - 2]:
+                self.people.pop(old)
+            self.cond.notify_all()
+
+    def wait(self, tick, deadline_s, stop):
+        """`tick`'s people, or None if they have not come by the deadline (or a stop)."""
+        with self.cond:
+            while tick not in self.people and not stop.is_set():
+                left = deadline_s - time.monotonic()
+                if left <= 0:
+                    break
+                self.cond.wait(min(left, 0.05))
+            return self.people.get(tick)
+
+
 _last_warned = {}
 
 
@@ -74,11 +99,13 @@ class Round:
     fallbacks: list         # the agents that held their position: late, dead or garbage
 
 
-def ask_round(bus, tick, current, live_agents, dome_size, features_due_ns, plan_deadline_ms):
+def ask_round(bus, tick, current, live_agents, dome_size, features_due_ns, plan_deadline_ms, people=None):
     """Algorithm 1 over the bus: agent i is asked with the plans of agents 0..i-1, through the last
     agent: the agents its process serves after it answer the same query in turn (one query per
     process, not per agent). An agent may wait for its feature until `features_due_ns`, then has
-    `plan_deadline_ms`; an agent a query did not reach is asked on its own."""
+    `plan_deadline_ms`; an agent a query did not reach is asked on its own. `people`: the tick's
+    fused people (pose3d's), carried in every query for agents of the fused state."""
+    with_people = {} if people is None else {"people": people}
     N = len(current)
     targets, capture_ns, waited_s = [], None, 0.0
     plan_s, encode_s, fallbacks = np.zeros(N), np.zeros(N), []
@@ -95,7 +122,8 @@ def ask_round(bus, tick, current, live_agents, dome_size, features_due_ns, plan_
             hold("dead (no liveliness token)")
             continue
         deadline_ns = max(features_due_ns, now_ns()) + int(plan_deadline_ms * 1e6)
-        request = schema.encode("plan_request", tick=tick, earlier=targets, deadline_ns=deadline_ns, through=N - 1)
+        request = schema.encode("plan_request", tick=tick, earlier=targets, deadline_ns=deadline_ns, through=N - 1,
+                                **with_people)
         asked_ns = now_ns()
         # a coordinator descheduled past the deadline still gives the agent a millisecond
         timeout_s = max((deadline_ns - now_ns()) / 1e9, MIN_QUERY_TIMEOUT_S)

@@ -19,7 +19,7 @@ from ..fusion.reconstruct import FusionConfig, Reconstructor
 from ..plumbing import schema
 from ..plumbing.bus import now_ns
 from ..plumbing.node import scene_frame
-from .consensus_bus import Readiness, ask_round, warn_at_most_every_10_s
+from .consensus_bus import FusedPeople, Readiness, ask_round, warn_at_most_every_10_s
 
 
 @dataclass
@@ -52,6 +52,10 @@ class Coordinator:
         self.agents_ready = Readiness()  # whose feature is encoded for which tick (round start "ready")
         if self.learned and timing.round_start == "ready":
             bus.subscribe(bus.keys.ready(), "ready", self._on_ready)
+        # agents of the fused state read the tick's fused people, carried in the plan queries
+        self.fused = FusedPeople() if self.learned and planner.camera_agents_fused else None
+        if self.fused is not None:
+            bus.subscribe(bus.keys.pose3d, "pose3d", lambda k, m: self.fused.mark(m["tick"], m["people"]))
 
     def _on_ready(self, key, m):
         for agent in m["agents"] or [m["agent"]]:
@@ -92,8 +96,14 @@ class Coordinator:
                 self.agents_ready.wait(tick, lambda: self.live("agent") & set(range(N)),
                                        time.monotonic() + (features_due_ns - now_ns()) / 1e9, stop)
                 start = time.perf_counter()
+            people = None
+            if self.fused is not None:  # fusion of this tick runs beside the agents' encoding
+                people = self.fused.wait(tick, time.monotonic() + (features_due_ns - now_ns()) / 1e9, stop)
+                if people is None:
+                    warn_at_most_every_10_s(self.bus.log, "fused", "tick %d: no fused people by the deadline; the "
+                                            "agents plan on the last they had", tick)
             result = ask_round(self.bus, tick, current, self.live("agent"), self.world.dome.size, features_due_ns,
-                               timing.plan_deadline_ms)
+                               timing.plan_deadline_ms, people)
             targets, plan_s, encode_s, fallbacks = result.targets, result.plan_s, result.encode_s, result.fallbacks
             start += result.waited_s  # the round's own time: not the agents' waits for their features
             captured_ns = self.captured.capture_time(tick)  # asked every tick: it forgets the older ones

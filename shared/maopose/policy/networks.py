@@ -41,17 +41,19 @@ class Prophet(nn.Module):
 
 class PolicyNet(nn.Module):
     def __init__(self, feature_shape, grid_hw, elevation_span_rad, hidden=256, prophet=False,
-                 activation="relu"):
+                 activation="relu", fused=False):
+        """fused: the state also holds C3 (policy/fused_view.py), after the paper's S_i."""
         super().__init__()
         act = encoder_activation(activation)
         C, H, W = feature_shape
         h, w = grid_hw
         self.feature_shape, self.grid_hw, self.activation = tuple(feature_shape), tuple(grid_hw), activation
+        self.fused = fused
         self.elevation_span = float(elevation_span_rad)
         self.encoder = nn.Sequential(
             nn.Conv2d(C, 8, 3, padding=1), act(), nn.MaxPool2d(2),
             nn.Conv2d(8, 4, 3, padding=1), act(), nn.Flatten())
-        self.state_size = 4 * (H // 2) * (W // 2) + 2 * h * w + 2
+        self.state_size = 4 * (H // 2) * (W // 2) + (3 if fused else 2) * h * w + 2
         self.prophet = Prophet(self.state_size) if prophet else None
         self.head = nn.Sequential(
             nn.Linear(self.state_size, hidden), nn.ReLU(),
@@ -67,9 +69,10 @@ class PolicyNet(nn.Module):
     def encode(self, feature):
         return self.encoder(feature)
 
-    def plan(self, z, c1, c2, n1, n2):
+    def plan(self, z, c1, c2, n1, n2, c3=None):
         """Mean azimuth and elevation offsets (rad) in the agent's local frame, and the state S_i."""
-        state = torch.cat([z, c1.flatten(1), c2.flatten(1) / 4.0, n1[:, None] / 10.0, n2[:, None]], dim=1)
+        parts = [z, c1.flatten(1), c2.flatten(1) / 4.0, n1[:, None] / 10.0, n2[:, None]]
+        state = torch.cat(parts + [c3.flatten(1)] if self.fused else parts, dim=1)
         out = self.head(self.prophet.next_state(state) if self.prophet is not None else state)
         loc_az = torch.atan2(out[:, 1], out[:, 0] + 1e-6)
         loc_el = torch.tanh(out[:, 2]) * self.elevation_span

@@ -9,10 +9,13 @@ import numpy as np
 
 from ..baselines import Planner, fixed_rig, formation, make_baseline, match_identities
 from ..errors import InputError
+from ..fusion.views import people_of
+from ..plumbing import schema
 from ..world import features
 from . import checkpoint
-from .camera_agent import CameraAgent, check_fits, policy_weights
+from .camera_agent import CameraAgent, check_fits, fused_state, policy_weights
 from .consensus import consensus_round
+from .fused_view import viewpoint_sight
 
 
 class LearnedPlanner(Planner):
@@ -25,6 +28,7 @@ class LearnedPlanner(Planner):
         self.name, self.meta = meta["variant"], meta
         self.communicate = meta["variant"] != "nocomm"
         self.kappa = tuple(meta["kappa"])
+        self.camera_agents_fused = fused_state(meta)  # their plan queries carry the fused people
         for i in range(1 if meta["shared"] else meta["cameras"]):
             try:
                 check_fits(self.weights(i), meta["feature_shape"], meta["grid_hw"])
@@ -42,6 +46,9 @@ class LearnedPlanner(Planner):
     def reset(self, world, n_cameras, rng):
         super().reset(world, n_cameras, rng)
         self.resolution = self.check(world.dome, n_cameras)
+        if self.camera_agents_fused and world.target is not None:
+            raise InputError(f"{self.path}: agents of the fused state plan on the studio's fixed dome, not on the "
+                             "drones' virtual one")
         self.last = None
         # drones are launched in the follow controller's formation round their target (as they are
         # trained); the dome's cameras start anywhere
@@ -62,18 +69,23 @@ class LearnedPlanner(Planner):
             return self.initial
         seen_tick, vps, obs = self.last
         feat = features.render(obs.detections, obs.depth_cm, self.resolution).astype(features.WIRE_DTYPE)
+        sight = None
+        if self.camera_agents_fused:  # the fused people as pose3d carries them to the agents
+            people = schema.joints_from_wire(schema.joints_to_wire(people_of(reconstructor.memory)))[..., :3]
+            sight = viewpoint_sight(self.dome, people)
         return camera_round(self.camera_agents, seen_tick, feat, features.people_detected(obs.detections), vps,
-                            self.communicate)
+                            self.communicate, sight)
 
 
-def camera_round(camera_agents, tick, wire_features, n_people, viewpoints, communicate):
+def camera_round(camera_agents, tick, wire_features, n_people, viewpoints, communicate, sight=None):
     """One Consensus round of CameraAgents, as the agent services run it: each ingests its camera's
-    float16 feature (N, C, H, W) seen from viewpoints (N,) at `tick`, then they plan in ID order.
-    Returns the targets (N,)."""
+    float16 feature (N, C, H, W) seen from viewpoints (N,) at `tick`, then they plan in ID order
+    (agents of the fused state with C3 from `sight`, fused_view.viewpoint_sight). Returns the targets (N,)."""
     for i, agent in enumerate(camera_agents):
         agent.ingest(tick, wire_features[i], n_people[i], viewpoints[i], first=tick == 0)
+    c3 = [a.c3(sight) if a.fused else None for a in camera_agents]
     c1 = np.stack([a.c1_own for a in camera_agents], 1)           # (1, N, h, w)
-    targets, _ = consensus_round(lambda i, c1_i: np.array([camera_agents[i].plan(c1_i).viewpoint]),
+    targets, _ = consensus_round(lambda i, c1_i: np.array([camera_agents[i].plan(c1_i, c3[i]).viewpoint]),
                                  c1, np.asarray(viewpoints)[None], camera_agents[0].local_bin, communicate)
     return targets[0]
 

@@ -71,6 +71,9 @@ class Args:
     """control rate the training scenes are sampled at"""
     hidden: int = 256
     """width of the first fully connected layer"""
+    state: str = "paper"
+    """paper: an agent's state is its own view (S_i = B_i, U_i) | fused: also C3, what the last fused 3D
+    people say the viewpoints of each bin would see (beyond the paper; policy/fused_view.py)"""
     encoder_activation: str = "relu"
     """relu (the paper's) | elu | leaky_relu: the activation of the convolutional encoder"""
     seed: int = 0

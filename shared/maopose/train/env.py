@@ -2,7 +2,8 @@
 
 Per step every agent observes its quasi feature map B_i and U_i = (C1_i, C2_i, N1_i, N2_i) in its
 local azimuth frame, the cameras move to the viewpoints given, the new frame is captured and
-reconstructed, and each agent gets r_i = Q + P_i (see rewards.py). What every viewpoint sees in a
+reconstructed, and each agent gets r_i = Q + P_i (see rewards.py); with the fused state, agents also
+observe C3 from the step's reconstruction (policy/fused_view.py). What every viewpoint sees in a
 scene is computed once (with the undistorted coords and feature maps), so a step is gathers plus one
 batched triangulation. FlyingEnv is the drones' (world/drones.py): a drone is not where it was sent
 but where it could fly to, so what it sees is imaged at each step from where it is.
@@ -15,6 +16,7 @@ from ..errors import InputError
 from ..fusion.reconstruct import FusionConfig, Reconstructor, triangulate_normalized
 from ..fusion.triangulation import _weights, undistort
 from ..metrics import joint_errors_mm, visibility_per_person, visibility_reward
+from ..policy.fused_view import viewpoint_sight
 from ..policy.observation import observe
 from ..skeleton import J
 from ..world import features
@@ -58,11 +60,11 @@ class BatchedEnv:
     cached = True   # every viewpoint's view of every frame computed beforehand
 
     def __init__(self, worlds, n_cameras, fusion=FusionConfig(), seed=0, reward="visibility",
-                 movement=False, episode_steps=None, rollouts_per_scene=1, credit="team"):
+                 movement=False, episode_steps=None, rollouts_per_scene=1, credit="team", fused=False):
         """worlds: one World per scene, all on the same dome with the same number of people.
         reward: visibility (self-supervised Q) or supervised (1 - MPJPE / 200 mm); movement: add the
         movement penalty; credit: which Q an agent is paid (rewards.CREDITS); episode_steps:
-        episodes of this many steps from a random start frame;
+        episodes of this many steps from a random start frame; fused: observations carry C3;
         rollouts_per_scene: K environments per scene (env b plays scene b // K) that start an
         episode alike, so that a trainer can compare their returns with each other."""
         self.worlds, self.n = worlds, n_cameras
@@ -73,7 +75,7 @@ class BatchedEnv:
         self.fusion = fusion
         self.reward_kind, self.movement, self.episode_steps = reward, movement, episode_steps
         check_credit(credit, reward)
-        self.credit = credit
+        self.credit, self.fused = credit, fused
         self.rng = np.random.default_rng(seed)
         self.caches = [cache for w in worlds for cache in [_SceneCache(w, fusion.min_confidence, self.cached)] * self.K]
         self.scene_worlds = [w for w in worlds for _ in range(self.K)]    # env b's world
@@ -151,6 +153,8 @@ class BatchedEnv:
         X = Xn * self.cams.scale_cm + center[:, None]
         P = self.caches[0].truth.shape[1]
         estimate = self.recon.integrate(X.reshape(self.B, P, J, 3))
+        if self.fused:  # what the agents will know of this frame's people when they plan the next
+            self._sight = viewpoint_sight(self.dome, estimate)
         truth = np.stack([c.truth[self.t] for c in self.caches])
         valid = np.stack([c.valid[self.t] for c in self.caches])
         if self.target is not None:
@@ -175,7 +179,8 @@ class BatchedEnv:
         return self._q(each)
 
     def _observation(self, first):
-        return observe(self.dome, self.viewpoints, self._dets, self._feature, first)
+        return observe(self.dome, self.viewpoints, self._dets, self._feature, first,
+                       self._sight if self.fused else None)
 
     def local_bin(self, observer, viewpoint):
         """Bin of `viewpoint` in the local frame of a camera at `observer` (for Consensus)."""
@@ -192,6 +197,9 @@ class FlyingEnv(BatchedEnv):
         if kwargs.get("credit", "team") != "team":
             raise InputError("--credit with --world drones: the drones are rewarded as a team (what a drone would "
                              "have seen had it stayed is not imaged)")
+        if kwargs.get("fused"):
+            raise InputError("--state fused with --world drones: C3 is computed on the studio's fixed dome; the "
+                             "drones' virtual dome moves with its target")
         super().__init__(worlds, n_cameras, **kwargs)
 
     def reset(self, viewpoints=None, start=None):

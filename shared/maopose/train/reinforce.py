@@ -21,6 +21,7 @@ from ..errors import InputError
 from ..evaluate import EvalSettings, make_world
 from ..policy import checkpoint
 from ..policy.agents import Agents
+from ..policy.camera_agent import fused_state
 from ..world import features
 from ..world.detector import DetectorConfig
 from ..world.drones import DroneConfig, virtual_dome
@@ -68,6 +69,7 @@ def training_dome(args):
 
 def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=False, rollouts_per_scene=1,
              credit="team"):
+    fused_state({"state": args.state})  # a state this version has, or one line
     scenes = args.scene.split(",")
     people = args.people or None
     if len(set(scenes)) > 1 and people is None:
@@ -82,7 +84,8 @@ def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=Fal
               for k, s in enumerate(seeds)]
     kind = FlyingEnv if args.world == "drones" else BatchedEnv
     return kind(worlds, args.cameras, seed=[args.seed, seeds[0]], reward=reward, movement=movement,
-                episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene, credit=credit)
+                episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene, credit=credit,
+                fused=args.state == "fused")
 
 
 def policy_meta(args, dome, variant, shared, prophet, command):
@@ -92,7 +95,7 @@ def policy_meta(args, dome, variant, shared, prophet, command):
             "grid_hw": [dome.grid_h, dome.grid_w], "elevation_span_rad": float(np.ptp(dome.elevation_range)),
             "dome": {"spec": args.dome if args.world == "dome" else "drones", "viewpoints": dome.size},
             "world": args.world, "shared": shared, "hidden": args.hidden,
-            "encoder_activation": args.encoder_activation, "prophet": prophet, "fps": args.fps,
+            "encoder_activation": args.encoder_activation, "prophet": prophet, "fps": args.fps, "state": args.state,
             "detector": DetectorConfig.from_overrides(args.detector).as_dict(),  # the one make_env's worlds see
             "training": {"args": asdict(args), "command": command, "commit": checkpoint.git_commit()}}
 
@@ -135,10 +138,10 @@ def train(args, command=None):
     meta = policy_meta(args, dome, args.variant, args.shared, args.prophet, command)
     agents = Agents(args.cameras, meta["feature_shape"], meta["grid_hw"], meta["elevation_span_rad"],
                     shared=args.shared, hidden=args.hidden, prophet=args.prophet,
-                    activation=args.encoder_activation)
+                    activation=args.encoder_activation, fused=args.state == "fused")
     if initial is not None:
         try:
-            agents.load_state_dict(initial.state_dict())
+            agents.load_state_dict(with_c3_rows(initial.state_dict(), agents.state_dict()))
         except RuntimeError:
             m = doc["meta"]
             raise InputError(f"--init {args.init}: its networks (shared={m['shared']}, hidden={m['hidden']}, "
@@ -149,6 +152,9 @@ def train(args, command=None):
         raise InputError(f"--rollouts-per-scene {args.rollouts_per_scene}: expected at least 1")
     if args.imitate_rounds < 0:
         raise InputError(f"--imitate-rounds {args.imitate_rounds}: expected 0 or more")
+    if args.imitate_rounds and args.state == "fused":
+        raise InputError("--imitate-rounds with --state fused: the imitation's batches hold the paper's state "
+                         "only; start from a checkpoint with --init instead")
     if args.imitate_rounds and args.world == "drones":
         raise InputError("--imitate-rounds with --world drones: the Greedy oracle it imitates reads every "
                          "viewpoint's view, which the drones' flying environment does not compute")
@@ -254,6 +260,19 @@ def train(args, command=None):
             break
     log_file.close()
     return best
+
+
+def with_c3_rows(initial, fresh):
+    """A paper's-state state dict made to fit fused agents (`fresh`'s shapes): the first layer's
+    weights for C3 start at zero, so that training starts from the paper's policy. Unchanged where
+    the shapes already fit (or differ otherwise: load_state_dict then says how)."""
+    out = dict(initial)
+    for name, w in initial.items():
+        target = fresh.get(name)
+        if (name.endswith("head.0.weight") and target is not None and w.shape[0] == target.shape[0]
+                and w.shape[1] < target.shape[1]):
+            out[name] = torch.cat([w, torch.zeros(w.shape[0], target.shape[1] - w.shape[1])], 1)
+    return out
 
 
 def save(path, agents, meta, optimizer, iteration, seconds, best):

@@ -1,0 +1,81 @@
+"""C3: what the last fused 3D people say each viewpoint of the dome would see (beyond the paper).
+
+The paper's agent knows only its own view (B_i, U_i); a camera that lost a person, or one that a
+walker left, has nothing in its state that says where to go. The system already holds the last
+fused 3D people at every tick: C3 maps, in the agent's local frame like C2, the share of those
+people's key points that a camera at the viewpoints of each bin would see, inside its image and not
+behind another person.
+
+The estimate's people are the occluders, each one vertical cylinder from its lowest to its highest
+fused joint (the estimate has no limbs' thickness to trust): V x 7P x P ray tests in the ground
+plane, for many scenes in one pass.
+"""
+
+import warnings
+
+import numpy as np
+
+from ..skeleton import INDEX
+from ..world.detector import in_image, project
+
+KEY_JOINTS = np.array([INDEX[n] for n in ("nose", "neck", "body_center", "l_wrist", "r_wrist",
+                                          "l_ankle", "r_ankle")])
+PERSON_RADIUS_CM = 20.0   # a standing adult's half width at the shoulders
+VERTICAL = 1              # y is vertical in Panoptic's frame
+SCENES_PER_PASS = 4       # scenes a pass: the (V, scenes, 7P, P) temporaries of four stay in cache
+
+
+def viewpoint_sight(dome, people_cm):
+    """(..., V) the share of the fused people's key points (..., P, J, 3 cm; NaN where not estimated;
+    leading dims: scenes apart, each its own people) that a camera at each of the dome's viewpoints
+    would see; 0 everywhere in a scene where no one is estimated."""
+    people = np.asarray(people_cm, np.float64)
+    lead = people.shape[:-3]
+    people = people.reshape((-1,) + people.shape[-3:])                      # (B, P, J, 3)
+    if len(people) > SCENES_PER_PASS:
+        return np.concatenate([viewpoint_sight(dome, people[b:b + SCENES_PER_PASS])
+                               for b in range(0, len(people), SCENES_PER_PASS)]).reshape(lead + (dome.size,))
+    B, P = people.shape[:2]
+    V, k = dome.size, len(KEY_JOINTS)
+    pts = people[:, :, KEY_JOINTS]                                          # (B, P, k, 3)
+    known = np.isfinite(pts).all(-1)
+    flat = np.where(known[..., None], pts, 0.0).reshape(-1, 3)
+    uv, z, rn = project(flat, dome.K, dome.dist, dome.R, dome.t)
+    inside = (in_image(uv, z, rn, dome.K, dome.resolution) & known.ravel()).reshape(V, B, P * k)
+
+    # each person a vertical cylinder round the mean of its fused joints, from its lowest to its
+    # highest: a ray passes it where, at the ray's nearest approach to the axis seen from above, it
+    # is nearer than the radius and between the two heights (NaN for a person not estimated: never)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the mean and extremes of a person not estimated
+        axis = np.nanmean(people, axis=2)                                   # (B, P, 3)
+        low, high = np.nanmin(people[..., VERTICAL], 2), np.nanmax(people[..., VERTICAL], 2)
+    gx, gz = (a for a in range(3) if a != VERTICAL)
+    cam = dome.positions.T.astype(np.float32)[:, :, None, None, None]       # (3, V, 1, 1, 1)
+    ray = np.moveaxis(flat.reshape(B, P * k, 1, 3), -1, 0)[:, None].astype(np.float32) - cam     # (3, V, B, P k, 1)
+    to_axis = np.moveaxis(axis[:, None], -1, 0)[:, None].astype(np.float32) - cam                 # (3, V, B, 1, P)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.clip((ray[gx] * to_axis[gx] + ray[gz] * to_axis[gz]) / (ray[gx] ** 2 + ray[gz] ** 2), 0.0, 1.0)
+    miss_x, miss_z = to_axis[gx] - s * ray[gx], to_axis[gz] - s * ray[gz]   # (V, B, P k, P)
+    height = cam[VERTICAL] + s * ray[VERTICAL]
+    through = ((miss_x * miss_x + miss_z * miss_z < PERSON_RADIUS_CM ** 2)
+               & (height >= low[:, None]) & (height <= high[:, None]))
+    own = np.repeat(np.arange(P), k)[:, None] == np.arange(P)[None, :]
+    hidden = (through & ~own).any(-1)                                       # (V, B, P k)
+    share = (inside & ~hidden).sum(-1) / np.maximum(known.reshape(B, -1).sum(-1), 1)
+    return share.T.astype(np.float32).reshape(lead + (V,))
+
+
+def local_c3(dome, sight, viewpoints):
+    """C3 (..., N, h, w) for cameras at `viewpoints` (..., N): the mean of `sight` (..., V) over the
+    viewpoints of each bin of each camera's local frame (0 in a bin with none, as C2 says)."""
+    local_bins, local_c2 = dome.local_bins()
+    viewpoints = np.asarray(viewpoints)
+    sight = np.asarray(sight, np.float32).reshape(-1, 1, dome.size)
+    cams = viewpoints.reshape(sight.shape[0], -1)                               # (B, N)
+    B, N = cams.shape
+    hw = dome.grid_h * dome.grid_w
+    index = np.arange(B * N)[:, None] * hw + local_bins[cams.ravel()]           # (B N, V)
+    sums = np.bincount(index.ravel(), np.broadcast_to(sight, (B, N, dome.size)).ravel(), minlength=B * N * hw)
+    c3 = sums.reshape(B, N, dome.grid_h, dome.grid_w) / np.maximum(local_c2[cams], 1)
+    return c3.astype(np.float32).reshape(viewpoints.shape + (dome.grid_h, dome.grid_w))
