@@ -294,6 +294,37 @@ def test_training_can_start_from_another_checkpoint_and_its_concentrations(tmp_p
     assert s4["meta"]["cameras"] == 4 and all(torch.equal(w, s4["state_dict"][k]) for k, w in s3["state_dict"].items())
 
 
+def test_c3_sees_a_lone_person_wherever_it_is_in_the_image_and_not_through_another(hd_dome):
+    """fused_view: one estimated person is seen wherever its key points are in a viewpoint's image
+    (nothing of it hidden by itself); a second person put between it and one camera hides it from
+    that camera; nobody estimated, nothing seen; C3 is that sight averaged over each local bin."""
+    from maopose.evaluate import EvalSettings, make_world
+    from maopose.policy.fused_view import KEY_JOINTS, local_c3, viewpoint_sight
+    from maopose.world.detector import in_image, project
+
+    joints, valid = make_world(EvalSettings(scene="ultimatum", frames=2), seed=0).truth(0)
+    person = np.where(valid[0][..., None], joints[0], np.nan)
+    person = person + (hd_dome.center - np.nanmean(person, 0)) * np.array([1, 0, 1])   # mid-dome
+    uv, z, rn = project(person[KEY_JOINTS], hd_dome.K, hd_dome.dist, hd_dome.R, hd_dome.t)
+    in_view = in_image(uv, z, rn, hd_dome.K, hd_dome.resolution).mean(1)
+    alone = viewpoint_sight(hd_dome, person[None])
+    np.testing.assert_allclose(alone, in_view, atol=1e-6)
+    v = int(np.argmin(np.where(alone == 1.0, hd_dome.elevation, np.inf)))  # the lowest that sees it all
+    towards = (hd_dome.positions[v] - np.nanmean(person, 0)) * np.array([1, 0, 1])
+    blocker = person + towards / np.linalg.norm(towards) * 80.0              # standing 80 cm nearer camera v
+    both = viewpoint_sight(hd_dome, np.stack([person, blocker]))
+    k = len(KEY_JOINTS)
+    first_seen = 2 * k * both - k * viewpoint_sight(hd_dome, blocker[None])   # the first person's points seen
+    assert alone[v] == 1.0 and first_seen[v] <= k - 4 + 0.5                   # the body hidden, the head over it
+    assert (first_seen > k * alone - 0.5).mean() > 0.5                         # most cameras not behind the blocker
+    assert (viewpoint_sight(hd_dome, np.full((3, person.shape[0], 3), np.nan)) == 0).all()
+    np.testing.assert_array_equal(viewpoint_sight(hd_dome, np.stack([person[None], person[None]]))[1], alone)
+    c3 = local_c3(hd_dome, both, [v, 0])
+    bins, _ = hd_dome.local_bins()
+    assert c3.shape == (2, hd_dome.grid_h, hd_dome.grid_w)
+    assert c3[0].flat[bins[v, v]] == pytest.approx(both[bins[v] == bins[v, v]].mean())
+
+
 def test_the_fused_state_starts_as_the_paper_policy_it_is_initialised_from_and_is_refused_off_the_dome(tmp_path):
     """--state fused --init a paper's-state checkpoint: C3's weights start at zero, so the first
     fused checkpoint plans every tick as the paper's did; its meta says the state, and a drones

@@ -6,9 +6,9 @@ fused 3D people at every tick: C3 maps, in the agent's local frame like C2, the 
 people's key points that a camera at the viewpoints of each bin would see, inside its image and not
 behind another person.
 
-The estimate's people are the occluders, each one vertical cylinder from its lowest to its highest
-fused joint (the estimate has no limbs' thickness to trust): V x 7P x P ray tests in the ground
-plane, for many scenes in one pass.
+The estimate's people are the occluders, each one vertical capsule from its lowest to its highest
+fused joint (the estimate has no limbs' thickness to trust): V x 7P x P segment distances, for many
+scenes in one pass.
 """
 
 import warnings
@@ -17,12 +17,12 @@ import numpy as np
 
 from ..skeleton import INDEX
 from ..world.detector import in_image, project
+from ..world.sight import segment_distance
 
 KEY_JOINTS = np.array([INDEX[n] for n in ("nose", "neck", "body_center", "l_wrist", "r_wrist",
                                           "l_ankle", "r_ankle")])
 PERSON_RADIUS_CM = 20.0   # a standing adult's half width at the shoulders
 VERTICAL = 1              # y is vertical in Panoptic's frame
-SCENES_PER_PASS = 4       # scenes a pass: the (V, scenes, 7P, P) temporaries of four stay in cache
 
 
 def viewpoint_sight(dome, people_cm):
@@ -32,9 +32,6 @@ def viewpoint_sight(dome, people_cm):
     people = np.asarray(people_cm, np.float64)
     lead = people.shape[:-3]
     people = people.reshape((-1,) + people.shape[-3:])                      # (B, P, J, 3)
-    if len(people) > SCENES_PER_PASS:
-        return np.concatenate([viewpoint_sight(dome, people[b:b + SCENES_PER_PASS])
-                               for b in range(0, len(people), SCENES_PER_PASS)]).reshape(lead + (dome.size,))
     B, P = people.shape[:2]
     V, k = dome.size, len(KEY_JOINTS)
     pts = people[:, :, KEY_JOINTS]                                          # (B, P, k, 3)
@@ -43,23 +40,18 @@ def viewpoint_sight(dome, people_cm):
     uv, z, rn = project(flat, dome.K, dome.dist, dome.R, dome.t)
     inside = (in_image(uv, z, rn, dome.K, dome.resolution) & known.ravel()).reshape(V, B, P * k)
 
-    # each person a vertical cylinder round the mean of its fused joints, from its lowest to its
-    # highest: a ray passes it where, at the ray's nearest approach to the axis seen from above, it
-    # is nearer than the radius and between the two heights (NaN for a person not estimated: never)
+    # each person a vertical capsule from its lowest to its highest fused joint, round their mean
+    # (a person with no key point estimated hides nothing; NaN: no ray comes nearer than the radius)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the mean and extremes of a person not estimated
-        axis = np.nanmean(people, axis=2)                                   # (B, P, 3)
-        low, high = np.nanmin(people[..., VERTICAL], 2), np.nanmax(people[..., VERTICAL], 2)
-    gx, gz = (a for a in range(3) if a != VERTICAL)
-    cam = dome.positions.T.astype(np.float32)[:, :, None, None, None]       # (3, V, 1, 1, 1)
-    ray = np.moveaxis(flat.reshape(B, P * k, 1, 3), -1, 0)[:, None].astype(np.float32) - cam     # (3, V, B, P k, 1)
-    to_axis = np.moveaxis(axis[:, None], -1, 0)[:, None].astype(np.float32) - cam                 # (3, V, B, 1, P)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.clip((ray[gx] * to_axis[gx] + ray[gz] * to_axis[gz]) / (ray[gx] ** 2 + ray[gz] ** 2), 0.0, 1.0)
-    miss_x, miss_z = to_axis[gx] - s * ray[gx], to_axis[gz] - s * ray[gz]   # (V, B, P k, P)
-    height = cam[VERTICAL] + s * ray[VERTICAL]
-    through = ((miss_x * miss_x + miss_z * miss_z < PERSON_RADIUS_CM ** 2)
-               & (height >= low[:, None]) & (height <= high[:, None]))
+        low = np.where(known.any(-1)[..., None], np.nanmean(people, axis=2), np.nan)   # (B, P, 3)
+        high = low.copy()
+        low[..., VERTICAL] = np.nanmin(people[..., VERTICAL], 2)
+        high[..., VERTICAL] = np.nanmax(people[..., VERTICAL], 2)
+    f32 = lambda a: np.ascontiguousarray(np.moveaxis(a, -1, 0), np.float32)  # noqa: E731 (3, ...), as sight.py's
+    d = segment_distance(f32(dome.positions)[:, :, None, None, None], f32(flat.reshape(B, P * k, 3))[:, None, :, :, None],
+                         f32(low)[:, None, :, None, :], f32(high)[:, None, :, None, :])  # (V, B, P k, P)
+    through = d < PERSON_RADIUS_CM
     own = np.repeat(np.arange(P), k)[:, None] == np.arange(P)[None, :]
     hidden = (through & ~own).any(-1)                                       # (V, B, P k)
     share = (inside & ~hidden).sum(-1) / np.maximum(known.reshape(B, -1).sum(-1), 1)
