@@ -106,11 +106,11 @@ def test_a_camera_agent_plans_what_the_network_plans(hd_dome, prophet, fused):
         np.testing.assert_allclose(cam.z, z, rtol=1e-5, atol=1e-5)  # float32 sums in another order
     planned = []
     for i, cam in enumerate(cams):
-        c3 = cam.c3(env._sight[0]) if fused else None
+        sight = env._sight[0] if fused else None
         if fused:
-            np.testing.assert_array_equal(c3, obs.c3[0, i])
-            assert c3.max() > 0.2
-        plan = cam.plan(cam.heard(planned), c3)
+            np.testing.assert_array_equal(cam.c3(sight), obs.c3[0, i])
+            assert cam.c3(sight).max() > 0.2
+        plan = cam.plan(cam.heard(planned), sight)
         with torch.no_grad():
             net = agents.net(i)
             state = [torch.from_numpy(a[:1, i]) for a in (obs.c2, obs.n1, obs.n2)]

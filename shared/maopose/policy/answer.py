@@ -67,7 +67,7 @@ class AgentService:
         if self.speculated is not None and self.speculated[:2] == (tick, tuple(earlier)):
             return self.speculated[2], 0.0
         start = time.perf_counter()
-        plan = self.agent.plan(self.agent.heard(earlier), self.agent.c3(sight) if self.agent.fused else None)
+        plan = self.agent.plan(self.agent.heard(earlier), sight)
         compute_s = time.perf_counter() - start
         self.bus.telemetry.observe_stage("agent_plan", compute_s)
         return plan, compute_s
@@ -224,4 +224,4 @@ def warm_up(encoder, agents, feature_shape):
     for _ in range(3):
         for agent, z in zip(agents, encoder(np.stack([zeros] * len(agents)))):
             agent.ingest(-1, zeros, 0, 0, first=True, z=z)
-            agent.plan(agent.heard([]), agent.c3(np.zeros(agent.dome.size)) if agent.fused else None)
+            agent.plan(agent.heard([]), np.zeros(agent.dome.size))

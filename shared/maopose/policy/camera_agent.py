@@ -191,18 +191,19 @@ class CameraAgent:
     def local_bin(self, observer, viewpoint):
         return self.local_bins[observer, viewpoint]
 
-    def plan(self, c1, c3=None):
-        """The mode of the policy given C1 (1, h, w) and, for the fused state, C3 (h, w)."""
-        if self.fused and c3 is None:
+    def plan(self, c1, sight=None):
+        """The mode of the policy given C1 (1, h, w) and, for the fused state, the viewpoints' share
+        of the fused people its C3 comes from (`sight` (V,), fused_view.viewpoint_sight)."""
+        if self.fused and sight is None:
             raise ValueError(f"agent {self.index} reads C3: a plan needs the last fused people")
         (w, b), layers = self.head[0], self.head[1:]
-        c3 = () if not self.fused else (np.asarray(c3, np.float32).reshape(1, -1),)
+        c3 = [self.c3(sight).reshape(1, -1)] if self.fused else []
         if self.transition is None:
             x = self.first_layer_but_c1 + c1.reshape(1, -1) @ w[self.c1_rows]
-            if c3:
-                x = x + c3[0] @ w[self.c3_rows]
+            for part in c3:
+                x = x + part @ w[self.c3_rows]
         else:  # the actor acts on the Prophet's next state: S + transition(S), ELU between its layers
-            state = np.concatenate([self.z, c1.reshape(1, -1), self.u, *c3], 1)
+            state = np.concatenate([self.z, c1.reshape(1, -1), self.u] + c3, 1)
             (w1, b1), (w2, b2) = self.transition
             x = (state + _elu(state @ w1 + b1) @ w2 + b2) @ w + b
         for w, b in layers:

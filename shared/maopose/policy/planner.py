@@ -9,8 +9,6 @@ import numpy as np
 
 from ..baselines import Planner, fixed_rig, formation, make_baseline, match_identities
 from ..errors import InputError
-from ..fusion.views import people_of
-from ..plumbing import schema
 from ..world import features
 from . import checkpoint
 from .camera_agent import CameraAgent, check_fits, fused_state, policy_weights
@@ -69,10 +67,8 @@ class LearnedPlanner(Planner):
             return self.initial
         seen_tick, vps, obs = self.last
         feat = features.render(obs.detections, obs.depth_cm, self.resolution).astype(features.WIRE_DTYPE)
-        sight = None
-        if self.camera_agents_fused:  # the fused people as pose3d carries them to the agents
-            people = schema.joints_from_wire(schema.joints_to_wire(people_of(reconstructor.memory)))[..., :3]
-            sight = viewpoint_sight(self.dome, people)
+        # the fused people, as pose3d carries them to the agents (float64, NaN where never seen)
+        sight = viewpoint_sight(self.dome, reconstructor.memory) if self.camera_agents_fused else None
         return camera_round(self.camera_agents, seen_tick, feat, features.people_detected(obs.detections), vps,
                             self.communicate, sight)
 
@@ -83,9 +79,8 @@ def camera_round(camera_agents, tick, wire_features, n_people, viewpoints, commu
     (agents of the fused state with C3 from `sight`, fused_view.viewpoint_sight). Returns the targets (N,)."""
     for i, agent in enumerate(camera_agents):
         agent.ingest(tick, wire_features[i], n_people[i], viewpoints[i], first=tick == 0)
-    c3 = [a.c3(sight) if a.fused else None for a in camera_agents]
     c1 = np.stack([a.c1_own for a in camera_agents], 1)           # (1, N, h, w)
-    targets, _ = consensus_round(lambda i, c1_i: np.array([camera_agents[i].plan(c1_i, c3[i]).viewpoint]),
+    targets, _ = consensus_round(lambda i, c1_i: np.array([camera_agents[i].plan(c1_i, sight).viewpoint]),
                                  c1, np.asarray(viewpoints)[None], camera_agents[0].local_bin, communicate)
     return targets[0]
 

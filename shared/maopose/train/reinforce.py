@@ -69,7 +69,6 @@ def training_dome(args):
 
 def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=False, rollouts_per_scene=1,
              credit="team"):
-    fused_state({"state": args.state})  # a state this version has, or one line
     scenes = args.scene.split(",")
     people = args.people or None
     if len(set(scenes)) > 1 and people is None:
@@ -85,7 +84,7 @@ def make_env(args, seeds, dome, episode_steps, reward="visibility", movement=Fal
     kind = FlyingEnv if args.world == "drones" else BatchedEnv
     return kind(worlds, args.cameras, seed=[args.seed, seeds[0]], reward=reward, movement=movement,
                 episode_steps=episode_steps, rollouts_per_scene=rollouts_per_scene, credit=credit,
-                fused=args.state == "fused")
+                fused=fused_state(vars(args)))
 
 
 def policy_meta(args, dome, variant, shared, prophet, command):
@@ -120,6 +119,7 @@ def train(args, command=None):
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)  # small networks: one thread is fastest, and leaves cores to others
     reward, communicate, movement = VARIANTS[args.variant]
+    fused = fused_state(vars(args))  # a state this version has, or one line
     dome = training_dome(args)
     dome.check_cameras(args.cameras)
     out = Path(args.out)
@@ -138,7 +138,7 @@ def train(args, command=None):
     meta = policy_meta(args, dome, args.variant, args.shared, args.prophet, command)
     agents = Agents(args.cameras, meta["feature_shape"], meta["grid_hw"], meta["elevation_span_rad"],
                     shared=args.shared, hidden=args.hidden, prophet=args.prophet,
-                    activation=args.encoder_activation, fused=args.state == "fused")
+                    activation=args.encoder_activation, fused=fused)
     if initial is not None:
         try:
             agents.load_state_dict(with_c3_rows(initial.state_dict(), agents.state_dict()))
@@ -152,7 +152,7 @@ def train(args, command=None):
         raise InputError(f"--rollouts-per-scene {args.rollouts_per_scene}: expected at least 1")
     if args.imitate_rounds < 0:
         raise InputError(f"--imitate-rounds {args.imitate_rounds}: expected 0 or more")
-    if args.imitate_rounds and args.state == "fused":
+    if args.imitate_rounds and fused:
         raise InputError("--imitate-rounds with --state fused: the imitation's batches hold the paper's state "
                          "only; start from a checkpoint with --init instead")
     if args.imitate_rounds and args.world == "drones":
