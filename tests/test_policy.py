@@ -325,6 +325,31 @@ def test_c3_sees_a_lone_person_wherever_it_is_in_the_image_and_not_through_anoth
     assert c3[0].flat[bins[v, v]] == pytest.approx(both[bins[v] == bins[v, v]].mean())
 
 
+def test_c3_s_culled_occlusion_test_finds_what_testing_every_ray_against_every_person_finds(hd_dome):
+    """fused_view._hidden tests in 3D only the rays whose floor shadow turns towards another person:
+    the same answer as the segment distance of every ray to every other person's capsule, in crowds
+    drawn close together and far apart, people missing among them."""
+    from maopose.policy.fused_view import PERSON_RADIUS_CM, _hidden
+    from maopose.world.sight import segment_distance
+
+    rng = np.random.default_rng(0)
+    B, P, k = 6, 5, 7
+    for spread_cm in (40.0, 150.0, 400.0):
+        centres = hd_dome.center + rng.normal(0, spread_cm, (B, P, 3)) * np.array([1, 0, 1])
+        points = centres[:, :, None] + rng.normal(0, 25, (B, P, k, 3)) + np.array([0, -90, 0])
+        low, high = centres.copy(), centres.copy()
+        low[..., 1], high[..., 1] = points[..., 1].min(-1), points[..., 1].max(-1)
+        low[0, 1] = high[0, 1] = np.nan                                       # a person not estimated
+        points = points.reshape(B, P * k, 3)
+        f32 = lambda a: np.moveaxis(a, -1, 0).astype(np.float32)  # noqa: E731
+        d = segment_distance(f32(hd_dome.positions)[:, :, None, None, None], f32(points)[:, None, :, :, None],
+                             f32(low)[:, None, :, None, :], f32(high)[:, None, :, None, :])  # (V, B, P k, P)
+        own = np.repeat(np.arange(P), k)[:, None] == np.arange(P)
+        every = ((d < PERSON_RADIUS_CM) & ~own).any(-1)
+        assert every.any() and not every.all()
+        np.testing.assert_array_equal(_hidden(hd_dome.positions, points, low, high, k), every)
+
+
 def test_the_fused_state_starts_as_the_paper_policy_it_is_initialised_from_and_is_refused_off_the_dome(tmp_path):
     """--state fused --init a paper's-state checkpoint: C3's weights start at zero, so the first
     fused checkpoint plans every tick as the paper's did; its meta says the state, and a drones

@@ -7,8 +7,8 @@ people's key points that a camera at the viewpoints of each bin would see, insid
 behind another person.
 
 The estimate's people are the occluders, each one vertical capsule from its lowest to its highest
-fused joint (the estimate has no limbs' thickness to trust): V x 7P x P segment distances, for many
-scenes in one pass.
+fused joint (the estimate has no limbs' thickness to trust): the segment distances of the V x 7P
+rays that pass near one of the P, for many scenes in one pass.
 """
 
 import warnings
@@ -48,14 +48,43 @@ def viewpoint_sight(dome, people_cm):
         high = low.copy()
         low[..., VERTICAL] = np.nanmin(people[..., VERTICAL], 2)
         high[..., VERTICAL] = np.nanmax(people[..., VERTICAL], 2)
-    f32 = lambda a: np.ascontiguousarray(np.moveaxis(a, -1, 0), np.float32)  # noqa: E731 (3, ...), as sight.py's
-    d = segment_distance(f32(dome.positions)[:, :, None, None, None], f32(flat.reshape(B, P * k, 3))[:, None, :, :, None],
-                         f32(low)[:, None, :, None, :], f32(high)[:, None, :, None, :])  # (V, B, P k, P)
-    through = d < PERSON_RADIUS_CM
-    own = np.repeat(np.arange(P), k)[:, None] == np.arange(P)[None, :]
-    hidden = (through & ~own).any(-1)                                       # (V, B, P k)
+    hidden = _hidden(dome.positions, flat.reshape(B, P * k, 3), low, high, k)    # (V, B, P k)
     share = (inside & ~hidden).sum(-1) / np.maximum(known.reshape(B, -1).sum(-1), 1)
     return share.T.astype(np.float32).reshape(lead + (V,))
+
+
+def _hidden(cameras_cm, points_cm, low_cm, high_cm, per_person):
+    """(V, B, n) True where the segment from camera v to point (b, i) passes within PERSON_RADIUS_CM
+    of another person's capsule [low, high] (B, P, 3; point i belongs to person i // per_person,
+    whom it never hides). The exact 3D test runs only on the rays whose floor shadow comes within
+    the radius of a capsule's axis: projecting onto the floor shortens every distance, so a shadow
+    that misses the axis misses the capsule. About a tenth of the triples pass: 3x faster than the
+    exact test on all of them, and the same answer (tests/test_policy.py)."""
+    V, (B, n), P = len(cameras_cm), points_cm.shape[:2], low_cm.shape[1]
+    # the floor shadows as directions from each camera (x, z first; float32: a cull, its margin far
+    # above the rounding): a shadow within r of an axis L away turns from it by asin(r / L) at most
+    cam = cameras_cm[:, [0, 2]].T.astype(np.float32)[:, :, None, None]        # (2, V, 1, 1)
+    ray = points_cm[..., [0, 2]].transpose(2, 0, 1).astype(np.float32)[:, None] - cam      # (2, V, B, n)
+    ray /= np.sqrt(ray[0] ** 2 + ray[1] ** 2)
+    to_axis = low_cm[..., [0, 2]].transpose(2, 0, 1).astype(np.float32)[:, None] - cam     # (2, V, B, P)
+    length = np.sqrt(to_axis[0] ** 2 + to_axis[1] ** 2)
+    to_axis /= length
+    reach = PERSON_RADIUS_CM + 1.0                                               # a margin over the floats
+    with np.errstate(invalid="ignore"):          # NaN: a person not estimated, whom nothing passes
+        cos_max = np.where(length <= reach, -2.0, np.sqrt(np.maximum(1.0 - (reach / length) ** 2, 0.0)))
+    near = (ray[0, :, :, None] * to_axis[0, ..., None] + ray[1, :, :, None] * to_axis[1, ..., None]
+            >= cos_max[..., None])                                               # (V, B, P, n)
+    near &= np.arange(P)[:, None] != np.repeat(np.arange(P), per_person)       # not its own person
+    v, b, p, i = np.unravel_index(np.flatnonzero(near), near.shape)              # 5x np.nonzero's speed
+    # float32 with xyz first, as sight.py's; gathered by flat index (a tenth of 2-D indexing's time)
+    cams, pts = (np.ascontiguousarray(a.reshape(-1, 3).T, np.float32) for a in (cameras_cm, points_cm))
+    ends = [np.ascontiguousarray(a.reshape(-1, 3).T, np.float32) for a in (low_cm, high_cm)]
+    axis = b * P + p
+    d = segment_distance(cams[:, v], pts[:, b * n + i], ends[0][:, axis], ends[1][:, axis])
+    hidden = np.zeros((V, B, n), bool)
+    through = d < PERSON_RADIUS_CM
+    hidden[v[through], b[through], i[through]] = True
+    return hidden
 
 
 def local_c3(dome, sight, viewpoints):
