@@ -200,8 +200,8 @@ class CameraAgent:
         c3 = [self.c3(sight).reshape(1, -1)] if self.fused else []
         if self.transition is None:
             x = self.first_layer_but_c1 + c1.reshape(1, -1) @ w[self.c1_rows]
-            for part in c3:
-                x = x + part @ w[self.c3_rows]
+            if c3:
+                x = x + c3[0] @ w[self.c3_rows]
         else:  # the actor acts on the Prophet's next state: S + transition(S), ELU between its layers
             state = np.concatenate([self.z, c1.reshape(1, -1), self.u] + c3, 1)
             (w1, b1), (w2, b2) = self.transition

@@ -75,8 +75,8 @@ def _hidden(cameras_cm, points_cm, low_cm, high_cm, per_person):
     near = (ray[0, :, :, None] * to_axis[0, ..., None] + ray[1, :, :, None] * to_axis[1, ..., None]
             >= cos_max[..., None])                                               # (V, B, P, n)
     near &= np.arange(P)[:, None] != np.repeat(np.arange(P), per_person)       # not its own person
-    v, b, p, i = np.unravel_index(np.flatnonzero(near), near.shape)              # 5x np.nonzero's speed
-    # float32 with xyz first, as sight.py's; gathered by flat index (a tenth of 2-D indexing's time)
+    v, b, p, i = np.unravel_index(np.flatnonzero(near), near.shape)              # 0.7 of np.nonzero's time
+    # float32 with xyz first, as sight.py's; gathered by flat index (0.8 of 2-D indexing's time)
     cams, pts = (np.ascontiguousarray(a.reshape(-1, 3).T, np.float32) for a in (cameras_cm, points_cm))
     ends = [np.ascontiguousarray(a.reshape(-1, 3).T, np.float32) for a in (low_cm, high_cm)]
     axis = b * P + p
