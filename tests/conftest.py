@@ -1,6 +1,10 @@
 import os
 import tempfile
 
+# senders check what they put as their receivers will (plumbing/schema.CHECK_SENT), in this process
+# and in the services it starts; set before maopose is imported
+os.environ["MAOPOSE_CHECK_SENT"] = "1"
+
 import numpy as np
 import pytest
 

@@ -6,6 +6,7 @@ finiteness. A message that fails raises BadMessage, which services count and dro
 """
 
 import math
+import os
 
 import msgpack
 import numpy as np
@@ -106,11 +107,19 @@ def _pack_value(value):
     return value
 
 
+# Where MAOPOSE_CHECK_SENT is set (the tests set it, and the services they start inherit it), a
+# sender checks each message as its receivers will, so that a bug fails where the message is made.
+# Off by default: every receiver checks every message it reads, drops and counts a bad one, and the
+# second check cost a tick 0.5 ms of CPU over the services (docs/BENCHMARKS.md).
+CHECK_SENT = os.environ.get("MAOPOSE_CHECK_SENT", "") not in ("", "0")
+
+
 def encode(kind, **fields):
-    """bytes of a `kind` message; the fields are checked as a receiver would check them (on the map
-    msgpack is given: it reads back the same)."""
+    """bytes of a `kind` message; with CHECK_SENT, the fields checked as a receiver would check them
+    (on the map msgpack is given: it reads back the same)."""
     message = {"v": SCHEMA_VERSION, "kind": kind, **{k: _pack_value(v) for k, v in fields.items()}}
-    validate(kind, message)  # a sender never puts a message its receivers would drop
+    if CHECK_SENT:
+        validate(kind, message)
     return msgpack.packb(message, use_bin_type=True)
 
 
