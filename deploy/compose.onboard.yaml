@@ -16,6 +16,9 @@ services:
   backbone-2: *left_out
   backbone-3: *left_out
   backbone-4: *left_out
+  coordinator:   # the agents' `ready` dates a tick: it reads none of the cameras' pose2d
+    environment:
+      MAOPOSE_BACKBONES_ON_BOARD: "1"
   agent-0: *onboard
   agent-1: *onboard
   agent-2: *onboard

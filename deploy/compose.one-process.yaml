@@ -13,6 +13,9 @@ services:
     environment:
       MAOPOSE_AGENT: "0,1,2,3,4"
       MAOPOSE_AGENT_BACKBONE: ${MAOPOSE_BACKEND:-sim}
+  coordinator:   # the agents' `ready` dates a tick: it reads none of the cameras' pose2d
+    environment:
+      MAOPOSE_BACKBONES_ON_BOARD: "1"
   agent-1: *left_out
   agent-2: *left_out
   agent-3: *left_out

@@ -35,6 +35,9 @@ def main(argv=None):
                    help="ready: start Consensus when every live agent's `ready` is in (a shorter round); slot: "
                         "ask agent 0 at the clock's slot, each agent answering once its feature is in (the "
                         "round overlaps the encodings: a sooner commit, a longer round)")
+    p.add_argument("--backbones-on-board", action="store_true", default=env("BACKBONES_ON_BOARD", "") == "1",
+                   help="the agent services run their cameras' backbones: a tick is dated by the agents' `ready`, "
+                        "and the cameras' pose2d are not read")
     p.add_argument("--startup-timeout-s", type=float, default=env("STARTUP_TIMEOUT_S", 60.0, float),
                    help="how long to wait for every service before the first tick")
     args = p.parse_args(argv)
@@ -49,7 +52,7 @@ def main(argv=None):
     stop = stop_event()
     coordinator = Coordinator(bus, planner, world, args.cameras, args.fps,
                               TickTiming(args.rate, args.ready_deadline_ms, args.plan_deadline_ms, args.round_start,
-                                         args.ticks))
+                                         args.ticks, args.backbones_on_board))
     live = coordinator.wait_for_services(args.startup_timeout_s, stop)
     bus.log.info("starting: %s; %s", args.policy, ", ".join(f"{n} live {s}s" for s, n in live.items()))
     coordinator.run(stop)

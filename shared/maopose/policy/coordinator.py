@@ -29,6 +29,8 @@ class TickTiming:
     plan_deadline_ms: float     # how long one agent may take to answer its plan query
     round_start: str            # "ready": ask once every live agent is ready; "slot": at the clock's slot
     ticks: int = 0              # stop after this many (0: never)
+    # the agents run their cameras' backbones: a tick's `ready` comes from the process of its pose2d
+    backbones_on_board: bool = False
 
 
 class Coordinator:
@@ -45,11 +47,15 @@ class Coordinator:
         for service in self.alive:
             bus.watch_alive(service, self._watcher(service))
         # backbones' 2D poses mark a tick as captured: joint planners wait for them, and they date a
-        # tick no agent answered for
-        self.captured = Readiness()
-        bus.subscribe(bus.keys.pose2d(), "pose2d", lambda k, m: self.captured.mark(m["tick"], m["camera"],
-                                                                                   m["capture_ns"]))
+        # tick no agent answered for. Agents that carry their backbones date it by their `ready` (sent
+        # by the process that sent its pose2d): the coordinator then reads none of a tick's pose2d.
         self.agents_ready = Readiness()  # whose feature is encoded for which tick (round start "ready")
+        if self.learned and timing.round_start == "ready" and timing.backbones_on_board:
+            self.captured = self.agents_ready
+        else:
+            self.captured = Readiness()
+            bus.subscribe(bus.keys.pose2d(), "pose2d", lambda k, m: self.captured.mark(m["tick"], m["camera"],
+                                                                                       m["capture_ns"]))
         if self.learned and timing.round_start == "ready":
             bus.subscribe(bus.keys.ready(), "ready", self._on_ready)
         # agents of the fused state read the tick's fused people, carried in the plan queries

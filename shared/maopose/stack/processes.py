@@ -165,7 +165,8 @@ class Stack:
         ticks = ["--ticks", str(o.frames)] if o.frames else []
         self.spawn("coordinator", "coordinator", scene + ticks + [
             "--policy", self.policy, "--rate", str(o.rate), "--ready-deadline-ms", str(o.ready_deadline_ms),
-            "--plan-deadline-ms", str(o.plan_deadline_ms), "--round-start", o.round_start])
+            "--plan-deadline-ms", str(o.plan_deadline_ms), "--round-start", o.round_start]
+            + (["--backbones-on-board"] if o.onboard_backbone and learned else []))
 
     def cpu_seconds(self):
         """{name: user + system CPU seconds} of every service process alive, and "up" (this process:
