@@ -110,8 +110,8 @@ def _pack_value(value):
 # Where MAOPOSE_CHECK_SENT is set (the tests set it, and the services they start inherit it), a
 # sender checks each message as its receivers will, so that a bug fails where the message is made.
 # Off by default: every receiver checks every message it reads, drops and counts a bad one, and the
-# second check cost a tick 0.5 ms of CPU over the services (docs/BENCHMARKS.md).
-CHECK_SENT = os.environ.get("MAOPOSE_CHECK_SENT", "") not in ("", "0")
+# second check cost a tick about 1 ms of CPU over the services (docs/BENCHMARKS.md).
+CHECK_SENT = os.environ.get("MAOPOSE_CHECK_SENT", "") == "1"
 
 
 def encode(kind, **fields):
