@@ -137,6 +137,7 @@ def test_parity_holds_with_the_backbones_on_board_the_agent_processes():
     options.agents_per_process, options.onboard_backbone = 2, True
     summary, stack = run(options)
     assert set(stack.procs) == {"fusion", "agent-0-1", "agent-2-3", "agent-4", "world", "coordinator"}
+    assert "--backbones-on-board" in stack.commands["coordinator"]  # its ticks dated by the agents' ready
     assert not stack.killed, f"{stack.killed} did not end on SIGTERM"
     assert summary["ticks"] == 12 and summary["fallbacks"] == 0 and summary["bad_messages"] == 0
     parity = check_parity(options, summary)
